@@ -1,0 +1,16 @@
+"""Adaptive MPC: the Jacobian is re-evaluated from the measured joints every sample."""
+
+from __future__ import annotations
+
+from core.controllers.base import LinearModelMPC
+
+
+class AdaptiveMPC(LinearModelMPC):
+    """y(k+1) = y(k) + T J(q(k)) u(k), J re-evaluated at every sample from the measured
+    joints. The QP keeps its shape (fixed sparsity); only its numbers change."""
+
+    name = "ampc"
+    description = "Adaptive MPC: model re-linearised at the measured joints every sample"
+
+    def _jacobian(self, q):
+        return self.robot.analytic_jacobian(q)

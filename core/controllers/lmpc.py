@@ -1,0 +1,26 @@
+"""Linear MPC: the Jacobian is evaluated once, at the linearisation point."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from core.controllers.base import LinearModelMPC
+
+
+class LinearMPC(LinearModelMPC):
+    """y(k+1) = y(k) + T J(q_lin) u(k), q_lin fixed (config.linearization_q, else the
+    joints at reset: the start pose). The measured pose is the model's state."""
+
+    name = "lmpc"
+    description = "Linear MPC: model linearised once, at the start pose"
+
+    def reset(self, q0, u0=None) -> None:
+        super().reset(q0, u0)
+        q_lin = self.config.linearization_q
+        self.q_lin = np.array(q0 if q_lin is None else q_lin, float)
+        self.B = self.robot.analytic_jacobian(self.q_lin)
+
+    def _jacobian(self, q):
+        if not hasattr(self, "B"):
+            self.reset(q)
+        return self.B

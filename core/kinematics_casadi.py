@@ -1,0 +1,81 @@
+"""CasADi expression of the same kinematic chain, for the nonlinear MPC.
+
+Built from the placements Pinocchio read from the URDF (:attr:`RobotModel.chain`), so the
+chain is never retyped; tests check it against Pinocchio at random joint angles.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from core.robot import RobotModel
+
+
+def _rot(axis: str, angle):
+    c, s = ca.cos(angle), ca.sin(angle)
+    if axis == "x":
+        return ca.vertcat(ca.horzcat(1, 0, 0), ca.horzcat(0, c, -s), ca.horzcat(0, s, c))
+    if axis == "y":
+        return ca.vertcat(ca.horzcat(c, 0, s), ca.horzcat(0, 1, 0), ca.horzcat(-s, 0, c))
+    if axis == "z":
+        return ca.vertcat(ca.horzcat(c, -s, 0), ca.horzcat(s, c, 0), ca.horzcat(0, 0, 1))
+    raise ValueError(axis)
+
+
+def tool_pose_expression(model: RobotModel, q: ca.SX) -> ca.SX:
+    """Symbolic tool0 pose (6,) (x, y, z [m], roll, pitch, yaw [rad], URDF rpy) of q (6,)."""
+    R = ca.SX.eye(3)
+    p = ca.SX.zeros(3)
+    joint = 0
+    for rotation, translation, axis in model.chain:
+        p = p + R @ ca.DM(translation)
+        R = R @ ca.DM(rotation)
+        if axis:
+            R = R @ _rot(axis, q[joint])
+            joint += 1
+    roll = ca.atan2(R[2, 1], R[2, 2])
+    pitch = ca.atan2(-R[2, 0], ca.sqrt(R[0, 0] ** 2 + R[1, 0] ** 2))
+    yaw = ca.atan2(R[1, 0], R[0, 0])
+    return ca.vertcat(p, roll, pitch, yaw)
+
+
+def pose_functions(model: RobotModel) -> tuple[ca.Function, ca.Function]:
+    """(fk, jac): CasADi functions q -> pose (6,) and q -> d pose / dq (6, 6)."""
+    q = ca.SX.sym("q", 6)
+    pose = tool_pose_expression(model, q)
+    fk = ca.Function("fk", [q], [pose], ["q"], ["pose"])
+    jac = ca.Function("pose_jacobian", [q], [ca.jacobian(pose, q)], ["q"], ["J"])
+    return fk, jac
+
+
+def prediction_function(
+    model: RobotModel, horizon: int, control_horizon: int, sample_time_s: float
+) -> ca.Function:
+    """The NMPC's prediction and its linearisation in one compiled function.
+
+    Inputs: ``q0`` (6,) measured joints [rad], ``U`` (6, m) joint-speed moves [rad/s]
+    (held after the control horizon m). Outputs: ``Y`` (6, p) predicted poses
+    y(k+1..k+p) = fk(q0 + T * sum_{j<=i} u(k+j)), ``S`` (6p, 6m) = dvec(Y)/dvec(U),
+    ``Q`` (6, p) predicted joints.
+    """
+    q0 = ca.SX.sym("q0", 6)
+    U = ca.SX.sym("U", 6, control_horizon)
+    ys, qs = [], []
+    q = q0
+    for i in range(horizon):
+        q = q + sample_time_s * U[:, min(i, control_horizon - 1)]
+        qs.append(q)
+        ys.append(tool_pose_expression(model, q))
+    Y = ca.horzcat(*ys)
+    S = ca.jacobian(ca.vec(Y), ca.vec(U))
+    return ca.Function(
+        "prediction", [q0, U], [Y, S, ca.horzcat(*qs)], ["q0", "U"], ["Y", "S", "Q"]
+    )
+
+
+def evaluate(function: ca.Function, *args) -> list[np.ndarray]:
+    """Call a CasADi function on numpy inputs and return numpy outputs."""
+    return [np.asarray(out) for out in function(*args)] if function.n_out() > 1 else [
+        np.asarray(function(*args))
+    ]

@@ -1,0 +1,162 @@
+"""The paper's step-response metrics, as pure functions over a recorded run.
+
+Per output channel, for a move from y0 (the output when the set-point changed) to the
+target r, with ``e(t) = r - y(t)`` (angles wrapped into (-180, 180] deg) and the step
+``s = e(t0)``:
+
+* rise time: 10 % -> 90 % of the step (first crossings), s;
+* overshoot: the peak beyond the target as % of the step (0 when it never passes);
+* accuracy: 100 (1 - |e(t_end)| / |s|) %;
+* RMSE of e over the move (m or rad);
+* settling time (2 %): from t0 until |e| stays within 2 % of |s|, s;
+* final error |e(t_end)| in mm or deg.
+
+A channel whose step is below 1 cm (positions) or 1 deg (angles) reports the metrics that
+are relative to the step (rise, overshoot, accuracy, settling) as ``None``: not applicable.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from core.robot import CHANNELS, wrap_angle
+
+MIN_STEP_M = 0.01
+MIN_STEP_RAD = math.radians(1.0)
+SETTLING_BAND = 0.02
+
+#: The paper's Table 3 (15 s simulated, MATLAB/Simulink). RMSE of LMPC x: Table 3 prints
+#: 0.003 m, the text 0.033 m; the text's figure is kept.
+PAPER_TABLE3 = {
+    "lmpc": {
+        "total_solve_time_s": 5.13,
+        "x": {"overshoot_pct": 7.72, "rise_time_s": 1.762, "accuracy_pct": 96.06, "rmse": 0.033},
+        "y": {"overshoot_pct": 0.508, "rise_time_s": 3.558, "accuracy_pct": 98.02,
+              "rmse": 0.0162},
+        "z": {"overshoot_pct": 0.06, "rise_time_s": 2.308, "accuracy_pct": 98.41, "rmse": 0.0233},
+    },
+    "nmpc": {
+        "total_solve_time_s": 975.0,
+        "x": {"overshoot_pct": 0.336, "rise_time_s": 2.145, "accuracy_pct": 99.97,
+              "rmse": 0.0222},
+        "y": {"overshoot_pct": 0.134, "rise_time_s": 1.053, "accuracy_pct": 99.85, "rmse": 0.013},
+        "z": {"overshoot_pct": 0.508, "rise_time_s": 1.273, "accuracy_pct": 99.97,
+              "rmse": 0.0175},
+    },
+    "ampc": {
+        "total_solve_time_s": 9.48,
+        "x": {"overshoot_pct": 0.312, "rise_time_s": 2.343, "accuracy_pct": 99.85, "rmse": 0.023},
+        "y": {"overshoot_pct": 0.505, "rise_time_s": 1.039, "accuracy_pct": 99.82, "rmse": 0.012},
+        "z": {"overshoot_pct": 1.998, "rise_time_s": 0.977, "accuracy_pct": 99.67,
+              "rmse": 0.0179},
+    },
+}
+
+
+def _first_crossing(t: np.ndarray, progress: np.ndarray, level: float) -> float | None:
+    idx = np.nonzero(progress >= level)[0]
+    if len(idx) == 0:
+        return None
+    i = int(idx[0])
+    if i == 0:
+        return float(t[0])
+    # linear interpolation between the samples around the crossing
+    p0, p1 = progress[i - 1], progress[i]
+    frac = (level - p0) / (p1 - p0) if p1 != p0 else 0.0
+    return float(t[i - 1] + frac * (t[i] - t[i - 1]))
+
+
+def channel_metrics(t, output, target, is_angle: bool) -> dict:
+    """Metrics of one channel over a move: t (N,) s, output (N,), target scalar or (N,)."""
+    t = np.asarray(t, float)
+    y = np.asarray(output, float)
+    r = np.broadcast_to(np.asarray(target, float), y.shape)
+    error = r - y
+    if is_angle:
+        error = wrap_angle(error)
+    step = float(error[0]) if len(error) else 0.0
+    final = float(error[-1]) if len(error) else 0.0
+    rmse = float(np.sqrt(np.mean(error**2))) if len(error) else 0.0
+    scale = 180.0 / math.pi if is_angle else 1000.0
+    out = {
+        "step": step,
+        "rmse_rad" if is_angle else "rmse_m": rmse,
+        "final_error_deg" if is_angle else "final_error_mm": abs(final) * scale,
+        "rise_time_s": None,
+        "overshoot_pct": None,
+        "accuracy_pct": None,
+        "settling_time_s": None,
+        "applicable": False,
+    }
+    min_step = MIN_STEP_RAD if is_angle else MIN_STEP_M
+    if abs(step) < min_step or len(t) < 2:
+        return out
+    progress = 1.0 - error / step  # 0 at the start, 1 on target
+    t10 = _first_crossing(t, progress, 0.1)
+    t90 = _first_crossing(t, progress, 0.9)
+    out["applicable"] = True
+    out["rise_time_s"] = (t90 - t10) if (t10 is not None and t90 is not None) else None
+    out["overshoot_pct"] = float(max(0.0, np.max(progress) - 1.0) * 100.0)
+    out["accuracy_pct"] = float(100.0 * (1.0 - abs(final) / abs(step)))
+    outside = np.nonzero(np.abs(error) > SETTLING_BAND * abs(step))[0]
+    if len(outside) == 0:
+        out["settling_time_s"] = 0.0
+    elif outside[-1] < len(error) - 1:
+        out["settling_time_s"] = float(t[outside[-1] + 1] - t[0])
+    return out
+
+
+def solve_time_summary(solve_time_s, sample_time_s: float) -> dict:
+    st = np.asarray(solve_time_s, float)
+    if len(st) == 0:
+        return {"steps": 0, "total_s": 0.0, "median_s": None, "p99_s": None, "max_s": None,
+                "deadline_misses": 0}
+    return {
+        "steps": len(st),
+        "total_s": float(st.sum()),
+        "median_s": float(np.median(st)),
+        "p99_s": float(np.percentile(st, 99)),
+        "max_s": float(st.max()),
+        "deadline_misses": int(np.sum(st > sample_time_s)),
+    }
+
+
+def run_metrics(t, y, target, solve_time_s, sample_time_s: float, *, ok=None, fallback=None,
+                slack=None, mv_at_bound=None, rate_at_bound=None, start: int = 0) -> dict:
+    """Metrics of the move that starts at sample ``start`` (the last set-point change).
+
+    ``t`` (N,), ``y`` (N, 6), ``target`` (N, 6) or (6,), ``solve_time_s`` (N,).
+    """
+    t = np.asarray(t, float)[start:]
+    y = np.asarray(y, float)[start:]
+    target = np.asarray(target, float)
+    target = target[start:] if target.ndim == 2 else np.broadcast_to(target, y.shape)
+    channels = {}
+    for j, name in enumerate(CHANNELS):
+        channels[name] = channel_metrics(t, y[:, j], target[:, j], is_angle=j >= 3)
+    st = np.asarray(solve_time_s, float)[start:]
+    out = {
+        "move_start_s": float(t[0]) if len(t) else 0.0,
+        "channels": channels,
+        "solve_time": solve_time_summary(st, sample_time_s),
+    }
+    if ok is not None:
+        out["failed_solves"] = int(np.sum(~np.asarray(ok[start:], bool)))
+    if fallback is not None:
+        fb = list(fallback[start:])
+        out["fallbacks"] = sum(1 for f in fb if f)
+        out["decelerations"] = sum(1 for f in fb if f == "decelerate")
+    if slack is not None:
+        out["slack_active_steps"] = int(np.sum(np.asarray(slack[start:], float) > 1e-9))
+    if mv_at_bound is not None:
+        out["mv_at_bound_steps"] = int(np.sum(np.asarray(mv_at_bound[start:]) > 0))
+    if rate_at_bound is not None:
+        out["rate_at_bound_steps"] = int(np.sum(np.asarray(rate_at_bound[start:]) > 0))
+    settled = [c["settling_time_s"] is not None for c in channels.values() if c["applicable"]]
+    out["completed"] = bool(all(settled)) and all(
+        (c.get("final_error_mm", 0.0) < 1.0) and (c.get("final_error_deg", 0.0) < 0.1)
+        for c in channels.values()
+    )
+    return out

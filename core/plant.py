@@ -1,0 +1,155 @@
+"""The plant under the MPC: six joint-speed PID loops on the arm's rigid-body dynamics.
+
+``DynamicPlant``: Pinocchio forward dynamics (ABA) integrated at 1 kHz (semi-implicit
+Euler); each joint's torque is
+
+    tau = g(q) + kp (u_ref - qd) + ki * integral(u_ref - qd) + kd * d/dt(u_ref - qd)
+
+clipped to the URDF torque limits, with clamping anti-windup (the integrator stops while the
+torque is saturated in the direction of the error). The joint ranges are hard stops: a joint
+that reaches one stops there.
+
+``IdealPlant``: the joints follow the commanded speeds exactly (the MPC's own model of the
+joints), within the same ranges. For teaching and comparison.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from core.robot import Robot
+
+PLANT_KINDS = ("dynamic", "ideal")
+
+
+@dataclass(frozen=True)
+class PIDGains:
+    """Joint-speed PID gains, per joint (6,): kp [N m s/rad], ki [N m/rad], kd [N m s^2/rad].
+
+    Defaults: about 200 rad/s of speed-loop bandwidth on the typical joint inertias of the
+    arm (kp ~ M_ii * 200, ki = 50 kp), no derivative action. The MPC assumes the joints
+    follow its speed commands at once, so the speed loops must be several times faster
+    than the MPC's own closed loop: at 50 rad/s the loop limit-cycles. Joint 1's gain is
+    held lower because its inertia falls to 0.053 kg m^2 with the arm folded, where a
+    stiffer gain would make the 1 kHz explicit integration unstable (kp dt / M < 2).
+    """
+
+    kp: tuple[float, ...] = (90.0, 200.0, 36.0, 1.0, 0.5, 0.2)
+    ki: tuple[float, ...] = (4500.0, 10000.0, 1800.0, 50.0, 25.0, 10.0)
+    kd: tuple[float, ...] = (0.0,) * 6
+
+    def __post_init__(self):
+        for name in ("kp", "ki", "kd"):
+            v = getattr(self, name)
+            if len(v) != 6 or not all(np.isfinite(v)) or min(v) < 0:
+                raise ValueError(f"pid.{name}: expected 6 finite values >= 0")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class Plant:
+    """Common state and joint-range handling."""
+
+    kind = "plant"
+
+    def __init__(self, robot: Robot, dt_s: float = 0.001):
+        self.robot = robot
+        self.dt_s = float(dt_s)
+        self.q = np.zeros(6)
+        self.qd = np.zeros(6)
+        self.tau = np.zeros(6)
+        self.limit_hits = 0  # plant steps at which some joint sat at a range limit
+
+    def reset(self, q0, qd0=None) -> None:
+        q0 = np.asarray(q0, float)
+        if not self.robot.within_limits(q0):
+            raise ValueError("start joints outside the joint ranges")
+        self.q = q0.copy()
+        self.qd = np.zeros(6) if qd0 is None else np.asarray(qd0, float).copy()
+        self.tau = np.zeros(6)
+        self.limit_hits = 0
+
+    def _enforce_ranges(self) -> np.ndarray:
+        lo, hi = self.robot.limits.lower, self.robot.limits.upper
+        below, above = self.q < lo, self.q > hi
+        at_limit = below | above
+        if np.any(at_limit):
+            self.limit_hits += 1
+            self.q = np.clip(self.q, lo, hi)
+            self.qd = np.where(below, np.maximum(self.qd, 0.0), self.qd)
+            self.qd = np.where(above, np.minimum(self.qd, 0.0), self.qd)
+        return at_limit
+
+    def advance(self, u_ref, duration_s: float) -> None:
+        """Hold the joint-speed reference u_ref (6,) [rad/s] for duration_s."""
+        n = max(1, round(duration_s / self.dt_s))
+        u_ref = np.asarray(u_ref, float)
+        for _ in range(n):
+            self._substep(u_ref)
+
+    def _substep(self, u_ref: np.ndarray) -> None:
+        raise NotImplementedError
+
+
+class IdealPlant(Plant):
+    """q' = u_ref exactly."""
+
+    kind = "ideal"
+
+    def _substep(self, u_ref):
+        self.qd = u_ref.copy()
+        self.q = self.q + self.dt_s * u_ref
+        self._enforce_ranges()
+
+
+class DynamicPlant(Plant):
+    """Rigid-body dynamics driven by the joint-speed PID loops."""
+
+    kind = "dynamic"
+
+    def __init__(self, robot: Robot, gains: PIDGains | None = None, dt_s: float = 0.001):
+        super().__init__(robot, dt_s)
+        self.set_gains(gains or PIDGains())
+        self.tau_max = np.asarray(robot.limits.effort, float)
+        self.integral = np.zeros(6)
+        self._prev_error = np.zeros(6)
+
+    def set_gains(self, gains: PIDGains) -> None:
+        self.gains = gains
+        self._kp = np.asarray(gains.kp, float)
+        self._ki = np.asarray(gains.ki, float)
+        self._kd = np.asarray(gains.kd, float)
+
+    def reset(self, q0, qd0=None) -> None:
+        super().reset(q0, qd0)
+        self.integral = np.zeros(6)
+        self._prev_error = np.zeros(6)
+
+    def _substep(self, u_ref):
+        dt = self.dt_s
+        error = u_ref - self.qd
+        derivative = (error - self._prev_error) / dt
+        self._prev_error = error
+        tau_ff = self.robot.gravity(self.q)
+        tau_raw = tau_ff + self._kp * error + self._ki * self.integral + self._kd * derivative
+        tau = np.clip(tau_raw, -self.tau_max, self.tau_max)
+        saturated = (tau != tau_raw) & (np.sign(error) == np.sign(tau_raw))
+        lo, hi = self.robot.limits.lower, self.robot.limits.upper
+        pushing = ((self.q <= lo) & (error < 0)) | ((self.q >= hi) & (error > 0))
+        self.integral = np.where(saturated | pushing, self.integral, self.integral + error * dt)
+        self.tau = tau
+        qdd = self.robot.forward_dynamics(self.q, self.qd, tau)
+        self.qd = self.qd + dt * qdd
+        self.q = self.q + dt * self.qd
+        self._enforce_ranges()
+
+
+def make_plant(kind: str, robot: Robot, gains: PIDGains | None = None) -> Plant:
+    if kind == "dynamic":
+        return DynamicPlant(robot, gains)
+    if kind == "ideal":
+        return IdealPlant(robot)
+    raise ValueError(f"unknown plant {kind!r}; choose from {', '.join(PLANT_KINDS)}")

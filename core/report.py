@@ -1,0 +1,301 @@
+"""Run records: building them from a simulation, JSON and CSV, and the HTML report.
+
+The run record (JSON, SI units; see README "Run record"):
+
+``t`` [N] s, ``q`` [N][6] rad (measured joints), ``qd`` [N][6] rad/s, ``u`` [N][6] rad/s
+(the MPC's command), ``y`` [N][6] (tool0 pose of q: m, rad, URDF rpy), ``target`` [6]
+(the last set-point; ``target_history`` lists every change), ``solve_time_s`` [N],
+``status`` [N], ``fallback`` [N], ``iterations`` [N], ``cost`` {J_y, J_u, J_du, J_eps: [N]},
+``slack`` [N], ``metrics`` (see :mod:`core.metrics`), ``config``, ``summary``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from typing import Any
+
+import numpy as np
+
+from core.metrics import PAPER_TABLE3, run_metrics
+from core.robot import CHANNELS
+
+SCHEMA = "mpclab.run/1"
+COST_TERMS = ("J_y", "J_u", "J_du", "J_eps")
+
+
+def _clean(x):
+    """JSON-safe: numpy to lists, non-finite floats to None."""
+    if isinstance(x, dict):
+        return {str(k): _clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _clean(x.tolist())
+    if isinstance(x, (np.floating, float)):
+        v = float(x)
+        return v if math.isfinite(v) else None
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x
+
+
+def make_run_record(sim, start: int | None = None, extra: dict | None = None) -> dict:
+    """The run record of a :class:`core.simulation.Simulation`'s recorded samples.
+
+    Metrics are of the move since the last set-point change (or since ``start``)."""
+    rec = sim.recorder
+    a = rec.arrays()
+    T = sim.config.mpc.sample_time_s
+    if start is None:
+        start = sim.target_changes[-1][1] if sim.target_changes else 0
+    start = min(start, max(len(rec) - 1, 0))
+    metrics = run_metrics(
+        a["t"], a["y"], a["target"], a["solve_time_s"], T, ok=rec.ok, fallback=rec.fallback,
+        slack=rec.slack, mv_at_bound=rec.mv_at_bound, rate_at_bound=rec.rate_at_bound,
+        start=start,
+    ) if len(rec) else None
+    lim = sim.robot.limits
+    u = a["u"]
+    q = a["q"]
+    du = np.abs(np.diff(u, axis=0)) if len(u) > 1 else np.zeros((0, 6))
+    du_max = sim.controller.du_max
+    mv_max = sim.controller.mv_max
+    summary = {
+        "steps": len(rec),
+        "duration_s": float(len(rec) * T),
+        "wall_time_s": getattr(sim, "wall_time_s", None),
+        "max_abs_u_over_limit": _clean(np.max(np.abs(u) / mv_max, axis=0)) if len(u) else None,
+        "max_abs_du_over_limit": _clean(np.max(du / du_max, axis=0)) if len(du) else None,
+        "mv_bounds_respected": bool(np.all(np.abs(u) <= mv_max + 1e-9)) if len(u) else True,
+        "rate_bounds_respected": bool(np.all(du <= du_max + 1e-9)) if len(du) else True,
+        "joint_ranges_respected": bool(
+            np.all(q >= lim.lower - 1e-9) and np.all(q <= lim.upper + 1e-9)
+        ) if len(q) else True,
+        "plant_limit_hits": int(getattr(sim.plant, "limit_hits", 0)),
+    }
+    if summary["wall_time_s"]:
+        summary["real_time_factor"] = summary["duration_s"] / summary["wall_time_s"]
+    record: dict[str, Any] = {
+        "schema": SCHEMA,
+        "units": {"t": "s", "q": "rad", "qd": "rad/s", "u": "rad/s",
+                  "y": "m (x, y, z), rad (roll, pitch, yaw; URDF rpy)",
+                  "solve_time_s": "s"},
+        "channels": list(CHANNELS),
+        "controller": sim.config.controller,
+        "plant": sim.config.plant,
+        "config": {**sim.config.to_dict(), "start_q": sim.start_q.tolist()},
+        "t": a["t"],
+        "q": q,
+        "qd": a["qd"],
+        "u": u,
+        "y": a["y"],
+        "target": sim.target,
+        "target_history": [
+            {"t": t, "sample": i, "target": a["target"][i].tolist() if i < len(rec) else
+             sim.target.tolist()}
+            for t, i in sim.target_changes
+        ],
+        "solve_time_s": a["solve_time_s"],
+        "status": list(rec.status),
+        "fallback": list(rec.fallback),
+        "iterations": list(rec.iterations),
+        "cost": {k: [c.get(k, 0.0) for c in rec.cost] for k in COST_TERMS},
+        "slack": list(rec.slack),
+        "metrics": metrics,
+        "summary": summary,
+    }
+    if extra:
+        record.update(extra)
+    return _clean(record)
+
+
+def to_json(record: dict, indent: int | None = None) -> str:
+    return json.dumps(_clean(record), indent=indent, allow_nan=False)
+
+
+def to_csv(record: dict) -> str:
+    """One row per control sample: t, q1..q6, qd1..qd6, u1..u6, pose, target, solve time."""
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    header = (
+        ["t_s"] + [f"q{i}_rad" for i in range(1, 7)] + [f"qd{i}_rad_s" for i in range(1, 7)]
+        + [f"u{i}_rad_s" for i in range(1, 7)]
+        + [f"{c}_{'m' if j < 3 else 'rad'}" for j, c in enumerate(CHANNELS)]
+        + [f"target_{c}_{'m' if j < 3 else 'rad'}" for j, c in enumerate(CHANNELS)]
+        + ["solve_time_s", "status", "fallback"] + list(COST_TERMS)
+    )
+    w.writerow(header)
+    hist = record.get("target_history") or []
+    starts = [h["sample"] for h in hist]
+    for i, t in enumerate(record["t"]):
+        k = max((n for n, s in enumerate(starts) if s <= i), default=None)
+        tgt = hist[k]["target"] if k is not None else record["target"]
+        w.writerow(
+            [t] + record["q"][i] + record["qd"][i] + record["u"][i] + record["y"][i] + tgt
+            + [record["solve_time_s"][i], record["status"][i], record["fallback"][i] or ""]
+            + [record["cost"][k2][i] for k2 in COST_TERMS]
+        )
+    return buf.getvalue()
+
+
+# ---------------------------------------------------------------------------- tables
+def _fmt(v, nd=3):
+    if v is None:
+        return "n/a"
+    return f"{v:.{nd}f}"
+
+
+def table3_rows(records: dict[str, dict]) -> list[dict]:
+    """Rows of the paper's Table 3 with our figures and the paper's beside them.
+
+    ``records`` maps controller name -> run record."""
+    rows = []
+    rows.append({
+        "parameter": "Solution total time [s]",
+        **{name: rec["metrics"]["solve_time"]["total_s"] for name, rec in records.items()},
+        **{f"paper_{name}": PAPER_TABLE3[name]["total_solve_time_s"] for name in records
+           if name in PAPER_TABLE3},
+    })
+    for ch in ("x", "y", "z"):
+        for key, label in (("overshoot_pct", "Overshoot [%]"), ("rise_time_s", "Rise time [s]"),
+                           ("accuracy_pct", "Accuracy [%]"), ("rmse", "RMSE [m]")):
+            mkey = "rmse_m" if key == "rmse" else key
+            rows.append({
+                "parameter": f"{label} {ch}",
+                **{name: rec["metrics"]["channels"][ch][mkey] for name, rec in records.items()},
+                **{f"paper_{name}": PAPER_TABLE3[name][ch][key] for name in records
+                   if name in PAPER_TABLE3},
+            })
+    return rows
+
+
+def table3_text(records: dict[str, dict]) -> str:
+    names = list(records)
+    head = f"{'Parameter':<28}" + "".join(f"{n.upper() + ' (ours)':>14}{'paper':>10}" for n in names)
+    lines = [head, "-" * len(head)]
+    for row in table3_rows(records):
+        cells = "".join(
+            f"{_fmt(row.get(n), 4):>14}{_fmt(row.get('paper_' + n), 4):>10}" for n in names
+        )
+        lines.append(f"{row['parameter']:<28}{cells}")
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- HTML
+def html_report(records: dict[str, dict], title: str = "MPC Lab report") -> str:
+    """A self-contained HTML report (Plotly.js inlined: opens offline) of one or more runs
+    (name -> run record): configuration, metrics, Table 3, interactive plots, solve-time
+    histogram."""
+    import html
+
+    import plotly.graph_objects as go
+    from plotly.subplots import make_subplots
+
+    colors = {"lmpc": "#d62728", "ampc": "#1f77b4", "nmpc": "#2ca02c"}
+    figs = []
+    pose = make_subplots(rows=2, cols=3, subplot_titles=[
+        "x [m]", "y [m]", "z [m]", "roll [deg]", "pitch [deg]", "yaw [deg]"])
+    for name, rec in records.items():
+        t = rec["t"]
+        y = np.asarray(rec["y"], float)
+        for j in range(6):
+            vals = y[:, j] if j < 3 else np.degrees(y[:, j])
+            pose.add_trace(go.Scatter(x=t, y=vals, name=name, legendgroup=name,
+                                      showlegend=j == 0,
+                                      line={"color": colors.get(name)}),
+                           row=j // 3 + 1, col=j % 3 + 1)
+    first = next(iter(records.values()))
+    tg = first["target"]
+    for j in range(6):
+        val = tg[j] if j < 3 else math.degrees(tg[j])
+        pose.add_hline(y=val, line_dash="dash", line_color="grey", row=j // 3 + 1, col=j % 3 + 1)
+    pose.update_layout(title="tool0 pose against the target (dashed)", height=600)
+    figs.append(pose)
+
+    speeds = make_subplots(rows=2, cols=3, subplot_titles=[f"joint {i} speed [deg/s]"
+                                                           for i in range(1, 7)])
+    for name, rec in records.items():
+        u = np.degrees(np.asarray(rec["u"], float))
+        for j in range(6):
+            speeds.add_trace(go.Scatter(x=rec["t"], y=u[:, j], name=name, legendgroup=name,
+                                        showlegend=j == 0, line={"color": colors.get(name)}),
+                             row=j // 3 + 1, col=j % 3 + 1)
+    speeds.update_layout(title="MPC joint-speed commands", height=500)
+    figs.append(speeds)
+
+    cost = make_subplots(rows=1, cols=4, subplot_titles=list(COST_TERMS))
+    for name, rec in records.items():
+        for k, term in enumerate(COST_TERMS):
+            cost.add_trace(go.Scatter(x=rec["t"], y=rec["cost"][term], name=name,
+                                      legendgroup=name, showlegend=k == 0,
+                                      line={"color": colors.get(name)}), row=1, col=k + 1)
+    cost.update_yaxes(type="log")
+    cost.update_layout(title="Cost terms (eq. 10)", height=350)
+    figs.append(cost)
+
+    hist = go.Figure()
+    for name, rec in records.items():
+        hist.add_trace(go.Histogram(x=np.asarray(rec["solve_time_s"], float) * 1e6, name=name,
+                                    opacity=0.6, marker_color=colors.get(name)))
+    hist.update_layout(barmode="overlay", title="Controller time per step [us]",
+                       xaxis_title="us", yaxis_title="steps", height=350)
+    figs.append(hist)
+
+    parts = []
+    for i, fig in enumerate(figs):
+        parts.append(fig.to_html(full_html=False, include_plotlyjs=(i == 0)))
+
+    def metrics_table(rec):
+        rows = []
+        for ch, m in rec["metrics"]["channels"].items():
+            unit = "m" if ch in ("x", "y", "z") else "rad"
+            fe = m.get("final_error_mm", m.get("final_error_deg"))
+            fe_unit = "mm" if ch in ("x", "y", "z") else "deg"
+            rows.append(
+                f"<tr><td>{ch}</td><td>{_fmt(m['rise_time_s'])}</td>"
+                f"<td>{_fmt(m['overshoot_pct'])}</td><td>{_fmt(m['accuracy_pct'])}</td>"
+                f"<td>{_fmt(m.get('rmse_m', m.get('rmse_rad')), 4)} {unit}</td>"
+                f"<td>{_fmt(m['settling_time_s'])}</td><td>{_fmt(fe, 3)} {fe_unit}</td></tr>"
+            )
+        st = rec["metrics"]["solve_time"]
+        return (
+            "<table><tr><th>channel</th><th>rise time [s]</th><th>overshoot [%]</th>"
+            "<th>accuracy [%]</th><th>RMSE</th><th>settling 2% [s]</th><th>final error</th></tr>"
+            + "".join(rows) + "</table>"
+            + f"<p>Controller time per step: median {_fmt((st['median_s'] or 0) * 1e6, 1)} us, "
+            f"p99 {_fmt((st['p99_s'] or 0) * 1e6, 1)} us, max {_fmt((st['max_s'] or 0) * 1e6, 1)}"
+            f" us, total {_fmt(st['total_s'], 3)} s; deadline misses {st['deadline_misses']}; "
+            f"fallbacks {rec['metrics'].get('fallbacks', 0)}.</p>"
+        )
+
+    sections = []
+    for name, rec in records.items():
+        cfg = html.escape(json.dumps(rec["config"], indent=1))
+        sections.append(
+            f"<h2>{html.escape(name.upper())} ({html.escape(rec['plant'])} plant)</h2>"
+            + metrics_table(rec)
+            + f"<details><summary>Configuration</summary><pre>{cfg}</pre></details>"
+        )
+    t3 = ""
+    if len(records) > 1:
+        t3 = "<h2>Table 3: ours beside the paper's</h2><pre>" + html.escape(
+            table3_text(records)) + "</pre>"
+    style = (
+        "body{font-family:system-ui,sans-serif;margin:2em;max-width:1300px}"
+        "table{border-collapse:collapse;margin:0.5em 0}td,th{border:1px solid #ccc;"
+        "padding:4px 8px;text-align:right}th{background:#f3f3f3}pre{background:#f7f7f7;"
+        "padding:0.5em;overflow:auto}"
+    )
+    return (
+        "<!DOCTYPE html><html><head><meta charset='utf-8'>"
+        f"<title>{html.escape(title)}</title><style>{style}</style></head><body>"
+        f"<h1>{html.escape(title)}</h1>"
+        "<p>Units: positions m, angles deg in plots (rad in the data), joint speeds deg/s in "
+        "plots (rad/s in the data).</p>"
+        + t3 + "".join(sections) + "".join(parts) + "</body></html>"
+    )

@@ -1,0 +1,221 @@
+"""The IRB120 model: forward kinematics, Jacobians and limits, loaded from the URDF.
+
+Conventions (used everywhere in MPC Lab):
+
+* Units are SI: m, rad, rad/s, N m.
+* A *pose* is the 6-vector ``(x, y, z, roll, pitch, yaw)`` of ``tool0`` in ``base_link``:
+  position in m, orientation as URDF roll/pitch/yaw in rad, i.e. the rotation
+  ``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)`` (fixed axes x, then y, then z).
+* Angles are wrapped into ``(-pi, pi]`` (see :func:`wrap_angle`).
+
+The model (:class:`RobotModel`) is immutable and may be shared; each user of it owns a
+:class:`Robot` workspace (Pinocchio ``Data``), which is not thread safe.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+#: The project's URDF of the IRB120.
+URDF_PATH = Path(__file__).resolve().parent.parent / "urdf" / "irb120.urdf"
+
+TOOL_FRAME = "tool0"
+N_JOINTS = 6
+CHANNELS = ("x", "y", "z", "roll", "pitch", "yaw")
+POSITION_CHANNELS = slice(0, 3)
+ANGLE_CHANNELS = slice(3, 6)
+
+
+def wrap_angle(angle):
+    """Wrap an angle [rad] (scalar or array) into ``(-pi, pi]``; ``pi`` stays ``pi``."""
+    a = np.asarray(angle, dtype=float)
+    wrapped = np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+    return wrapped if wrapped.ndim else float(wrapped)
+
+
+def pose_error(target, pose):
+    """``target - pose`` for poses (..., 6), the angle channels wrapped into (-pi, pi]."""
+    err = np.asarray(target, dtype=float) - np.asarray(pose, dtype=float)
+    err = np.array(err, copy=True)
+    err[..., ANGLE_CHANNELS] = wrap_angle(err[..., ANGLE_CHANNELS])
+    return err
+
+
+def rpy_rate_matrix(rpy):
+    """E(rpy) (3, 3) with ``omega = E @ d(rpy)/dt`` for ``R = Rz(yaw) Ry(pitch) Rx(roll)``.
+
+    omega is the angular velocity in the base frame. ``det(E) = cos(pitch)``: singular at
+    pitch = +-pi/2.
+    """
+    _, pitch, yaw = rpy
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    return np.array(
+        [
+            [cy * cp, -sy, 0.0],
+            [sy * cp, cy, 0.0],
+            [-sp, 0.0, 1.0],
+        ]
+    )
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    """Joint limits read from the URDF, shape (6,) each."""
+
+    lower: np.ndarray  # rad
+    upper: np.ndarray  # rad
+    velocity: np.ndarray  # rad/s
+    effort: np.ndarray  # N m
+
+
+class RobotModel:
+    """Immutable Pinocchio model of the arm, from the URDF."""
+
+    def __init__(self, urdf_path: Path | str = URDF_PATH, tool_frame: str = TOOL_FRAME):
+        self.urdf_path = Path(urdf_path)
+        self.model = pin.buildModelFromUrdf(str(self.urdf_path))
+        if self.model.nq != N_JOINTS:
+            raise ValueError(f"expected a {N_JOINTS}-joint arm, the URDF has {self.model.nq}")
+        if not self.model.existFrame(tool_frame):
+            raise ValueError(f"frame {tool_frame!r} is not in {self.urdf_path.name}")
+        self.tool_frame = tool_frame
+        self.tool_frame_id = self.model.getFrameId(tool_frame)
+        self.joint_names = tuple(self.model.names[1:])
+        self.limits = JointLimits(
+            lower=np.array(self.model.lowerPositionLimit, dtype=float),
+            upper=np.array(self.model.upperPositionLimit, dtype=float),
+            velocity=np.array(self.model.velocityLimit, dtype=float),
+            effort=np.array(self.model.effortLimit, dtype=float),
+        )
+        for arr in (self.limits.lower, self.limits.upper, self.limits.velocity,
+                    self.limits.effort):
+            arr.setflags(write=False)
+
+    @cached_property
+    def chain(self) -> list[tuple[np.ndarray, np.ndarray, str]]:
+        """The kinematic chain as read by Pinocchio: per joint (rotation (3,3), translation
+        (3,) of the joint frame in its parent, axis letter 'x'|'y'|'z'), then the tool frame
+        placement with axis ``''``. Used to build independent models (CasADi) of the same
+        chain without retyping it."""
+        out = []
+        for j in range(1, self.model.njoints):
+            placement = self.model.jointPlacements[j]
+            kind = self.model.joints[j].shortname()
+            if kind not in ("JointModelRX", "JointModelRY", "JointModelRZ"):
+                raise ValueError(f"joint {self.model.names[j]}: unsupported type {kind}")
+            out.append((placement.rotation.copy(), placement.translation.copy(),
+                        kind[-1].lower()))
+        frame = self.model.frames[self.tool_frame_id]
+        out.append((frame.placement.rotation.copy(), frame.placement.translation.copy(), ""))
+        return out
+
+    def workspace(self) -> Robot:
+        return Robot(self)
+
+
+class Robot:
+    """A workspace over a :class:`RobotModel`: kinematics at given joint angles."""
+
+    def __init__(self, model: RobotModel | None = None):
+        self.model = model if model is not None else default_model()
+        self._pin = self.model.model
+        self._data = self._pin.createData()
+        self.limits = self.model.limits
+
+    # -- kinematics -----------------------------------------------------------------
+    def tool_transform(self, q) -> pin.SE3:
+        """T_base_tool at joints q (6,) [rad]."""
+        q = np.asarray(q, dtype=float)
+        pin.framesForwardKinematics(self._pin, self._data, q)
+        return self._data.oMf[self.model.tool_frame_id]
+
+    def pose(self, q) -> np.ndarray:
+        """tool0 pose (6,): x, y, z [m], roll, pitch, yaw [rad] (URDF rpy, wrapped)."""
+        T = self.tool_transform(q)
+        rpy = pin.rpy.matrixToRpy(T.rotation)
+        return np.concatenate([T.translation, wrap_angle(np.asarray(rpy))])
+
+    def geometric_jacobian(self, q) -> np.ndarray:
+        """(6, 6) geometric Jacobian of tool0: rows (v [m/s], omega [rad/s]) in the base
+        frame at the tool origin (Pinocchio LOCAL_WORLD_ALIGNED)."""
+        q = np.asarray(q, dtype=float)
+        pin.computeJointJacobians(self._pin, self._data, q)
+        pin.updateFramePlacements(self._pin, self._data)
+        return pin.getFrameJacobian(
+            self._pin, self._data, self.model.tool_frame_id, pin.LOCAL_WORLD_ALIGNED
+        ).copy()
+
+    def analytic_jacobian(self, q, damping: float = 1e-3) -> np.ndarray:
+        """(6, 6) Jacobian of the pose representation the MPC predicts:
+        d(x, y, z, roll, pitch, yaw)/dq = blockdiag(I, E(rpy)^-1) @ J_geometric.
+
+        Near the rpy singularity (pitch = +-pi/2) E^-1 is replaced by the damped
+        pseudo-inverse (E^T E + lambda^2 I)^-1 E^T with ``lambda = damping`` scaled in only
+        where cos(pitch) is small, so the model stays finite.
+        """
+        J = self.geometric_jacobian(q)
+        rpy = self.pose(q)[3:]
+        E = rpy_rate_matrix(rpy)
+        cp = abs(np.cos(rpy[1]))
+        if cp > 1e-2:
+            E_inv = np.linalg.inv(E)
+        else:
+            lam2 = damping**2 * (1.0 - cp / 1e-2) + 1e-12
+            E_inv = np.linalg.solve(E.T @ E + lam2 * np.eye(3), E.T)
+        out = J.copy()
+        out[3:] = E_inv @ J[3:]
+        return out
+
+    def jacobian_condition(self, q) -> float:
+        """Condition number of the geometric Jacobian (inf at a singularity)."""
+        s = np.linalg.svd(self.geometric_jacobian(q), compute_uv=False)
+        return float(s[0] / s[-1]) if s[-1] > 1e-12 else float("inf")
+
+    # -- dynamics helpers -------------------------------------------------------------
+    def gravity(self, q) -> np.ndarray:
+        """Generalised gravity torques (6,) [N m] at q."""
+        return pin.computeGeneralizedGravity(self._pin, self._data, np.asarray(q, float)).copy()
+
+    def mass_matrix(self, q) -> np.ndarray:
+        M = pin.crba(self._pin, self._data, np.asarray(q, dtype=float))
+        return np.triu(M) + np.triu(M, 1).T
+
+    def forward_dynamics(self, q, qd, tau) -> np.ndarray:
+        """Joint accelerations (6,) [rad/s^2] (Pinocchio ABA)."""
+        return pin.aba(self._pin, self._data, q, qd, tau).copy()
+
+    # -- limits ---------------------------------------------------------------------
+    def within_limits(self, q, tol: float = 1e-9) -> bool:
+        q = np.asarray(q, dtype=float)
+        return bool(np.all(q >= self.limits.lower - tol) and np.all(q <= self.limits.upper + tol))
+
+    def inverse_kinematics(self, target_pose, q_init, iterations: int = 200,
+                           tol: float = 1e-7) -> tuple[np.ndarray, bool]:
+        """Damped least-squares IK to a pose (6,); returns (q, converged). For scenario
+        checks and tests, not used by the controllers."""
+        q = np.array(q_init, dtype=float)
+        for _ in range(iterations):
+            err = pose_error(target_pose, self.pose(q))
+            if np.linalg.norm(err) < tol:
+                return q, True
+            J = self.analytic_jacobian(q)
+            dq = J.T @ np.linalg.solve(J @ J.T + 1e-6 * np.eye(6), err)
+            q = np.clip(q + dq, self.limits.lower, self.limits.upper)
+        return q, bool(np.linalg.norm(pose_error(target_pose, self.pose(q))) < tol)
+
+
+_DEFAULT_MODEL: RobotModel | None = None
+
+
+def default_model() -> RobotModel:
+    """The project's IRB120 model, loaded once."""
+    global _DEFAULT_MODEL
+    if _DEFAULT_MODEL is None:
+        _DEFAULT_MODEL = RobotModel()
+    return _DEFAULT_MODEL

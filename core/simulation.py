@@ -1,0 +1,229 @@
+"""The deterministic fixed-step closed loop: controller every T, plant every T/10.
+
+:class:`Simulation` can be stepped one control period at a time (the live server does)
+or run for a duration (the CLI does); either way it records a run.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from core.controllers import CONTROLLER_NAMES, MPCConfig, make_controller
+from core.plant import PLANT_KINDS, PIDGains, make_plant
+from core.robot import CHANNELS, Robot, wrap_angle
+
+DEG = math.pi / 180.0
+
+#: The standard scenario (README): the "ready" pose, tool pointing down, to a target
+#: 0.2 m away in y, 0.15 m lower, 0.1 m further out, yaw turned by 30 deg.
+STANDARD_START_DEG = (0.0, 0.0, 0.0, 0.0, 90.0, 0.0)
+STANDARD_TARGET = (0.40, 0.20, 0.40, math.pi, 0.0, 150.0 * DEG)  # m, rad
+STANDARD_DURATION_S = 15.0
+
+
+@dataclass(frozen=True)
+class SimulationConfig:
+    controller: str = "ampc"
+    plant: str = "dynamic"
+    mpc: MPCConfig = field(default_factory=MPCConfig)
+    pid: PIDGains = field(default_factory=PIDGains)
+    plant_dt_s: float = 0.001
+
+    def __post_init__(self):
+        if self.controller not in CONTROLLER_NAMES:
+            raise ValueError(
+                f"controller: unknown {self.controller!r}; one of {', '.join(CONTROLLER_NAMES)}"
+            )
+        if self.plant not in PLANT_KINDS:
+            raise ValueError(f"plant: unknown {self.plant!r}; one of {', '.join(PLANT_KINDS)}")
+        ratio = self.mpc.sample_time_s / self.plant_dt_s
+        if not (self.plant_dt_s > 0 and abs(ratio - round(ratio)) < 1e-9 and ratio >= 1):
+            raise ValueError("plant_dt_s: must divide the sample time")
+
+    def to_dict(self) -> dict:
+        return {
+            "controller": self.controller,
+            "plant": self.plant,
+            "mpc": self.mpc.to_dict(),
+            "pid": self.pid.to_dict(),
+            "plant_dt_s": self.plant_dt_s,
+        }
+
+
+@dataclass
+class Sample:
+    """One control period: state at its start, the command applied during it."""
+
+    t: float
+    q: np.ndarray
+    qd: np.ndarray
+    y: np.ndarray
+    u: np.ndarray
+    target: np.ndarray
+    record: object  # StepRecord
+
+
+class RunRecorder:
+    """Accumulates samples into arrays (the run record's body)."""
+
+    def __init__(self):
+        self.t: list[float] = []
+        self.q: list[np.ndarray] = []
+        self.qd: list[np.ndarray] = []
+        self.u: list[np.ndarray] = []
+        self.y: list[np.ndarray] = []
+        self.target: list[np.ndarray] = []
+        self.solve_time_s: list[float] = []
+        self.status: list[str] = []
+        self.ok: list[bool] = []
+        self.fallback: list[str | None] = []
+        self.iterations: list[int] = []
+        self.cost: list[dict] = []
+        self.slack: list[float] = []
+        self.mv_at_bound: list[int] = []
+        self.rate_at_bound: list[int] = []
+
+    def add(self, s: Sample) -> None:
+        r = s.record
+        self.t.append(s.t)
+        self.q.append(s.q)
+        self.qd.append(s.qd)
+        self.u.append(s.u)
+        self.y.append(s.y)
+        self.target.append(s.target)
+        self.solve_time_s.append(r.solve_time_s)
+        self.status.append(r.status)
+        self.ok.append(r.ok)
+        self.fallback.append(r.fallback)
+        self.iterations.append(r.iterations)
+        self.cost.append(r.cost)
+        self.slack.append(r.slack)
+        self.mv_at_bound.append(r.mv_at_bound)
+        self.rate_at_bound.append(r.rate_at_bound)
+
+    def __len__(self):
+        return len(self.t)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        def arr(x, shape):
+            return np.asarray(x, float) if x else np.zeros(shape)
+
+        return {
+            "t": arr(self.t, (0,)),
+            "q": arr(self.q, (0, 6)),
+            "qd": arr(self.qd, (0, 6)),
+            "u": arr(self.u, (0, 6)),
+            "y": arr(self.y, (0, 6)),
+            "target": arr(self.target, (0, 6)),
+            "solve_time_s": arr(self.solve_time_s, (0,)),
+        }
+
+
+class Simulation:
+    """A closed loop of one controller and one plant, stepped at the MPC sample time."""
+
+    def __init__(self, config: SimulationConfig | None = None, robot: Robot | None = None,
+                 start_q=None, target=None):
+        self.robot = robot if robot is not None else Robot()
+        self.config = config or SimulationConfig()
+        self.start_q = np.array(
+            np.radians(STANDARD_START_DEG) if start_q is None else start_q, float
+        )
+        if not self.robot.within_limits(self.start_q):
+            raise ValueError("start: joints outside the joint ranges")
+        self.target = np.array(STANDARD_TARGET if target is None else target, float)
+        self.target[3:] = wrap_angle(self.target[3:])
+        self._build()
+        self.reset()
+
+    def _build(self) -> None:
+        cfg = self.config
+        self.controller = make_controller(cfg.controller, self.robot, cfg.mpc)
+        self.plant = make_plant(cfg.plant, self.robot, cfg.pid)
+        self.plant.dt_s = cfg.plant_dt_s
+
+    def reset(self, start_q=None) -> None:
+        if start_q is not None:
+            q = np.asarray(start_q, float)
+            if not self.robot.within_limits(q):
+                raise ValueError("start: joints outside the joint ranges")
+            self.start_q = q.copy()
+        self.t = 0.0
+        self.steps = 0
+        self.plant.reset(self.start_q)
+        self.controller.reset(self.start_q)
+        self.recorder = RunRecorder()
+        self.target_changes: list[tuple[float, int]] = [(0.0, 0)]  # (t, sample index)
+
+    def set_target(self, target) -> None:
+        target = np.array(target, float)
+        if target.shape != (6,) or not np.all(np.isfinite(target)):
+            raise ValueError("target: expected 6 finite values")
+        target[3:] = wrap_angle(target[3:])
+        if not np.allclose(target, self.target, atol=1e-12, rtol=0):
+            self.target = target
+            self.target_changes.append((self.t, self.steps))
+
+    def set_controller(self, name: str) -> None:
+        """Switch controller without restarting: the new one starts from the current
+        state and the last command (bumpless)."""
+        self.configure(SimulationConfig(
+            controller=name, plant=self.config.plant, mpc=self.config.mpc, pid=self.config.pid,
+            plant_dt_s=self.config.plant_dt_s,
+        ))
+
+    def configure(self, config: SimulationConfig) -> None:
+        """Apply a new configuration live. The controller is rebuilt and continues from the
+        current joints and last command; a plant change keeps the joint state."""
+        old = self.config
+        u_prev = self.controller.u_prev.copy()
+        # build first: an invalid config raises here and nothing changes
+        controller = make_controller(config.controller, self.robot, config.mpc)
+        plant = self.plant
+        if config.plant != old.plant or config.plant_dt_s != old.plant_dt_s:
+            plant = make_plant(config.plant, self.robot, config.pid)
+            plant.dt_s = config.plant_dt_s
+            plant.reset(self.plant.q, self.plant.qd)
+        elif config.pid != old.pid and hasattr(plant, "set_gains"):
+            plant.set_gains(config.pid)
+        u_prev = np.clip(u_prev, -controller.mv_max, controller.mv_max)
+        if config.controller == "lmpc" and config.mpc.linearization_q is None and (
+            old.controller == "lmpc"
+        ):
+            lin = getattr(self.controller, "q_lin", self.plant.q)
+            controller.reset(lin, u_prev)
+        else:
+            controller.reset(self.plant.q, u_prev)
+        self.controller, self.plant, self.config = controller, plant, config
+
+    def step(self) -> Sample:
+        """Advance one control period and return what happened."""
+        q, qd = self.plant.q.copy(), self.plant.qd.copy()
+        y = self.robot.pose(q)
+        u, record = self.controller.step(q, self.target)
+        sample = Sample(self.t, q, qd, y, u, self.target.copy(), record)
+        self.recorder.add(sample)
+        self.plant.advance(u, self.config.mpc.sample_time_s)
+        self.steps += 1
+        self.t = self.steps * self.config.mpc.sample_time_s
+        return sample
+
+    def run(self, duration_s: float, progress=None) -> RunRecorder:
+        if not (math.isfinite(duration_s) and duration_s > 0):
+            raise ValueError("duration: must be a finite number > 0 s")
+        n = round(duration_s / self.config.mpc.sample_time_s)
+        wall0 = time.perf_counter()
+        for i in range(n):
+            self.step()
+            if progress is not None and (i % 50 == 0 or i == n - 1):
+                progress((i + 1) / n)
+        self.wall_time_s = time.perf_counter() - wall0
+        return self.recorder
+
+    @property
+    def channels(self):
+        return CHANNELS
