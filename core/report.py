@@ -176,7 +176,9 @@ def table3_rows(records: dict[str, dict]) -> list[dict]:
 
 def table3_text(records: dict[str, dict]) -> str:
     names = list(records)
-    head = f"{'Parameter':<28}" + "".join(f"{n.upper() + ' (ours)':>14}{'paper':>10}" for n in names)
+    head = f"{'Parameter':<28}" + "".join(
+        f"{n.upper() + ' (ours)':>14}{'paper':>10}" for n in names
+    )
     lines = [head, "-" * len(head)]
     for row in table3_rows(records):
         cells = "".join(

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 import scipy.sparse as sp
@@ -89,8 +90,8 @@ class CondensedQP:
         A[self.n_rate_rows : self.n_rate_rows + nb, self.n_u] = -1.0
         A[self.n_rate_rows + nb :, self.n_u] = 1.0
         self.A = A
-        self.bu = np.empty(self.n + self.n_rows)
-        self.bl = np.empty(self.n + self.n_rows)
+        self.bu = np.full(self.n + self.n_rows, INF)
+        self.bl = np.full(self.n + self.n_rows, -INF)
         rate_hi = np.tile(self.du_max, max(m - 1, 0))
         self.bu[self.n : self.n + self.n_rate_rows] = rate_hi
         self.bl[self.n : self.n + self.n_rate_rows] = -rate_hi
@@ -164,8 +165,10 @@ class DaqpBackend:
     """DAQP: dense dual active-set solver."""
 
     name = "daqp"
-    _STATUS = {1: "solved", 2: "solved (soft)", -1: "primal infeasible", -2: "cycling",
-               -3: "unbounded", -4: "iteration limit", -5: "nonconvex", -6: "infeasible start"}
+    _STATUS: ClassVar[dict[int, str]] = {
+        1: "solved", 2: "solved (soft)", -1: "primal infeasible", -2: "cycling",
+        -3: "unbounded", -4: "iteration limit", -5: "nonconvex", -6: "infeasible start",
+    }
 
     def __init__(self, qp: CondensedQP, time_limit_s: float):
         import daqp
@@ -186,7 +189,9 @@ class DaqpBackend:
 
 
 class OsqpBackend:
-    """OSQP: set up once with a fixed sparsity pattern, updated in place, warm started."""
+    """OSQP: set up once with a fixed sparsity pattern, updated in place, warm started.
+
+    Polishing is off (it prints to stdout and is not needed at these tolerances)."""
 
     name = "osqp"
 
@@ -220,10 +225,9 @@ class OsqpBackend:
         self.solver = osqp.OSQP()
         self.solver.setup(
             P, qp.f.copy(), A, self._l(), self._u(),
-            verbose=False, eps_abs=1e-7, eps_rel=1e-7, max_iter=4000, polishing=True,
+            verbose=False, eps_abs=1e-8, eps_rel=1e-8, max_iter=10000, polishing=False,
             warm_starting=True, check_termination=5, time_limit=float(time_limit_s),
         )
-        self._first = True
 
     @staticmethod
     def _csc_order(mask: np.ndarray):
@@ -249,13 +253,11 @@ class OsqpBackend:
 
     def solve(self) -> QPSolution:
         qp = self.qp
-        if not self._first:
-            self.solver.update(
-                Px=qp.H[self._P_idx], Ax=self._full_A()[self._A_idx], q=qp.f,
-                l=self._l(), u=self._u(),
-            )
-        self._first = False
-        res = self.solver.solve()
+        self.solver.update(
+            Px=qp.H[self._P_idx], Ax=self._full_A()[self._A_idx], q=qp.f,
+            l=self._l(), u=self._u(),
+        )
+        res = self.solver.solve(raise_error=False)
         status = str(res.info.status)
         ok = status == "solved"
         x = np.asarray(res.x, float) if ok else None
