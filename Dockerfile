@@ -9,7 +9,8 @@ COPY core ./core
 COPY app ./app
 COPY static ./static
 COPY urdf ./urdf
-RUN pip install --no-cache-dir .
+# editable: core/, app/, static/ and urdf/ stay side by side, as in the repository
+RUN pip install --no-cache-dir -e .
 
 EXPOSE 8000 8081
 # Inside the container the servers must listen on all interfaces to be reachable.
