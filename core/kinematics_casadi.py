@@ -23,8 +23,8 @@ def _rot(axis: str, angle):
     raise ValueError(axis)
 
 
-def tool_pose_expression(model: RobotModel, q: ca.SX) -> ca.SX:
-    """Symbolic tool0 pose (6,) (x, y, z [m], roll, pitch, yaw [rad], URDF rpy) of q (6,)."""
+def tool_transform_expression(model: RobotModel, q: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """Symbolic (R (3, 3), p (3,)) of tool0 in base_link at joints q (6,)."""
     R = ca.SX.eye(3)
     p = ca.SX.zeros(3)
     joint = 0
@@ -34,10 +34,44 @@ def tool_pose_expression(model: RobotModel, q: ca.SX) -> ca.SX:
         if axis:
             R = R @ _rot(axis, q[joint])
             joint += 1
+    return R, p
+
+
+def rpy_expression(R: ca.SX) -> ca.SX:
+    """URDF roll, pitch, yaw (3,) of a rotation R = Rz(yaw) Ry(pitch) Rx(roll)."""
     roll = ca.atan2(R[2, 1], R[2, 2])
     pitch = ca.atan2(-R[2, 0], ca.sqrt(R[0, 0] ** 2 + R[1, 0] ** 2))
     yaw = ca.atan2(R[1, 0], R[0, 0])
-    return ca.vertcat(p, roll, pitch, yaw)
+    return ca.vertcat(roll, pitch, yaw)
+
+
+def tool_pose_expression(model: RobotModel, q: ca.SX) -> ca.SX:
+    """Symbolic tool0 pose (6,) (x, y, z [m], roll, pitch, yaw [rad], URDF rpy) of q (6,)."""
+    R, p = tool_transform_expression(model, q)
+    return ca.vertcat(p, rpy_expression(R))
+
+
+def analytic_jacobian_expression(model: RobotModel, q: ca.SX, damping: float | ca.SX = 1e-3):
+    """Symbolic (pose (6,), J (6, 6)): the same damped analytic Jacobian as
+    :meth:`core.robot.Robot.analytic_jacobian`, blockdiag(I, E(rpy)^+) @ J_geometric, finite
+    at the rpy singularity."""
+    R, p = tool_transform_expression(model, q)
+    rpy = rpy_expression(R)
+    Jp = ca.jacobian(p, q)
+    dR = ca.jacobian(ca.vec(R), q)
+    cols = []
+    for i in range(6):
+        W = ca.reshape(dR[:, i], 3, 3) @ R.T  # skew(omega_i)
+        cols.append(ca.vertcat(W[2, 1], W[0, 2], W[1, 0]))
+    Jw = ca.horzcat(*cols)
+    pitch, yaw = rpy[1], rpy[2]
+    cp, sp, cy, sy = ca.cos(pitch), ca.sin(pitch), ca.cos(yaw), ca.sin(yaw)
+    E = ca.vertcat(
+        ca.horzcat(cy * cp, -sy, 0), ca.horzcat(sy * cp, cy, 0), ca.horzcat(-sp, 0, 1)
+    )
+    lam2 = damping**2 * ca.fmax(0, 1 - ca.fabs(cp) / 1e-2) + 1e-12
+    E_pinv = ca.inv(E.T @ E + lam2 * ca.SX.eye(3)) @ E.T
+    return ca.vertcat(p, rpy), ca.vertcat(Jp, E_pinv @ Jw)
 
 
 def pose_functions(model: RobotModel) -> tuple[ca.Function, ca.Function]:

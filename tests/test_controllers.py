@@ -260,3 +260,28 @@ def test_rate_bound_readings():
     per_s2 = MPCConfig(rate_bound_reading="per_s2").rate_limit_per_interval()
     np.testing.assert_allclose(per_interval, np.radians(10))
     np.testing.assert_allclose(per_s2, np.radians(10) * 0.01)
+
+
+@pytest.mark.parametrize("name", list(REGISTRY))
+def test_compiled_qp_builder_equals_the_numpy_reference(name):
+    """Two implementations of the same QP: the compiled CasADi builder (what runs) and the
+    numpy/Pinocchio one (written from the equations, kron-structured)."""
+    ctrl = make_controller(name, ROBOT, MPCConfig())
+    ctrl.reset(Q_TEST, np.radians([3, -2, 1, 4, -5, 2]))
+    rng = np.random.default_rng(7)
+    for _ in range(5):
+        q = Q_TEST + rng.uniform(-0.3, 0.3, 6)
+        target = ROBOT.pose(q + rng.uniform(-0.5, 0.5, 6))
+        if name == "nmpc":
+            ctrl.plan = rng.uniform(-0.5, 0.5, (3, 6))
+            ref = ctrl.reference_qp(q, target)
+            ctrl._q[:], ctrl._r[:] = q, target
+            ctrl._lin[:] = ctrl._initial_guess().ravel()
+        else:
+            ref = ctrl.reference_qp(q, target)
+            ctrl._q[:], ctrl._r[:] = q, target
+            ctrl._set_linearisation()
+        ctrl._build.trigger()
+        for attr in ("H", "f", "A", "bu", "bl"):
+            np.testing.assert_allclose(getattr(ctrl.qp, attr), getattr(ref, attr),
+                                       rtol=1e-9, atol=1e-9, err_msg=attr)

@@ -7,10 +7,11 @@ from core.controllers.base import LinearModelMPC
 
 class AdaptiveMPC(LinearModelMPC):
     """y(k+1) = y(k) + T J(q(k)) u(k), J re-evaluated at every sample from the measured
-    joints. The QP keeps its shape (fixed sparsity); only its numbers change."""
+    joints (inside the compiled QP builder). The QP keeps its shape (fixed sparsity): only
+    its numbers change, and the DAQP workspace is updated in place."""
 
     name = "ampc"
     description = "Adaptive MPC: model re-linearised at the measured joints every sample"
 
-    def _jacobian(self, q):
+    def _reference_jacobian(self, q):
         return self.robot.analytic_jacobian(q)

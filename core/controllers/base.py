@@ -7,9 +7,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from core.controllers.codegen import N_PARAMS, PARAM_SLICES, Buffered, lin_size, qp_functions
 from core.controllers.config import MPCConfig
 from core.controllers.qp import CondensedQP, QPSolution, make_backend
-from core.robot import Robot, pose_error, wrap_angle
+from core.robot import Robot, pose_error
 
 FALLBACK_SHIFTED = "shifted"
 FALLBACK_DECELERATE = "decelerate"
@@ -33,60 +34,108 @@ class StepRecord:
 
 
 class MPCController:
-    """Common machinery: the condensed QP, its back end, the fallback policy.
+    """Common machinery: the condensed QP built by a compiled function, its back end, the
+    fallback policy.
 
-    Subclasses provide :meth:`_prediction` (the affine prediction ``Y = c + S u``).
     ``step(q, target)`` returns ``(command (6,) rad/s, StepRecord)``; it never sleeps,
-    draws or logs.
+    draws or logs. Subclasses set ``name`` (the builder kind) and fill the ``lin`` input
+    (:meth:`_set_linearisation`).
     """
 
     name = "mpc"
     description = ""
+    #: the QP's Hessian and constraint matrix change every step (False: only f and bounds)
+    structure_changes = True
 
     def __init__(self, robot: Robot, config: MPCConfig | None = None):
         self.robot = robot
-        self.config = config if config is not None else MPCConfig()
-        self.mv_max = self.config.mv_limit(robot.limits.velocity)
-        self.du_max = self.config.rate_limit_per_interval()
-        self.qp = CondensedQP(self.config, self.mv_max)
-        self.backend = make_backend(self.config.qp_solver, self.qp,
-                                    self.config.solve_time_limit_s)
-        self.u_prev = np.zeros(6)
+        self.config = cfg = config if config is not None else MPCConfig()
+        self.mv_max = cfg.mv_limit(robot.limits.velocity)
+        self.du_max = cfg.rate_limit_per_interval()
+        self.qp = qp = CondensedQP(cfg, self.mv_max)
+        p, m, n, rows = qp.p, qp.m, qp.n, qp.n_rows
+        self.params = np.zeros(N_PARAMS)
+        for key, value in (("wy", cfg.output_weights), ("wu", cfg.mv_weights),
+                           ("wdu", cfg.mv_rate_weights), ("rho", [cfg.ecr]),
+                           ("umax", self.mv_max), ("dumax", self.du_max),
+                           ("ylo", cfg.output_min), ("yhi", cfg.output_max),
+                           ("T", [cfg.sample_time_s]), ("damping", [1e-3])):
+            self.params[PARAM_SLICES[key]] = value
+        builder, post = qp_functions(robot.model, self.name, p, m,
+                                     tuple(int(c) for c in qp.bounded_channels))
+        self._q = np.zeros(6)
+        self._r = np.zeros(6)
+        self._u_prev = np.zeros(6)  # the last applied command, rad/s
+        self._lin = np.zeros(lin_size(self.name, m))
+        self._c = np.zeros(6 * p)
+        self._S = np.zeros((6 * p, 6 * m))
+        self._e0 = np.zeros(6 * p)
+        self._z = np.zeros(n)
+        self._command = np.zeros(6)
+        self._build = Buffered(
+            builder,
+            inputs=[self._q, self._r, self._u_prev, self._lin, self.params],
+            outputs=[qp.H, qp.f, qp.A, qp.bu, qp.bl, self._c, self._S, self._e0],
+        )
+        self._post = Buffered(
+            post,
+            inputs=[self._z, self._c, self._S, self._e0, self._u_prev, self.params,
+                    self._command],
+            outputs=[np.zeros(4), np.zeros((p, 6)), np.zeros(2)],
+        )
+        assert rows == qp.A.shape[0]
+        self.backend = make_backend(cfg.qp_solver, qp, cfg.solve_time_limit_s)
         self.plan: np.ndarray | None = None  # (m, 6) last accepted moves
         self.consecutive_failures = 0
         self.failures = 0
         self.fault_injector = None  # callable(step_index) -> bool: force a failed solve
         self._step_index = 0
+        self._built_once = False
+
+    @property
+    def u_prev(self) -> np.ndarray:
+        """The last applied command (6,) [rad/s]."""
+        return self._u_prev
+
+    @u_prev.setter
+    def u_prev(self, value) -> None:
+        self._u_prev[:] = value
 
     # -- interface -------------------------------------------------------------------
     def reset(self, q0, u0=None) -> None:
         """Start afresh at joints q0 (6,) [rad] with last command u0 (default 0)."""
-        self.u_prev = np.zeros(6) if u0 is None else np.array(u0, float)
+        self._u_prev[:] = 0.0 if u0 is None else np.asarray(u0, float)
         self.plan = None
         self.consecutive_failures = 0
         self.failures = 0
         self._step_index = 0
+        self._built_once = False
 
     def step(self, q, target) -> tuple[np.ndarray, StepRecord]:
         t0 = time.perf_counter()
-        q = np.asarray(q, float)
-        target = np.asarray(target, float)
-        solution, c, S, error0, extra = self._solve(q, target)
+        self._q[:] = q
+        self._r[:] = target
+        solution, extra = self._solve()
         if self.fault_injector is not None and self.fault_injector(self._step_index):
             solution = QPSolution(None, "injected fault", False, solution.iterations)
         self._step_index += 1
+        qp = self.qp
         z = solution.x
         fallback = None
-        accepted = (
-            solution.ok and z is not None and np.all(np.isfinite(z))
-            and np.all(np.abs(z[:6]) <= self.mv_max + 1e-6)
-            and np.all(np.abs(z[:6] - self.u_prev) <= self.du_max + 1e-6)
-        )
+        u_prev = self._u_prev
+        command = self._command
+        # the hard MV and MV-rate bounds of u(k), independent of what the solver said
+        lo = np.maximum(-self.mv_max, u_prev - self.du_max)
+        hi = np.minimum(self.mv_max, u_prev + self.du_max)
+        accepted = False
+        if solution.ok and z is not None and np.isfinite(z).all():
+            np.clip(z[:6], lo, hi, out=command)
+            accepted = bool(np.abs(command - z[:6]).max() <= 1e-6)
         if accepted:
             self.consecutive_failures = 0
-            moves = z[: self.qp.n_u].reshape(self.qp.m, 6)
-            self.plan = moves.copy()
-            slack = float(max(z[self.qp.n_u], 0.0))
+            self._z[:] = z
+            self.plan = z[: qp.n_u].reshape(qp.m, 6).copy()
+            slack = max(float(z[qp.n_u]), 0.0)
         else:
             self.failures += 1
             self.consecutive_failures += 1
@@ -96,59 +145,73 @@ class MPCController:
                 self.plan = np.vstack([self.plan[1:], self.plan[-1:]])
                 fallback = FALLBACK_SHIFTED
             else:
-                decel = self.u_prev - np.clip(self.u_prev, -self.du_max, self.du_max)
-                self.plan = np.tile(decel, (self.qp.m, 1))
+                decel = u_prev - np.clip(u_prev, -self.du_max, self.du_max)
+                self.plan = np.tile(decel, (qp.m, 1))
                 fallback = FALLBACK_DECELERATE
-            moves = self.plan
-            z = np.concatenate([moves.ravel(), [0.0]])
+            self._z[: qp.n_u] = self.plan.ravel()
+            self._z[qp.n_u] = 0.0
             slack = 0.0
-        command = np.clip(moves[0], self.u_prev - self.du_max, self.u_prev + self.du_max)
-        command = np.clip(command, -self.mv_max, self.mv_max)
-        if not np.all(np.isfinite(command)):  # cannot happen; never let it reach the plant
-            command = np.zeros(6)
-        cost = self.qp.cost_terms(z, S, error0, self.u_prev)
-        predicted = (c + S @ z[: self.qp.n_u]).reshape(self.qp.p, 6)
-        predicted[:, 3:] = wrap_angle(predicted[:, 3:])
-        mv_at_bound = int(np.sum(np.abs(command) >= self.mv_max - 1e-6))
-        rate_at_bound = int(np.sum(np.abs(command - self.u_prev) >= self.du_max - 1e-6))
-        self.u_prev = command
+            np.clip(self.plan[0], lo, hi, out=command)
+            if not np.isfinite(command).all():  # cannot happen; never reach the plant
+                command[:] = 0.0
+            for buf in (self._c, self._S, self._e0):
+                if not np.isfinite(buf).all():
+                    buf[:] = 0.0
+        self._post.trigger()
+        cost_v, predicted, counts = self._post.outputs
+        u_prev[:] = command
         record = StepRecord(
             status=solution.status,
-            ok=bool(accepted),
+            ok=accepted,
             iterations=solution.iterations,
-            solve_time_s=time.perf_counter() - t0,
-            cost=cost,
-            predicted_outputs=predicted,
+            solve_time_s=0.0,
+            cost={"J_y": float(cost_v[0]), "J_u": float(cost_v[1]),
+                  "J_du": float(cost_v[2]), "J_eps": float(cost_v[3])},
+            predicted_outputs=predicted.copy(),
             slack=slack,
             fallback=fallback,
-            mv_at_bound=mv_at_bound,
-            rate_at_bound=rate_at_bound,
+            mv_at_bound=int(counts[0]),
+            rate_at_bound=int(counts[1]),
             extra=extra,
         )
-        return command.copy(), record
+        out = command.copy()
+        record.solve_time_s = time.perf_counter() - t0
+        return out, record
 
-    # -- the part each controller supplies ------------------------------------------------
-    def _prediction(self, q: np.ndarray, target: np.ndarray):
-        """Return (c (6p,), S (6p, 6m), error0 (6p,)) of the affine prediction."""
+    # -- what each controller supplies ---------------------------------------------------
+    def _set_linearisation(self) -> None:
+        """Fill ``self._lin`` for this step (B for the LMPC, U_bar for the NMPC)."""
+
+    def _solve(self) -> tuple[QPSolution, dict]:
+        self._set_linearisation()
+        self._build.trigger()
+        changed = self.structure_changes or not self._built_once
+        self._built_once = True
+        return self.backend.solve(structure_changed=changed), {}
+
+    # -- the numpy reference of the same QP (tests compare the compiled builder to it) ---
+    def reference_prediction(self, q, target):
+        """(c (6p,), S (6p, 6m), error0 (6p,)) computed in numpy from Pinocchio."""
         raise NotImplementedError
 
-    def _solve(self, q, target):
-        c, S, error0 = self._prediction(q, target)
-        self.qp.build(c, S, error0, self.u_prev)
-        return self.backend.solve(), c, S, error0, {}
+    def reference_qp(self, q, target) -> CondensedQP:
+        """A CondensedQP filled by the numpy reference implementation."""
+        ref = CondensedQP(self.config, self.mv_max)
+        c, S, error0 = self.reference_prediction(np.asarray(q, float), np.asarray(target, float))
+        ref.build(c, S, error0, self._u_prev.copy())
+        return ref
 
 
 class LinearModelMPC(MPCController):
     """MPC on y(k+1) = y(k) + T B u(k) with B a (6, 6) Jacobian; subclasses choose B."""
 
-    def _jacobian(self, q: np.ndarray) -> np.ndarray:
+    def _reference_jacobian(self, q: np.ndarray) -> np.ndarray:
         raise NotImplementedError
 
-    def _prediction(self, q, target):
-        B = self._jacobian(q)
+    def reference_prediction(self, q, target):
+        B = self._reference_jacobian(q)
         y0 = self.robot.pose(q)
         p = self.qp.p
-        c = np.tile(y0, p)
-        S = self.qp.linear_prediction_matrix(B)
-        error0 = np.tile(pose_error(target, y0), p)
-        return c, S, error0
+        return (np.tile(y0, p), self.qp.linear_prediction_matrix(B),
+                np.tile(pose_error(target, y0), p))
+

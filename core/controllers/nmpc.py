@@ -28,83 +28,57 @@ from core.robot import pose_error
 _SQP_TOL = 1e-7  # rad/s, max change of the moves between Gauss-Newton iterations
 
 
-class _BufferedFunction:
-    """Calls a CasADi function through preallocated numpy buffers (no per-call
-    conversion): inputs and outputs are column-major, so a (6, m) CasADi matrix is a
-    numpy (m, 6) array here."""
-
-    def __init__(self, function: ca.Function, in_shapes, out_shapes):
-        self.inputs = [np.zeros(s) for s in in_shapes]
-        self.outputs = [np.zeros(s) for s in out_shapes]
-        self._buffer, self._trigger = function.buffer()
-        for i, a in enumerate(self.inputs):
-            self._buffer.set_arg(i, memoryview(a))
-        for i, a in enumerate(self.outputs):
-            self._buffer.set_res(i, memoryview(a))
-
-    def __call__(self, *args):
-        for dst, src in zip(self.inputs, args, strict=True):
-            dst[...] = src
-        self._trigger()
-        return self.outputs
-
-
 class NonlinearMPC(MPCController):
     name = "nmpc"
     description = "Nonlinear MPC: prediction through the forward kinematics"
 
     def __init__(self, robot, config=None):
         super().__init__(robot, config)
-        p, m = self.qp.p, self.qp.m
-        f = prediction_function(robot.model, p, m, self.config.sample_time_s)
-        q0, U = ca.MX.sym("q0", 6), ca.MX.sym("U", 6, m)
-        Y, S, _ = f(q0, U)
-        dense = ca.Function("prediction_dense", [q0, U], [ca.densify(Y), ca.densify(S)])
-        # outputs: Y (6, p) -> numpy (p, 6); S (6p, 6m) -> numpy (6m, 6p)
-        self._predict = _BufferedFunction(dense, [(6,), (m, 6)], [(p, 6), (6 * m, 6 * p)])
         self._ipopt = None
-
-    def reset(self, q0, u0=None) -> None:
-        super().reset(q0, u0)
-
-    # the affine prediction around the moves U_bar (m, 6)
-    def _linearise(self, q, target, U_bar):
-        Y, S_t = self._predict(q, U_bar)
-        S = S_t.T
-        y = Y.ravel()
-        u_bar = U_bar.ravel()
-        c = y - S @ u_bar
-        error0 = S @ u_bar + pose_error(target, Y).ravel()
-        return c, S, error0
+        self._reference_prediction = None
 
     def _initial_guess(self) -> np.ndarray:
+        """U_bar (m, 6): the previous plan shifted by one sample (warm start)."""
         if self.plan is not None:
             return np.vstack([self.plan[1:], self.plan[-1:]])
-        return np.tile(self.u_prev, (self.qp.m, 1))
+        return np.tile(self._u_prev, (self.qp.m, 1))
 
-    def _solve(self, q, target):
+    def _solve(self):
         if self.config.nmpc_method == "ipopt":
-            return self._solve_ipopt(q, target)
-        U_bar = self._initial_guess()
-        iterations = 0
+            return self._solve_ipopt()
+        n_u = self.qp.n_u
+        self._lin[:] = self._initial_guess().ravel()
         max_iter = 1 if self.config.nmpc_method == "rti" else self.config.nmpc_max_iterations
+        iterations = 0
         sqp_iterations = 0
         solution = QPSolution(None, "not solved", False, 0)
         for _ in range(max_iter):
-            c, S, error0 = self._linearise(q, target, U_bar)
-            self.qp.build(c, S, error0, self.u_prev)
-            solution = self.backend.solve()
+            self._build.trigger()
+            solution = self.backend.solve(structure_changed=True)
             iterations += solution.iterations
             sqp_iterations += 1
             if not solution.ok:
                 break
-            U_new = solution.x[: self.qp.n_u].reshape(self.qp.m, 6)
-            step = float(np.max(np.abs(U_new - U_bar)))
-            U_bar = U_new
-            if step < _SQP_TOL:
+            step = float(np.max(np.abs(solution.x[:n_u] - self._lin)))
+            if step < _SQP_TOL or sqp_iterations == max_iter:
                 break
+            self._lin[:] = solution.x[:n_u]
         solution.iterations = iterations
-        return solution, c, S, error0, {"sqp_iterations": sqp_iterations}
+        return solution, {"sqp_iterations": sqp_iterations}
+
+    # -- numpy reference (Pinocchio-free CasADi prediction, numpy QP) ----------------
+    def reference_prediction(self, q, target, U_bar=None):
+        if self._reference_prediction is None:
+            p, m = self.qp.p, self.qp.m
+            f = prediction_function(self.robot.model, p, m, self.config.sample_time_s)
+            self._reference_prediction = f
+        U_bar = self._initial_guess() if U_bar is None else U_bar
+        Y, S, _ = (np.asarray(x) for x in self._reference_prediction(q, U_bar.T))
+        y = Y.T.ravel()
+        u_bar = U_bar.ravel()
+        c = y - S @ u_bar
+        error0 = S @ u_bar + pose_error(target, Y.T).ravel()
+        return c, S, error0
 
     # -- IPOPT on the full NLP -------------------------------------------------------
     def _build_ipopt(self):
@@ -154,19 +128,20 @@ class NonlinearMPC(MPCController):
         self._ipopt_lbx = np.concatenate([np.tile(-self.mv_max, m), [0.0]])
         self._ipopt_ubx = np.concatenate([np.tile(self.mv_max, m), [math.inf]])
 
-    def _solve_ipopt(self, q, target):
+    def _solve_ipopt(self):
         if self._ipopt is None:
             self._build_ipopt()
-        x0 = np.concatenate([self._initial_guess().ravel(), [0.0]])
+        guess = self._initial_guess()
+        x0 = np.concatenate([guess.ravel(), [0.0]])
         res = self._ipopt(
-            x0=x0, p=np.concatenate([q, target, self.u_prev]),
+            x0=x0, p=np.concatenate([self._q, self._r, self._u_prev]),
             lbx=self._ipopt_lbx, ubx=self._ipopt_ubx, lbg=self._ipopt_lbg, ubg=self._ipopt_ubg,
         )
         stats = self._ipopt.stats()
         status = str(stats.get("return_status", "unknown"))
         ok = bool(stats.get("success", False))
         x = np.asarray(res["x"], float).ravel()
-        U = x[: self.qp.n_u].reshape(self.qp.m, 6)
-        c, S, error0 = self._linearise(q, target, U)
-        solution = QPSolution(x if ok else None, status, ok, int(stats.get("iter_count", 0)))
-        return solution, c, S, error0, {}
+        # the QP data around the solution, for the record's prediction and cost terms
+        self._lin[:] = x[: self.qp.n_u] if np.isfinite(x).all() else guess.ravel()
+        self._build.trigger()
+        return QPSolution(x if ok else None, status, ok, int(stats.get("iter_count", 0))), {}

@@ -162,7 +162,9 @@ class CondensedQP:
 
 # ------------------------------------------------------------------------- back ends
 class DaqpBackend:
-    """DAQP: dense dual active-set solver."""
+    """DAQP: dense dual active-set solver. One workspace set up at the first solve and
+    updated in place afterwards (warm-started from the previous active set); only the
+    parts that changed are handed over (``structure_changed`` False: f and bounds only)."""
 
     name = "daqp"
     _STATUS: ClassVar[dict[int, str]] = {
@@ -176,14 +178,30 @@ class DaqpBackend:
         self._daqp = daqp
         self.qp = qp
         self.sense = np.zeros(qp.n + qp.n_rows, dtype=np.int32)
+        self.time_limit_s = time_limit_s
+        self.model = None
 
-    def solve(self) -> QPSolution:
+    def solve(self, structure_changed: bool = True) -> QPSolution:
         qp = self.qp
-        x, _fval, flag, info = self._daqp.solve(
-            qp.H, qp.f, qp.A, qp.bu, qp.bl, self.sense, iter_limit=2000
-        )
-        status = self._STATUS.get(int(flag), f"exitflag {flag}")
-        ok = int(flag) in (1, 2)
+        if self.model is None:
+            self.model = self._daqp.Model()
+            # DAQP keeps pointers into these arrays: they live as long as the CondensedQP
+            flag = self.model.setup(qp.H, qp.f, qp.A, qp.bu, qp.bl, self.sense)
+            flag = flag[0] if isinstance(flag, tuple) else flag
+            if flag < 0:
+                self.model = None
+                return QPSolution(None, f"setup failed ({flag})", False, 0)
+            settings = self.model.settings
+            settings.update(iter_limit=2000, time_limit=float(self.time_limit_s))
+            self.model.settings = settings
+        elif structure_changed:
+            self.model.update(H=qp.H, f=qp.f, A=qp.A, bupper=qp.bu, blower=qp.bl)
+        else:
+            self.model.update(f=qp.f, bupper=qp.bu, blower=qp.bl)
+        x, _fval, flag, info = self.model.solve()
+        flag = int(flag)
+        status = self._STATUS.get(flag, f"exitflag {flag}")
+        ok = flag in (1, 2)
         return QPSolution(np.asarray(x, float) if ok else None, status, ok,
                           int(info.get("iterations", 0)))
 
@@ -251,7 +269,7 @@ class OsqpBackend:
     def _u(self):
         return np.minimum(self.qp.bu, INF)
 
-    def solve(self) -> QPSolution:
+    def solve(self, structure_changed: bool = True) -> QPSolution:
         qp = self.qp
         self.solver.update(
             Px=qp.H[self._P_idx], Ax=self._full_A()[self._A_idx], q=qp.f,

@@ -1,0 +1,320 @@
+"""The MPC's QP built by one compiled CasADi function per controller kind.
+
+Every controller's prediction is affine in the moves, ``Y = c + S u``, with the block
+structure ``S[i, j] = T * Lc[i, j] * J_i`` (``Lc`` counts how often move j enters stage i,
+``J_i`` the (6, 6) Jacobian used at stage i):
+
+* ``lmpc``: J_i = B, given (the Jacobian at the linearisation point); c_i = y(k).
+* ``ampc``: J_i = J(q(k)) at the measured joints; c_i = y(k).
+* ``nmpc``: J_i = J(q_bar_i) along the joints the guess U_bar predicts, c_i = fk(q_bar_i)
+  - S_i U_bar: the Gauss-Newton linearisation of y = fk(q(k) + T sum u).
+
+One function maps (q, r, u_prev, lin, params) to the dense QP data (H, f, A, bounds) of
+:mod:`core.controllers.qp` plus (c, S, error0); horizons are structural, every weight, bound
+and the sample time are inputs, so a weight change needs no new function. The function is
+compiled to C once and cached on disk (``$MPCLAB_CACHE_DIR``, else ``~/.cache/mpclab``); where
+no C compiler is found it runs in CasADi's virtual machine instead (slower, same numbers).
+Calls go through preallocated buffers (``Function.buffer()``): no per-call conversion.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import threading
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from core.kinematics_casadi import analytic_jacobian_expression
+from core.robot import RobotModel
+
+INF = 1e30
+KINDS = ("lmpc", "ampc", "nmpc")
+
+# params layout: wy(6) wu(6) wdu(6) rho(1) umax(6) dumax(6) ylo(6) yhi(6) T(1) damping(1)
+PARAM_SLICES = {
+    "wy": slice(0, 6), "wu": slice(6, 12), "wdu": slice(12, 18), "rho": slice(18, 19),
+    "umax": slice(19, 25), "dumax": slice(25, 31), "ylo": slice(31, 37), "yhi": slice(37, 43),
+    "T": slice(43, 44), "damping": slice(44, 45),
+}
+N_PARAMS = 45
+
+_lock = threading.Lock()
+_loaded: dict[str, ca.Function] = {}
+
+
+def cache_dir() -> Path:
+    d = os.environ.get("MPCLAB_CACHE_DIR")
+    return Path(d) if d else Path.home() / ".cache" / "mpclab"
+
+
+def _wrap(a):
+    return ca.atan2(ca.sin(a), ca.cos(a))
+
+
+def _structure(p: int, m: int):
+    block = np.zeros((p, m))
+    block[np.arange(p), np.minimum(np.arange(p), m - 1)] = 1.0
+    cumulative = np.cumsum(block, axis=0)
+    diff = np.eye(m) - np.eye(m, k=-1)
+    return block, cumulative, diff
+
+
+def lin_size(kind: str, m: int) -> int:
+    return {"lmpc": 36, "ampc": 1, "nmpc": 6 * m}[kind]
+
+
+def build_qp_function(model: RobotModel, kind: str, p: int, m: int,
+                      bounded: tuple[int, ...]) -> ca.Function:
+    """The symbolic QP builder; see the module docstring. Outputs (numpy shapes when read
+    through :class:`Buffered`): H (n, n), f (n,), A (rows, n), bu (n + rows,),
+    bl (n + rows,), c (6p,), S (6p, 6m), error0 (6p,)."""
+    if kind not in KINDS:
+        raise ValueError(kind)
+    n_u = 6 * m
+    q = ca.SX.sym("q", 6)
+    r = ca.SX.sym("r", 6)
+    u_prev = ca.SX.sym("u_prev", 6)
+    lin = ca.SX.sym("lin", lin_size(kind, m))
+    prm = ca.SX.sym("params", N_PARAMS)
+    P = {k: prm[s] for k, s in PARAM_SLICES.items()}
+    T = P["T"]
+    block, cumulative, diff = _structure(p, m)
+
+    qs = ca.SX.sym("qs", 6)
+    pose_s, jac_s = analytic_jacobian_expression(model, qs, P["damping"])
+    pose_jac = ca.Function("pose_jac", [qs, prm], [pose_s, jac_s])
+
+    # stage Jacobians J_i, nominal outputs y_hat_i, affine offsets
+    if kind == "nmpc":
+        U_bar = ca.reshape(lin, 6, m)
+        qbar = q
+        J_st, y_hat = [], []
+        for i in range(p):
+            qbar = qbar + T * U_bar[:, min(i, m - 1)]
+            yi, Ji = pose_jac(qbar, prm)
+            J_st.append(Ji)
+            y_hat.append(yi)
+    else:
+        y0, J0 = pose_jac(q, prm)
+        J = ca.reshape(lin, 6, 6) if kind == "lmpc" else J0
+        J_st = [J] * p
+        y_hat = [y0] * p
+
+    rows = []
+    for i in range(p):
+        rows.append(ca.horzcat(*[T * float(cumulative[i, j]) * J_st[i] for j in range(m)]))
+    S = ca.vertcat(*rows)  # (6p, 6m)
+    y_hat_v = ca.vertcat(*y_hat)
+    err = []
+    for i in range(p):
+        d = r - y_hat[i]
+        err.append(ca.vertcat(d[:3], _wrap(d[3:])))
+    err_v = ca.vertcat(*err)
+    if kind == "nmpc":
+        Su = S @ ca.vec(U_bar)
+        c = y_hat_v - Su
+        error0 = Su + err_v
+    else:
+        c = y_hat_v
+        error0 = err_v
+
+    # Hessian and gradient from the block structure, without forming S^T Q S densely:
+    # H_jk = 2 T^2 sum_i Lc_ij Lc_ik J_i^T Q J_i,   f_j = -2 T sum_i Lc_ij J_i^T Q e0_i
+    Q = ca.diag(P["wy"] ** 2)
+    rd = ca.repmat(P["wdu"] ** 2, m, 1)
+    H_const = ca.kron(ca.DM(block.T @ block), ca.diag(P["wu"] ** 2)) + ca.kron(
+        ca.DM(diff.T @ diff), ca.diag(P["wdu"] ** 2)
+    )
+    distinct = 1 if kind != "nmpc" else p
+    G = [J_st[i].T @ Q @ J_st[i] for i in range(distinct)]
+    g = [J_st[i].T @ Q @ error0[6 * i:6 * i + 6] for i in range(p)]
+    blocks = [[None] * m for _ in range(m)]
+    for j in range(m):
+        for k in range(m):
+            if kind == "nmpc":
+                acc = 0
+                for i in range(p):
+                    w = float(cumulative[i, j] * cumulative[i, k])
+                    if w:
+                        acc = acc + w * G[i]
+            else:
+                acc = float(cumulative[:, j] @ cumulative[:, k]) * G[0]
+            blocks[j][k] = acc
+    Huu = 2 * (T**2) * ca.vertcat(*[ca.horzcat(*row) for row in blocks]) + 2 * H_const
+    grad = []
+    for j in range(m):
+        acc = 0
+        for i in range(p):
+            if cumulative[i, j]:
+                acc = acc + float(cumulative[i, j]) * g[i]
+        grad.append(acc)
+    d_vec = ca.vertcat(u_prev, ca.SX.zeros(n_u - 6))
+    Dm = ca.DM(np.kron(diff, np.eye(6)))
+    fu = -2 * (T * ca.vertcat(*grad) + Dm.T @ (rd * d_vec))
+    H = ca.diagcat(Huu, 2 * P["rho"] + 1e-9)
+    f = ca.vertcat(fu, 0)
+
+    b_rows = [6 * i + j for i in range(p) for j in bounded]
+    nb = len(b_rows)
+    n_rate = 6 * (m - 1)
+    Sb = S[b_rows, :]
+    cb = c[b_rows]
+    A_parts = []
+    if m > 1:
+        A_parts.append(ca.horzcat(ca.DM(np.kron(diff, np.eye(6))[6:]), ca.DM.zeros(n_rate, 1)))
+    A_parts.append(ca.horzcat(Sb, -ca.DM.ones(nb, 1)))
+    A_parts.append(ca.horzcat(Sb, ca.DM.ones(nb, 1)))
+    A = ca.vertcat(*A_parts)
+
+    umax, dumax = P["umax"], P["dumax"]
+    box = ca.repmat(umax, m, 1)
+    bu_u = ca.vertcat(ca.fmin(umax, u_prev + dumax), box[6:])
+    bl_u = ca.vertcat(ca.fmax(-umax, u_prev - dumax), -box[6:])
+    yhi = ca.vertcat(*[P["yhi"][j] for _ in range(p) for j in bounded])
+    ylo = ca.vertcat(*[P["ylo"][j] for _ in range(p) for j in bounded])
+    rate = ca.repmat(dumax, m - 1, 1) if m > 1 else ca.SX.zeros(0, 1)
+    bu = ca.vertcat(bu_u, INF, rate, yhi - cb, INF * ca.SX.ones(nb, 1))
+    bl = ca.vertcat(bl_u, 0, -rate, -INF * ca.SX.ones(nb, 1), ylo - cb)
+
+    # outputs are read column-major: emit transposes where numpy wants (rows, cols)
+    outs = [H, f, A.T, bu, bl, c, S.T, error0]
+    name = f"mpclab_qp_{kind}_p{p}_m{m}_b{''.join(map(str, bounded))}"
+    return ca.Function(name, [q, r, u_prev, lin, prm], [ca.densify(o) for o in outs],
+                       ["q", "r", "u_prev", "lin", "params"],
+                       ["H", "f", "At", "bu", "bl", "c", "St", "error0"])
+
+
+def build_post_function(p: int, m: int) -> ca.Function:
+    """(z, c, S^T, error0, u_prev, params, command) -> (cost terms J_y, J_u, J_du, J_eps (4,),
+    predicted outputs (6p,) with wrapped angles, (MV components at their bound, components
+    at the rate bound) (2,))."""
+    n_u, n = 6 * m, 6 * m + 1
+    z = ca.SX.sym("z", n)
+    c = ca.SX.sym("c", 6 * p)
+    St = ca.SX.sym("St", n_u, 6 * p)
+    e0 = ca.SX.sym("e0", 6 * p)
+    u_prev = ca.SX.sym("u_prev", 6)
+    prm = ca.SX.sym("params", N_PARAMS)
+    command = ca.SX.sym("command", 6)
+    P = {k: prm[s] for k, s in PARAM_SLICES.items()}
+    block, _, diff = _structure(p, m)
+    u = z[:n_u]
+    Su = St.T @ u
+    e = e0 - Su
+    useq = ca.DM(np.kron(block, np.eye(6))) @ u
+    du = ca.DM(np.kron(diff, np.eye(6))) @ u - ca.vertcat(u_prev, ca.SX.zeros(n_u - 6))
+    Jy = ca.sumsqr(ca.repmat(P["wy"], p, 1) * e)
+    Ju = ca.sumsqr(ca.repmat(P["wu"], p, 1) * useq)
+    Jdu = ca.sumsqr(ca.repmat(P["wdu"], m, 1) * du)
+    Jeps = P["rho"] * z[n_u] ** 2
+    y = c + Su
+    pred = ca.vertcat(*[
+        ca.vertcat(y[6 * i:6 * i + 3], _wrap(y[6 * i + 3:6 * i + 6])) for i in range(p)
+    ])
+    at_mv = ca.sum1(ca.fabs(command) >= P["umax"] - 1e-6)
+    at_rate = ca.sum1(ca.fabs(command - u_prev) >= P["dumax"] - 1e-6)
+    return ca.Function(f"mpclab_post_p{p}_m{m}", [z, c, St, e0, u_prev, prm, command],
+                       [ca.vertcat(Jy, Ju, Jdu, Jeps), pred, ca.vertcat(at_mv, at_rate)])
+
+
+# ------------------------------------------------------------------ compile and cache
+def _compiler() -> str | None:
+    return shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
+
+
+def compiled(function: ca.Function) -> ca.Function:
+    """The function compiled to a shared library (cached on disk by a hash of its C code),
+    or the function itself where that is not possible."""
+    if os.environ.get("MPCLAB_NO_COMPILE"):
+        return function
+    cc = _compiler()
+    if cc is None:
+        return function
+    name = function.name()
+    with _lock:
+        with tempfile.TemporaryDirectory() as tmp:
+            cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+            cg.add(function)
+            cg.generate(tmp + os.sep)
+            source = Path(tmp, f"{name}.c").read_bytes()
+        key = hashlib.sha256(source + ca.__version__.encode()).hexdigest()[:16]
+        if key in _loaded:
+            return _loaded[key]
+        directory = cache_dir()
+        so = directory / f"{name}_{key}.so"
+        if not so.exists():
+            try:
+                directory.mkdir(parents=True, exist_ok=True)
+                with tempfile.TemporaryDirectory(dir=directory) as tmp:
+                    c_file = Path(tmp, f"{name}.c")
+                    c_file.write_bytes(source)
+                    out = Path(tmp, so.name)
+                    subprocess.run([cc, "-O1", "-fPIC", "-shared", str(c_file), "-o", str(out),
+                                    "-lm"], check=True, capture_output=True, timeout=300)
+                    os.replace(out, so)  # atomic: concurrent builders never see half a file
+            except (OSError, subprocess.SubprocessError):
+                return function
+        loaded = ca.external(name, str(so))
+        _loaded[key] = loaded
+        return loaded
+
+
+class Buffered:
+    """Calls a CasADi function through preallocated numpy buffers. CasADi is column-major:
+    an output declared as M^T (b, a) reads here as the C-ordered numpy array M (a, b).
+
+    ``inputs`` / ``outputs`` may pass arrays to share (e.g. one function's outputs as the
+    next one's inputs); the arrays must stay alive as long as this object."""
+
+    def __init__(self, function: ca.Function, out_shapes=None, inputs=None, outputs=None):
+        self.function = function
+        n_in, n_out = function.n_in(), function.n_out()
+        self.inputs = list(inputs) if inputs is not None else [None] * n_in
+        for i in range(n_in):
+            if self.inputs[i] is None:
+                self.inputs[i] = np.zeros(function.nnz_in(i))
+        self.outputs = list(outputs) if outputs is not None else [None] * n_out
+        for i in range(n_out):
+            if self.outputs[i] is None:
+                shape = out_shapes[i] if out_shapes else (function.nnz_out(i),)
+                self.outputs[i] = np.zeros(shape)
+        for i, a in enumerate(self.inputs):
+            if a.size != function.nnz_in(i) or not a.flags.c_contiguous:
+                raise ValueError(f"{function.name()} input {i}: bad buffer")
+        for i, a in enumerate(self.outputs):
+            if a.size != function.nnz_out(i) or not a.flags.c_contiguous:
+                raise ValueError(f"{function.name()} output {i}: bad buffer")
+        self._buffer, self._trigger = function.buffer()
+        for i, a in enumerate(self.inputs):
+            self._buffer.set_arg(i, memoryview(a))
+        for i, a in enumerate(self.outputs):
+            self._buffer.set_res(i, memoryview(a))
+
+    def trigger(self) -> None:
+        """Evaluate on the current contents of the input buffers."""
+        self._trigger()
+
+    def __call__(self, *args) -> list[np.ndarray]:
+        for dst, src in zip(self.inputs, args, strict=True):
+            dst[...] = np.ravel(src)
+        self._trigger()
+        return self.outputs
+
+
+_FUNCTION_CACHE: dict[tuple, tuple[ca.Function, ca.Function]] = {}
+
+
+def qp_functions(model: RobotModel, kind: str, p: int, m: int, bounded: tuple[int, ...]):
+    """(builder, post), compiled and cached per (kind, p, m, bounded channels)."""
+    key = (id(model), kind, p, m, bounded)
+    if key not in _FUNCTION_CACHE:
+        builder = compiled(build_qp_function(model, kind, p, m, bounded))
+        post = compiled(build_post_function(p, m))
+        _FUNCTION_CACHE[key] = (builder, post)
+    return _FUNCTION_CACHE[key]
