@@ -95,14 +95,19 @@ class Plant:
 
 
 class IdealPlant(Plant):
-    """q' = u_ref exactly."""
+    """q' = u_ref exactly. A constant speed integrates in closed form, so a whole control
+    period is one step (a range limit reached inside it clamps the same way)."""
 
     kind = "ideal"
 
-    def _substep(self, u_ref):
+    def advance(self, u_ref, duration_s: float) -> None:
+        u_ref = np.asarray(u_ref, float)
         self.qd = u_ref.copy()
-        self.q = self.q + self.dt_s * u_ref
+        self.q = self.q + duration_s * u_ref
         self._enforce_ranges()
+
+    def _substep(self, u_ref):
+        self.advance(u_ref, self.dt_s)
 
 
 class DynamicPlant(Plant):
@@ -116,35 +121,53 @@ class DynamicPlant(Plant):
         self.tau_max = np.asarray(robot.limits.effort, float)
         self.integral = np.zeros(6)
         self._prev_error = np.zeros(6)
+        lo, hi = robot.limits.lower, robot.limits.upper
+        self._mid, self._half = (hi + lo) / 2, (hi - lo) / 2
+        self._at_limit = False
 
     def set_gains(self, gains: PIDGains) -> None:
         self.gains = gains
         self._kp = np.asarray(gains.kp, float)
         self._ki = np.asarray(gains.ki, float)
         self._kd = np.asarray(gains.kd, float)
+        self._use_kd = bool(np.any(self._kd))
 
     def reset(self, q0, qd0=None) -> None:
         super().reset(q0, qd0)
         self.integral = np.zeros(6)
         self._prev_error = np.zeros(6)
+        self._at_limit = bool(np.count_nonzero(np.abs(self.q - self._mid) >= self._half))
 
     def _substep(self, u_ref):
+        # written for few numpy calls (count_nonzero is the cheapest reduction): this runs
+        # 1000 times per simulated second
         dt = self.dt_s
-        error = u_ref - self.qd
-        derivative = (error - self._prev_error) / dt
-        self._prev_error = error
-        tau_ff = self.robot.gravity(self.q)
-        tau_raw = tau_ff + self._kp * error + self._ki * self.integral + self._kd * derivative
-        tau = np.clip(tau_raw, -self.tau_max, self.tau_max)
-        saturated = (tau != tau_raw) & (np.sign(error) == np.sign(tau_raw))
-        lo, hi = self.robot.limits.lower, self.robot.limits.upper
-        pushing = ((self.q <= lo) & (error < 0)) | ((self.q >= hi) & (error > 0))
-        self.integral = np.where(saturated | pushing, self.integral, self.integral + error * dt)
+        q, qd = self.q, self.qd
+        error = u_ref - qd
+        tau_raw = self.robot.gravity(q)
+        tau_raw += self._kp * error
+        tau_raw += self._ki * self.integral
+        if self._use_kd:
+            tau_raw += self._kd * ((error - self._prev_error) / dt)
+            self._prev_error = error
+        if self._at_limit or np.count_nonzero(np.abs(tau_raw) > self.tau_max):
+            tau = np.clip(tau_raw, -self.tau_max, self.tau_max)
+            # clamping anti-windup: no integration while saturated in the error's direction
+            # or while pushing into a range limit
+            hold = (tau != tau_raw) & (np.sign(error) == np.sign(tau_raw))
+            lo, hi = self.robot.limits.lower, self.robot.limits.upper
+            hold |= ((q <= lo) & (error < 0)) | ((q >= hi) & (error > 0))
+            self.integral = np.where(hold, self.integral, self.integral + error * dt)
+        else:
+            tau = tau_raw
+            self.integral += error * dt
         self.tau = tau
-        qdd = self.robot.forward_dynamics(self.q, self.qd, tau)
-        self.qd = self.qd + dt * qdd
-        self.q = self.q + dt * self.qd
-        self._enforce_ranges()
+        qdd = self.robot.forward_dynamics(q, qd, tau)
+        self.qd = qd + dt * qdd
+        self.q = q + dt * self.qd
+        self._at_limit = bool(np.count_nonzero(np.abs(self.q - self._mid) >= self._half))
+        if self._at_limit:
+            self._enforce_ranges()
 
 
 def make_plant(kind: str, robot: Robot, gains: PIDGains | None = None) -> Plant:

@@ -128,7 +128,7 @@ class MPCController:
         lo = np.maximum(-self.mv_max, u_prev - self.du_max)
         hi = np.minimum(self.mv_max, u_prev + self.du_max)
         accepted = False
-        if solution.ok and z is not None and np.isfinite(z).all():
+        if solution.ok and z is not None and not np.count_nonzero(~np.isfinite(z)):
             np.clip(z[:6], lo, hi, out=command)
             accepted = bool(np.abs(command - z[:6]).max() <= 1e-6)
         if accepted:
