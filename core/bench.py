@@ -138,7 +138,7 @@ SCHEMA = "mpclab-bench/1"
 WARMUP_STEPS = 20
 STEPS_FULL = 300
 STEPS_QUICK = 200
-STEPS_QUICK_IPOPT = 60
+STEPS_QUICK_IPOPT = 50
 MEMORY_STEPS_FULL = 100
 MEMORY_STEPS_QUICK = 30
 REGRESSION_FACTOR = 3.0
@@ -443,6 +443,7 @@ def build_dompc(target, config: MPCConfig | None = None, robot: Robot | None = N
     mpc.settings.store_full_solution = False
     mpc.settings.store_lagr_multiplier = False
     mpc.settings.supress_ipopt_output()
+    mpc.settings.nlpsol_opts["record_time"] = True  # solver_stats()["t_wall_total"]
     mpc.set_objective(lterm=j_y + ca.sumsqr(ca.DM(cfg.mv_weights) * u), mterm=j_y)
     mpc.set_rterm(u=np.asarray(cfg.mv_rate_weights, float) ** 2)
     vmax = cfg.mv_limit(robot.limits.velocity)
@@ -485,6 +486,7 @@ def run_dompc(steps: int = STEPS_FULL, warmup: int = WARMUP_STEPS,
         plant.reset(q0)
         times = np.empty(steps)
         iters = np.zeros(steps, dtype=int)
+        inside = np.zeros(steps)
         ok = np.zeros(steps, dtype=bool)
         pc = time.perf_counter
         gc.collect()
@@ -495,6 +497,7 @@ def run_dompc(steps: int = STEPS_FULL, warmup: int = WARMUP_STEPS,
             times[i] = pc() - t1
             st = mpc.solver_stats
             iters[i] = int(st.get("iter_count", 0))
+            inside[i] = float(st.get("t_wall_total", math.nan))
             ok[i] = bool(st.get("success", False))
             plant.advance(np.asarray(u, float).ravel(), cfg.sample_time_s)
     err = pose_error(scenario.target, robot.pose(plant.q))
@@ -508,6 +511,7 @@ def run_dompc(steps: int = STEPS_FULL, warmup: int = WARMUP_STEPS,
         "step_time_s": _stats(times[warmup:]),
         "iterations": {"median": float(np.median(iters[warmup:])),
                        "max": int(np.max(iters[warmup:]))},
+        "nlpsol_wall_median_s": float(np.median(inside[warmup:])),
         "failed_solves": int(np.sum(~ok[warmup:])),
         "final_pos_err_mm": float(np.linalg.norm(err[:3]) * 1e3),
         "final_ang_err_deg": float(np.max(np.abs(err[3:])) / DEG),
@@ -833,6 +837,8 @@ def _dompc_lines(d) -> list[str]:
         f"{'do-mpc':<16}{_t(st['median']):>10}{_t(st['p99']):>10}{_t(st['max']):>10}  "
         f"IPOPT iter {d['iterations']['median']:g}/{d['iterations']['max']}, failed "
         f"{d['failed_solves']}, setup {d['setup_s']:.2f} s, peak RSS MB {_mem_text(d['memory'])}",
+        f"{'':16}of which inside CasADi's nlpsol call (IPOPT + CasADi evaluations): median "
+        f"{_t(d.get('nlpsol_wall_median_s'))}; the rest is do-mpc's Python around it",
     ]
     ours = d["ours_same_loop_median_s"]
     for key, med in ours.items():
