@@ -20,6 +20,7 @@ from core.simulation import (
     STANDARD_DURATION_S,
     STANDARD_START_DEG,
     STANDARD_TARGET,
+    FaultInjection,
     Simulation,
     SimulationConfig,
 )
@@ -53,6 +54,16 @@ def _positive_float(text: str) -> float:
     return v
 
 
+def _non_negative_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+    return v
+
+
 def _standard_target_text() -> str:
     t = STANDARD_TARGET
     return " ".join([f"{v:g}" for v in t[:3]] + [f"{math.degrees(v):g}" for v in t[3:]])
@@ -81,6 +92,10 @@ def _add_move_args(p: argparse.ArgumentParser, duration_default: float) -> None:
                         "meaning, default) or deg/s^2")
     p.add_argument("--mv-rate-limit-deg", type=_positive_float, default=10.0,
                    help="MV-rate bound, all joints [deg/s per interval, or deg/s^2] (default 10)")
+    p.add_argument("--inject-fail-every", type=_non_negative_int, default=0, metavar="N",
+                   help="fault injection: force a failed solve every Nth step (0: never)")
+    p.add_argument("--inject-nan-every", type=_non_negative_int, default=0, metavar="N",
+                   help="fault injection: a NaN joint measurement every Nth step (0: never)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -155,7 +170,9 @@ def _sim_config(args, controller: str) -> SimulationConfig:
         )
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    return SimulationConfig(controller=controller, plant=args.plant, mpc=mpc)
+    faults = FaultInjection(fail_every=args.inject_fail_every,
+                            nan_state_every=args.inject_nan_every)
+    return SimulationConfig(controller=controller, plant=args.plant, mpc=mpc, faults=faults)
 
 
 def _simulate(cfg: SimulationConfig, start, target, duration, quiet=False) -> dict:
@@ -200,6 +217,10 @@ def _summary_lines(rec: dict) -> list[str]:
         f"{st['deadline_misses']}, failed solves {m.get('failed_solves', 0)}, fallbacks "
         f"{m.get('fallbacks', 0)}"
     )
+    counts = {k: v for k, v in m.get("status_counts", {}).items() if k != "solved"}
+    if counts:
+        lines.append("  solver statuses other than solved: "
+                     + ", ".join(f"{k} x{v}" for k, v in sorted(counts.items())))
     lines.append(
         f"  limits: MV bounds respected {s['mv_bounds_respected']}, MV-rate bounds respected "
         f"{s['rate_bounds_respected']}, joint ranges respected {s['joint_ranges_respected']}"

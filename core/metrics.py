@@ -124,7 +124,8 @@ def solve_time_summary(solve_time_s, sample_time_s: float) -> dict:
 
 
 def run_metrics(t, y, target, solve_time_s, sample_time_s: float, *, ok=None, fallback=None,
-                slack=None, mv_at_bound=None, rate_at_bound=None, start: int = 0) -> dict:
+                slack=None, mv_at_bound=None, rate_at_bound=None, status=None,
+                start: int = 0) -> dict:
     """Metrics of the move that starts at sample ``start`` (the last set-point change).
 
     ``t`` (N,), ``y`` (N, 6), ``target`` (N, 6) or (6,), ``solve_time_s`` (N,).
@@ -154,6 +155,11 @@ def run_metrics(t, y, target, solve_time_s, sample_time_s: float, *, ok=None, fa
         out["mv_at_bound_steps"] = int(np.sum(np.asarray(mv_at_bound[start:]) > 0))
     if rate_at_bound is not None:
         out["rate_at_bound_steps"] = int(np.sum(np.asarray(rate_at_bound[start:]) > 0))
+    if status is not None:
+        counts: dict[str, int] = {}
+        for s in status[start:]:
+            counts[s] = counts.get(s, 0) + 1
+        out["status_counts"] = counts
     settled = [c["settling_time_s"] is not None for c in channels.values() if c["applicable"]]
     out["completed"] = bool(all(settled)) and all(
         (c.get("final_error_mm", 0.0) < 1.0) and (c.get("final_error_deg", 0.0) < 0.1)

@@ -57,7 +57,7 @@ def make_run_record(sim, start: int | None = None, extra: dict | None = None) ->
     metrics = run_metrics(
         a["t"], a["y"], a["target"], a["solve_time_s"], T, ok=rec.ok, fallback=rec.fallback,
         slack=rec.slack, mv_at_bound=rec.mv_at_bound, rate_at_bound=rec.rate_at_bound,
-        start=start,
+        status=rec.status, start=start,
     ) if len(rec) else None
     lim = sim.robot.limits
     u = a["u"]

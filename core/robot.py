@@ -210,6 +210,55 @@ class Robot:
         return q, bool(np.linalg.norm(pose_error(target_pose, self.pose(q))) < tol)
 
 
+    # -- reach and singularity -------------------------------------------------------
+    def reach(self, target_pose, q_seed, iterations: int = 100) -> dict:
+        """Whether a pose (6,) can be reached within the joint ranges.
+
+        A quick geometric test first: the wrist centre (0.072 m behind tool0 along its z
+        axis) must lie within the shoulder-to-wrist reach (0.27 m + |(0.302, 0.07)| m =
+        0.58 m from joint 2's axis, the arm's specified reach); then damped least-squares IK
+        from ``q_seed``. Returns ``reachable``, ``wrist_distance_m``, ``max_reach_m`` and
+        ``residual`` (the IK's remaining pose error norm, m and rad mixed)."""
+        target = np.asarray(target_pose, dtype=float)
+        rpy = target[3:]
+        cr, sr = np.cos(rpy[0]), np.sin(rpy[0])
+        cp, sp = np.cos(rpy[1]), np.sin(rpy[1])
+        cy, sy = np.cos(rpy[2]), np.sin(rpy[2])
+        z_tool = np.array([cy * sp * cr + sy * sr, sy * sp * cr - cy * sr, cp * cr])
+        wrist = target[:3] - WRIST_OFFSET_M * z_tool
+        distance = float(np.linalg.norm(wrist - SHOULDER_M))
+        out = {"wrist_distance_m": distance, "max_reach_m": MAX_REACH_M}
+        if distance > MAX_REACH_M + 1e-9:
+            return {**out, "reachable": False, "residual": None}
+        best = None
+        # IK is local: try the given joints, then the ready pose, then the range centre
+        ready = np.array([0.0, 0.0, 0.0, 0.0, np.pi / 2, 0.0])
+        centre = (self.limits.lower + self.limits.upper) / 2
+        for seed in (np.asarray(q_seed, float), ready, centre):
+            q, ok = self.inverse_kinematics(target, seed, iterations=iterations, tol=1e-6)
+            residual = float(np.linalg.norm(pose_error(target, self.pose(q))))
+            if best is None or residual < best:
+                best = residual
+            if ok:
+                return {**out, "reachable": True, "residual": residual}
+        return {**out, "reachable": False, "residual": best}
+
+    def singularity(self, q) -> dict:
+        """Jacobian condition number at q and whether the arm is near a singularity
+        (condition > NEAR_SINGULAR_CONDITION), with the wrist angle q5 [rad]."""
+        cond = self.jacobian_condition(q)
+        return {"condition_number": cond, "near_singular": bool(cond > NEAR_SINGULAR_CONDITION),
+                "q5_rad": float(np.asarray(q, float)[4])}
+
+
+#: Shoulder (joint 2 axis) in base_link, the wrist-centre offset behind tool0, and the reach
+#: from one to the other: read off the joint table (0.29 m up; 0.27 m upper arm; forearm
+#: 0.302 m with 0.07 m offset; flange 0.072 m).
+SHOULDER_M = np.array([0.0, 0.0, 0.29])
+WRIST_OFFSET_M = 0.072
+MAX_REACH_M = 0.27 + float(np.hypot(0.302, 0.07))
+NEAR_SINGULAR_CONDITION = 100.0
+
 _DEFAULT_MODEL: RobotModel | None = None
 
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -26,12 +26,28 @@ STANDARD_DURATION_S = 15.0
 
 
 @dataclass(frozen=True)
+class FaultInjection:
+    """Faults injected on purpose (tests, teaching): every Nth controller step (0 = never)
+    a failed solve, or a NaN in the joint measurement handed to the controller."""
+
+    fail_every: int = 0
+    nan_state_every: int = 0
+
+    def __post_init__(self):
+        for name in ("fail_every", "nan_state_every"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 0:
+                raise ValueError(f"faults.{name}: must be an integer >= 0")
+
+
+@dataclass(frozen=True)
 class SimulationConfig:
     controller: str = "ampc"
     plant: str = "dynamic"
     mpc: MPCConfig = field(default_factory=MPCConfig)
     pid: PIDGains = field(default_factory=PIDGains)
     plant_dt_s: float = 0.001
+    faults: FaultInjection = field(default_factory=FaultInjection)
 
     def __post_init__(self):
         if self.controller not in CONTROLLER_NAMES:
@@ -51,6 +67,8 @@ class SimulationConfig:
             "mpc": self.mpc.to_dict(),
             "pid": self.pid.to_dict(),
             "plant_dt_s": self.plant_dt_s,
+            "faults": {"fail_every": self.faults.fail_every,
+                       "nan_state_every": self.faults.nan_state_every},
         }
 
 
@@ -143,8 +161,13 @@ class Simulation:
     def _build(self) -> None:
         cfg = self.config
         self.controller = make_controller(cfg.controller, self.robot, cfg.mpc)
+        self.controller.fault_injector = self._inject_failure
         self.plant = make_plant(cfg.plant, self.robot, cfg.pid)
         self.plant.dt_s = cfg.plant_dt_s
+
+    def _inject_failure(self, _controller_step: int) -> bool:
+        n = self.config.faults.fail_every
+        return bool(n) and self.steps % n == n - 1
 
     def reset(self, start_q=None) -> None:
         if start_q is not None:
@@ -171,10 +194,7 @@ class Simulation:
     def set_controller(self, name: str) -> None:
         """Switch controller without restarting: the new one starts from the current
         state and the last command (bumpless)."""
-        self.configure(SimulationConfig(
-            controller=name, plant=self.config.plant, mpc=self.config.mpc, pid=self.config.pid,
-            plant_dt_s=self.config.plant_dt_s,
-        ))
+        self.configure(replace(self.config, controller=name))
 
     def configure(self, config: SimulationConfig) -> None:
         """Apply a new configuration live. The controller is rebuilt and continues from the
@@ -198,13 +218,19 @@ class Simulation:
             controller.reset(lin, u_prev)
         else:
             controller.reset(self.plant.q, u_prev)
+        controller.fault_injector = self._inject_failure
         self.controller, self.plant, self.config = controller, plant, config
 
     def step(self) -> Sample:
         """Advance one control period and return what happened."""
         q, qd = self.plant.q.copy(), self.plant.qd.copy()
         y = self.robot.pose(q)
-        u, record = self.controller.step(q, self.target)
+        measured = q
+        n = self.config.faults.nan_state_every
+        if n and self.steps % n == n - 1:
+            measured = q.copy()
+            measured[self.steps % 6] = float("nan")
+        u, record = self.controller.step(measured, self.target)
         sample = Sample(self.t, q, qd, y, u, self.target.copy(), record)
         self.recorder.add(sample)
         self.plant.advance(u, self.config.mpc.sample_time_s)
@@ -223,6 +249,18 @@ class Simulation:
                 progress((i + 1) / n)
         self.wall_time_s = time.perf_counter() - wall0
         return self.recorder
+
+    def diagnostics(self) -> dict:
+        """The arm's state as a user should read it: the Jacobian's condition number at the
+        current joints and whether that is near a singularity, and whether the current
+        target can be reached (cached per target; IK from the current joints)."""
+        out = self.robot.singularity(self.plant.q)
+        key = tuple(self.target)
+        if getattr(self, "_reach_key", None) != key:
+            self._reach = self.robot.reach(self.target, self.plant.q)
+            self._reach_key = key
+        out["target"] = self._reach
+        return out
 
     @property
     def channels(self):

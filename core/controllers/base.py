@@ -30,6 +30,7 @@ class StepRecord:
     fallback: str | None = None  # None, "shifted" or "decelerate"
     mv_at_bound: int = 0  # MV components of the command at |u| = u_max
     rate_at_bound: int = 0  # components with |u(k) - u(k-1)| at the rate bound
+    alarm: bool = False  # K failures in a row: decelerating to rest
     extra: dict = field(default_factory=dict)
 
 
@@ -52,14 +53,16 @@ class MPCController:
         self.config = cfg = config if config is not None else MPCConfig()
         self.mv_max = cfg.mv_limit(robot.limits.velocity)
         self.du_max = cfg.rate_limit_per_interval()
-        self.qp = qp = CondensedQP(cfg, self.mv_max)
+        lim = robot.limits
+        self.qp = qp = CondensedQP(cfg, self.mv_max, lim.lower, lim.upper)
         p, m, n, rows = qp.p, qp.m, qp.n, qp.n_rows
         self.params = np.zeros(N_PARAMS)
         for key, value in (("wy", cfg.output_weights), ("wu", cfg.mv_weights),
                            ("wdu", cfg.mv_rate_weights), ("rho", [cfg.ecr]),
                            ("umax", self.mv_max), ("dumax", self.du_max),
                            ("ylo", cfg.output_min), ("yhi", cfg.output_max),
-                           ("T", [cfg.sample_time_s]), ("damping", [1e-3])):
+                           ("T", [cfg.sample_time_s]), ("damping", [1e-3]),
+                           ("qlo", lim.lower), ("qhi", lim.upper), ("brake", qp.brake)):
             self.params[PARAM_SLICES[key]] = value
         builder, post = qp_functions(robot.model, self.name, p, m,
                                      tuple(int(c) for c in qp.bounded_channels))
@@ -115,7 +118,14 @@ class MPCController:
         t0 = time.perf_counter()
         self._q[:] = q
         self._r[:] = target
-        solution, extra = self._solve()
+        if np.count_nonzero(~np.isfinite(self._q)) or np.count_nonzero(~np.isfinite(self._r)):
+            # a corrupt measurement or set-point never reaches a solver
+            solution, extra = QPSolution(None, "non-finite measurement", False, 0), {}
+            self._q[:] = np.where(np.isfinite(self._q), self._q, 0.0)
+            self._r[:] = np.where(np.isfinite(self._r), self._r, 0.0)
+            self._build.trigger()  # finite QP data for the record's prediction
+        else:
+            solution, extra = self._solve()
         if self.fault_injector is not None and self.fault_injector(self._step_index):
             solution = QPSolution(None, "injected fault", False, solution.iterations)
         self._step_index += 1
@@ -172,6 +182,7 @@ class MPCController:
             fallback=fallback,
             mv_at_bound=int(counts[0]),
             rate_at_bound=int(counts[1]),
+            alarm=fallback == FALLBACK_DECELERATE,
             extra=extra,
         )
         out = command.copy()
@@ -196,9 +207,11 @@ class MPCController:
 
     def reference_qp(self, q, target) -> CondensedQP:
         """A CondensedQP filled by the numpy reference implementation."""
-        ref = CondensedQP(self.config, self.mv_max)
-        c, S, error0 = self.reference_prediction(np.asarray(q, float), np.asarray(target, float))
-        ref.build(c, S, error0, self._u_prev.copy())
+        lim = self.robot.limits
+        ref = CondensedQP(self.config, self.mv_max, lim.lower, lim.upper)
+        q = np.asarray(q, float)
+        c, S, error0 = self.reference_prediction(q, np.asarray(target, float))
+        ref.build(c, S, error0, self._u_prev.copy(), q=q)
         return ref
 
 

@@ -37,12 +37,14 @@ INF = 1e30
 KINDS = ("lmpc", "ampc", "nmpc")
 
 # params layout: wy(6) wu(6) wdu(6) rho(1) umax(6) dumax(6) ylo(6) yhi(6) T(1) damping(1)
+#                qlo(6) qhi(6) brake(6)
 PARAM_SLICES = {
     "wy": slice(0, 6), "wu": slice(6, 12), "wdu": slice(12, 18), "rho": slice(18, 19),
     "umax": slice(19, 25), "dumax": slice(25, 31), "ylo": slice(31, 37), "yhi": slice(37, 43),
     "T": slice(43, 44), "damping": slice(44, 45),
+    "qlo": slice(45, 51), "qhi": slice(51, 57), "brake": slice(57, 63),
 }
-N_PARAMS = 45
+N_PARAMS = 63
 
 _lock = threading.Lock()
 _loaded: dict[str, ca.Function] = {}
@@ -173,9 +175,17 @@ def build_qp_function(model: RobotModel, kind: str, p: int, m: int,
     A = ca.vertcat(*A_parts)
 
     umax, dumax = P["umax"], P["dumax"]
-    box = ca.repmat(umax, m, 1)
-    bu_u = ca.vertcat(ca.fmin(umax, u_prev + dumax), box[6:])
-    bl_u = ca.vertcat(ca.fmax(-umax, u_prev - dumax), -box[6:])
+    # joint ranges as braking-distance speed bounds: |u| <= sqrt(2 a d), d the distance to
+    # the range limit ahead, a the braking deceleration; the MV-rate bound always wins
+    # (and by d / T: no single sample may carry a joint past its limit)
+    d_hi = ca.fmax(P["qhi"] - q, 0)
+    d_lo = ca.fmax(q - P["qlo"], 0)
+    ub = ca.fmin(umax, ca.fmin(ca.sqrt(2 * P["brake"] * d_hi), d_hi / T))
+    lb = ca.fmax(-umax, -ca.fmin(ca.sqrt(2 * P["brake"] * d_lo), d_lo / T))
+    bu0 = ca.fmax(ca.fmin(ub, u_prev + dumax), u_prev - dumax)
+    bl0 = ca.fmin(ca.fmax(lb, u_prev - dumax), u_prev + dumax)
+    bu_u = ca.vertcat(bu0, ca.repmat(ub, m - 1, 1))
+    bl_u = ca.vertcat(bl0, ca.repmat(lb, m - 1, 1))
     yhi = ca.vertcat(*[P["yhi"][j] for _ in range(p) for j in bounded])
     ylo = ca.vertcat(*[P["ylo"][j] for _ in range(p) for j in bounded])
     rate = ca.repmat(dumax, m - 1, 1) if m > 1 else ca.SX.zeros(0, 1)

@@ -13,8 +13,9 @@ Cost, MATLAB MPC Toolbox convention (each term is (weight * error)^2)::
     J_du  = sum_i sum_j (w_du,j (u_j(k+i|k) - u_j(k+i-1|k)))^2 i = 0..p-1 (0 after m)
     J_eps = rho_eps * eps^2
 
-Constraints: hard MV bounds |u| <= u_max, hard MV-rate bounds |u(k+i) - u(k+i-1)| <= du_max
-(u(k-1) is the last applied command), soft output bounds
+Constraints: hard MV bounds |u| <= u_max, tightened near the joint ranges to the speed from
+which the joint can still brake before the limit (``|u| <= sqrt(2 a d)``); hard MV-rate
+bounds |u(k+i) - u(k+i-1)| <= du_max (u(k-1) is the last applied command), soft output bounds
 y_min - eps <= y(k+i|k) <= y_max + eps (ECR = 1 on every output bound), eps >= 0. Angle
 bounds that span the whole circle are satisfied by every wrapped angle and are left out.
 """
@@ -44,7 +45,7 @@ class QPSolution:
 class CondensedQP:
     """Builds H, f, A, bounds of the condensed QP for a given prediction (c, S)."""
 
-    def __init__(self, config: MPCConfig, mv_max: np.ndarray):
+    def __init__(self, config: MPCConfig, mv_max: np.ndarray, q_lo=None, q_hi=None):
         p, m = config.prediction_horizon, config.control_horizon
         self.p, self.m = p, m
         self.n_u = 6 * m
@@ -72,6 +73,11 @@ class CondensedQP:
         )
         self.mv_max = np.asarray(mv_max, float)
         self.du_max = config.rate_limit_per_interval()
+        # joint ranges [rad] and the braking deceleration [rad/s^2] used near them: half what
+        # the rate bound allows, so the bound on the speed never falls faster than u can
+        self.q_lo = np.full(6, -np.inf) if q_lo is None else np.asarray(q_lo, float)
+        self.q_hi = np.full(6, np.inf) if q_hi is None else np.asarray(q_hi, float)
+        self.brake = 0.5 * self.du_max / config.sample_time_s
         lo = np.asarray(config.output_min, float)
         hi = np.asarray(config.output_max, float)
         bounded = [
@@ -106,7 +112,7 @@ class CondensedQP:
         return np.kron(self.cumulative, self.T * B)
 
     def build(self, c: np.ndarray, S: np.ndarray, error0: np.ndarray, u_prev: np.ndarray,
-              SQS: np.ndarray | None = None):
+              SQS: np.ndarray | None = None, q: np.ndarray | None = None):
         """Fill H, f, A, bu, bl for prediction ``Y = c + S u``.
 
         ``error0`` (6p,) is (reference - c) with the angle channels unwrapped so that
@@ -122,12 +128,17 @@ class CondensedQP:
         d = np.zeros(n_u)
         d[:6] = u_prev
         self.f[:n_u] = -2.0 * (SQ @ error0 + self.diff_u.T @ (self.rd_stacked * d))
-        # simple bounds on u: MV box, u(k) also within du_max of u(k-1)
-        box = np.tile(self.mv_max, self.m)
-        self.bu[:n_u] = box
-        self.bl[:n_u] = -box
-        self.bu[:6] = np.minimum(self.mv_max, u_prev + self.du_max)
-        self.bl[:6] = np.maximum(-self.mv_max, u_prev - self.du_max)
+        # simple bounds on u: the MV box tightened by the braking distance to the joint
+        # range limits, u(k) also within du_max of u(k-1) (the rate bound wins)
+        ub, lb = self.mv_max.copy(), -self.mv_max
+        if q is not None:
+            d_hi, d_lo = np.maximum(self.q_hi - q, 0), np.maximum(q - self.q_lo, 0)
+            ub = np.minimum(ub, np.minimum(np.sqrt(2 * self.brake * d_hi), d_hi / self.T))
+            lb = np.maximum(lb, -np.minimum(np.sqrt(2 * self.brake * d_lo), d_lo / self.T))
+        self.bu[:n_u] = np.tile(ub, self.m)
+        self.bl[:n_u] = np.tile(lb, self.m)
+        self.bu[:6] = np.maximum(np.minimum(ub, u_prev + self.du_max), u_prev - self.du_max)
+        self.bl[:6] = np.minimum(np.maximum(lb, u_prev - self.du_max), u_prev + self.du_max)
         # soft output bounds
         nb = len(self.bounded_rows)
         r0 = self.n_rate_rows
