@@ -496,12 +496,11 @@ def make_router(ctx) -> APIRouter:
 
     @router.put("/config", summary="Change the configuration live; fields left out stay")
     def put_config(body: ConfigIn) -> dict:
-        with session.lock:
-            new = merged_config(session.sim.config, body, session.robot)
-            try:
-                session.configure(new)
-            except ValueError as exc:
-                raise core_error(exc) from None
+        new = merged_config(session.sim.config, body, session.robot)
+        try:
+            session.configure(new)
+        except ValueError as exc:
+            raise core_error(exc) from None
         return config_out(session.sim.config, session.robot)
 
     @router.post("/pause", summary="Pause the live simulation")

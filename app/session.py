@@ -27,10 +27,11 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from core.controllers import MPCConfig
+from core.controllers import MPCConfig, make_controller
 from core.metrics import run_metrics
 from core.plant import PIDGains
 from core.report import COST_TERMS, make_run_record
+from core.robot import Robot
 from core.simulation import (
     STANDARD_START_DEG,
     STANDARD_TARGET,
@@ -181,7 +182,8 @@ class LiveSession:
         self._wake = threading.Event()
         self._thread: threading.Thread | None = None
         self._resync = True
-        self.listeners: list = []  # callables(session) run by the observer thread
+        self._build_robot = Robot(self.robot.model)  # a workspace of its own (not shared)
+        self._build_lock = threading.Lock()
 
     # ------------------------------------------------------------------ thread
     def start(self) -> None:
@@ -288,13 +290,23 @@ class LiveSession:
                 self.sim.target_changes[-1] = (t, i - self._offset)
         self._wake.set()
 
-    def set_controller(self, name: str) -> None:
-        with self.lock:
-            self.sim.set_controller(name)
-            self.config_version += 1
+    def prebuild(self, config: SimulationConfig) -> None:
+        """Build the controller of a configuration once, outside the lock, so that a first
+        use of new horizons (core compiles its QP function to C and caches it) never stalls
+        the live loop; the build under the lock then reuses the compiled function.
+        Raises ValueError for an invalid configuration."""
+        with self._build_lock:
+            make_controller(config.controller, self._build_robot, config.mpc)
 
-    def configure(self, config: SimulationConfig) -> None:
+    def set_controller(self, name: str) -> None:
+        cfg = self.sim.config
+        self.configure(SimulationConfig(controller=name, plant=cfg.plant, mpc=cfg.mpc,
+                                        pid=cfg.pid, plant_dt_s=cfg.plant_dt_s))
+
+    def configure(self, config: SimulationConfig, prebuilt: bool = False) -> None:
         """Apply a validated configuration; ValueError leaves everything as it was."""
+        if not prebuilt:
+            self.prebuild(config)
         with self.lock:
             if config.mpc.sample_time_s != self.sim.config.mpc.sample_time_s:
                 raise ValueError("sample_time_s: fixed at "
@@ -318,6 +330,8 @@ class LiveSession:
     def reset(self, start_q=None, target=None, config: SimulationConfig | None = None) -> None:
         """Back to t = 0 at start_q (default: the current start) with an optional new
         target and configuration (both validated before anything changes)."""
+        if config is not None:
+            self.prebuild(config)
         with self.lock:
             sim = self.sim
             if start_q is not None and not self.robot.within_limits(start_q):
@@ -327,7 +341,7 @@ class LiveSession:
                 if target.shape != (6,) or not np.all(np.isfinite(target)):
                     raise ValueError("target: expected 6 finite values")
             if config is not None:
-                self.configure(config)
+                self.configure(config, prebuilt=True)
             if target is not None:
                 sim.set_target(target)
             sim.reset(start_q)
@@ -345,17 +359,16 @@ class LiveSession:
         """``paper``: the paper's Tables 1-2 (MPCConfig(), PIDGains()), keeping controller,
         plant and move; ``standard``: the standard scenario (ready pose, standard target,
         paper defaults, AMPC on the dynamic plant), from t = 0."""
-        with self.lock:
-            cfg = self.sim.config
-            if name == "paper":
-                self.configure(SimulationConfig(controller=cfg.controller, plant=cfg.plant,
-                                                mpc=MPCConfig(), pid=PIDGains(),
-                                                plant_dt_s=cfg.plant_dt_s))
-            elif name == "standard":
-                self.reset(start_q=np.radians(STANDARD_START_DEG), target=STANDARD_TARGET,
-                           config=SimulationConfig())
-            else:
-                raise ValueError("name: one of paper, standard")
+        cfg = self.sim.config
+        if name == "paper":
+            self.configure(SimulationConfig(controller=cfg.controller, plant=cfg.plant,
+                                            mpc=MPCConfig(), pid=PIDGains(),
+                                            plant_dt_s=cfg.plant_dt_s))
+        elif name == "standard":
+            self.reset(start_q=np.radians(STANDARD_START_DEG), target=STANDARD_TARGET,
+                       config=SimulationConfig())
+        else:
+            raise ValueError("name: one of paper, standard")
 
     # ------------------------------------------------------------------ reading
     def stream_since(self, seq: int, limit: int = 1000) -> tuple[int, int, list]:
