@@ -299,9 +299,16 @@ def machine_info() -> dict:
                 cpu = line.split(":", 1)[1].strip()
                 break
     commit = None
-    with contextlib.suppress(Exception):
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
-                                capture_output=True, text=True, timeout=5).stdout.strip() or None
+    if (ROOT / ".git").exists():  # not a parent directory's repository
+        with contextlib.suppress(Exception):
+            commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
+                                    capture_output=True, text=True, timeout=5
+                                    ).stdout.strip() or None
+        with contextlib.suppress(Exception):
+            dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                                   cwd=ROOT, capture_output=True, text=True, timeout=5).stdout
+            if commit and dirty.strip():
+                commit += "+dirty"
     return {
         "cpu": cpu, "cpus": os.cpu_count(), "platform": platform.platform(),
         "python": platform.python_version(), "git_commit": commit,
