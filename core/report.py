@@ -301,3 +301,48 @@ def html_report(records: dict[str, dict], title: str = "MPC Lab report") -> str:
         "plots (rad/s in the data).</p>"
         + t3 + "".join(sections) + "".join(parts) + "</body></html>"
     )
+
+
+class RunRecordError(ValueError):
+    """A run record file that cannot be loaded; the message names the field."""
+
+
+def load_run_record(text: str | bytes) -> dict:
+    """Parse and check a JSON run record (for replay): every per-sample array present, of
+    one length N, finite where it must be. Raises :class:`RunRecordError` naming the field."""
+    try:
+        rec = json.loads(text)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise RunRecordError(f"not JSON: {exc}") from None
+    if not isinstance(rec, dict):
+        raise RunRecordError("a run record is a JSON object")
+    if rec.get("schema") != SCHEMA:
+        raise RunRecordError(f"schema: expected {SCHEMA!r}, got {rec.get('schema')!r}")
+    t = rec.get("t")
+    if not isinstance(t, list) or not t:
+        raise RunRecordError("t: expected a non-empty list of times [s]")
+    n = len(t)
+    for key, width in (("q", 6), ("qd", 6), ("u", 6), ("y", 6)):
+        value = rec.get(key)
+        try:
+            arr = np.asarray(value, dtype=float)
+        except (TypeError, ValueError):
+            raise RunRecordError(f"{key}: expected [N][{width}] numbers") from None
+        if arr.shape != (n, width):
+            raise RunRecordError(f"{key}: expected shape [{n}][{width}], got {list(arr.shape)}")
+        if not np.isfinite(arr).all():
+            raise RunRecordError(f"{key}: non-finite values")
+    target = rec.get("target")
+    try:
+        target_arr = np.asarray(target, dtype=float)
+    except (TypeError, ValueError):
+        raise RunRecordError("target: expected 6 numbers") from None
+    if target_arr.shape != (6,) or not np.isfinite(target_arr).all():
+        raise RunRecordError("target: expected 6 finite numbers (m, rad)")
+    times = np.asarray(t, dtype=float)
+    if not np.isfinite(times).all() or np.any(np.diff(times) <= 0):
+        raise RunRecordError("t: times must be finite and increasing")
+    for key in ("solve_time_s", "status"):
+        if key in rec and (not isinstance(rec[key], list) or len(rec[key]) != n):
+            raise RunRecordError(f"{key}: expected {n} values")
+    return rec

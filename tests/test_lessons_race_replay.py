@@ -1,0 +1,76 @@
+"""Lessons say what the simulator does; the race keeps its lanes in lockstep; run records
+load back for replay, and bad files are refused with the field named."""
+
+import json
+
+import numpy as np
+import pytest
+
+from core.lessons import LESSONS, run_lesson
+from core.race import Race
+from core.report import RunRecordError, load_run_record, make_run_record, to_json
+from core.simulation import Simulation, SimulationConfig
+
+
+def test_there_are_at_least_six_lessons_with_text_and_a_question():
+    assert len(LESSONS) >= 6
+    ids = [lesson.id for lesson in LESSONS]
+    assert len(set(ids)) == len(ids)
+    for lesson in LESSONS:
+        assert len(lesson.text) > 80 and lesson.question.endswith("?")
+        assert len(lesson.variants) >= 2
+        json.dumps(lesson.to_dict())
+
+
+@pytest.mark.parametrize("lesson", LESSONS, ids=lambda lesson: lesson.id)
+def test_every_lesson_shows_what_it_claims(lesson):
+    records = run_lesson(lesson)
+    for rec in records.values():
+        assert rec["summary"]["mv_bounds_respected"] and rec["summary"]["rate_bounds_respected"]
+    ok, message = lesson.check(records)
+    assert ok, message
+
+
+def test_race_lanes_share_the_target_and_stay_in_lockstep():
+    race = Race(SimulationConfig(plant="ideal"))
+    race.run(0.5)
+    target = race.target + np.array([0.02, 0.0, 0.0, 0.0, 0.0, 0.0])
+    race.set_target(target)
+    race.run(0.5)
+    assert set(race.lanes) == {"lmpc", "ampc", "nmpc"}
+    for name, sim in race.lanes.items():
+        assert sim.config.controller == name
+        assert len(sim.recorder) == 100
+        np.testing.assert_allclose(sim.target, target)
+    rows = race.table()
+    assert rows[0]["parameter"].startswith("Solution total time")
+    assert {"lmpc", "ampc", "nmpc"} <= set(rows[0])
+
+
+def test_a_run_record_round_trips_for_replay():
+    sim = Simulation(SimulationConfig(plant="ideal"))
+    sim.run(0.3)
+    rec = load_run_record(to_json(make_run_record(sim)))
+    assert len(rec["t"]) == 30 and len(rec["q"][0]) == 6
+
+
+@pytest.mark.parametrize("mutate,field", [
+    (lambda r: r.pop("q"), "q"),
+    (lambda r: r.__setitem__("u", r["u"][:-1]), "u"),
+    (lambda r: r.__setitem__("schema", "other/1"), "schema"),
+    (lambda r: r.__setitem__("target", [0, 0, 0]), "target"),
+    (lambda r: r.__setitem__("t", list(reversed(r["t"]))), "t"),
+    (lambda r: r["y"][3].__setitem__(2, "abc"), "y"),
+])
+def test_a_bad_run_record_is_refused_naming_the_field(mutate, field):
+    sim = Simulation(SimulationConfig(plant="ideal"))
+    sim.run(0.1)
+    rec = json.loads(to_json(make_run_record(sim)))
+    mutate(rec)
+    with pytest.raises(RunRecordError, match=f"^{field}"):
+        load_run_record(json.dumps(rec))
+
+
+def test_not_json_is_refused():
+    with pytest.raises(RunRecordError, match="not JSON"):
+        load_run_record("{nope")
