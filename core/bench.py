@@ -6,7 +6,7 @@ Every *variant* (controller x method x QP back end) runs the closed loop of
 :class:`core.simulation.Simulation` on every *scenario* (below) with each plant
 (``dynamic``: rigid-body dynamics + joint-speed PID at 1 kHz; ``ideal``: the joints follow the
 commands exactly). One run = ``steps`` control periods of T = 0.01 s (full: 300 steps = 3 s
-simulated per run; ``--quick``: the standard scenario only, 200 steps, IPOPT 60).
+simulated per run; ``--quick``: the standard scenario only, 200 steps, IPOPT 50).
 
 * **step time** (median, p99, max): ``StepRecord.solve_time_s``, the wall time
   (``time.perf_counter``) of the whole ``controller.step``: linearisation (Jacobian / CasADi
@@ -25,10 +25,11 @@ simulated per run; ``--quick``: the standard scenario only, 200 steps, IPOPT 60)
   --memory-worker KEY``) that imports the stack, then resets the kernel's peak-RSS mark
   (``/proc/self/clear_refs``), builds the variant and runs it (standard scenario, ideal
   plant), and reads the peak (``VmHWM``; falls back to ``resource.getrusage().ru_maxrss``
-  where the reset is not available). Shown as ``peak MB (+growth)``: growth = that peak
-  minus the resident set (``VmRSS``) just before the build, i.e. what the controller and its
-  solver cost, C side included. tracemalloc is not used: it does not see the mallocs inside
-  CasADi / IPOPT / DAQP / OSQP.
+  where the reset is not available, with no growth: Linux keeps the parent's mark across
+  exec, so the bare ru_maxrss of a worker can be the bench process's own peak). Shown as
+  ``peak MB (+growth)``: growth = that peak minus the resident set (``VmRSS``) just before
+  the build, i.e. what the controller and its solver cost, C side included. tracemalloc is
+  not used: it does not see the mallocs inside CasADi / IPOPT / DAQP / OSQP.
 * **targets** (the project's aims on this 2-core machine; reported, never enforced here):
   median LMPC <= 15 us, AMPC <= 40 us, NMPC RTI <= 40 us, NMPC converged (``sqp`` and
   ``ipopt``) <= 300 us, p99 of every variant < 1 ms, and ours >= 100x faster than do-mpc.
@@ -569,12 +570,13 @@ def _memory_worker(key: str, steps: int, out: Path) -> None:
             for _ in range(steps):
                 sim.step()
     hwm = _proc_status_kb("VmHWM") if reset else None
-    maxrss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
+    # KiB on Linux. Only a fallback: a child keeps its parent's mark across exec, so in a
+    # worker started by a large bench process ru_maxrss reports the parent's peak.
+    maxrss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     peak = hwm if hwm is not None else maxrss
     out.write_text(json.dumps({
         "peak_rss_mb": peak / 1024.0,
         "growth_mb": None if (before is None or hwm is None) else max(hwm - before, 0) / 1024.0,
-        "process_maxrss_mb": maxrss / 1024.0,
         "steps": steps,
         "method": ("VmHWM after resetting it (/proc/self/clear_refs) just before the build; "
                    "growth = that peak - VmRSS before the build" if hwm is not None else
