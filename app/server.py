@@ -34,6 +34,17 @@ def plotly_js_path() -> Path:
     return Path(plotly.__file__).resolve().parent / "package_data" / "plotly.min.js"
 
 
+def swagger_assets() -> Path | None:
+    """Swagger UI's files from the swagger-ui-bundle package, for /docs offline; None when
+    that package is missing (then /docs is FastAPI's default, which loads them from a CDN)."""
+    try:
+        import swagger_ui_bundle
+    except ImportError:
+        return None
+    path = Path(swagger_ui_bundle.swagger_ui_path)
+    return path if (path / "swagger-ui-bundle.js").exists() else None
+
+
 def is_loopback(host: str) -> bool:
     if host == "localhost":
         return True
@@ -109,7 +120,10 @@ def create_app(session: LiveSession | None = None, host: str = "127.0.0.1",
         finally:
             ctx.stop()
 
+    assets = swagger_assets()
     app = FastAPI(
+        docs_url=None if assets else "/docs",
+        redoc_url=None,
         title="MPC Lab",
         description="A live ABB IRB120 arm under Linear, Adaptive and Nonlinear MPC over "
                     "joint-speed PID loops. SI units inside; degrees at the edges, as every "
@@ -135,6 +149,19 @@ def create_app(session: LiveSession | None = None, host: str = "127.0.0.1",
     @app.get("/index.html", include_in_schema=False)
     def index_html():
         return RedirectResponse("/")
+
+    if assets is not None:
+        from fastapi.openapi.docs import get_swagger_ui_html
+
+        app.mount("/docs-assets", StaticFiles(directory=assets), name="docs-assets")
+
+        @app.get("/docs", include_in_schema=False)
+        def docs():
+            return get_swagger_ui_html(
+                openapi_url=app.openapi_url, title="MPC Lab API",
+                swagger_js_url="/docs-assets/swagger-ui-bundle.js",
+                swagger_css_url="/docs-assets/swagger-ui.css",
+                swagger_favicon_url="/docs-assets/favicon-32x32.png")
 
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
     return app

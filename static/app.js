@@ -276,13 +276,20 @@ const PLOT_CONFIG = { displaylogo: false, responsive: true, modeBarButtonsToRemo
 // Live plots are static (no hover or zoom layers): a redraw costs about half as much. The
 // comparison plot and the exported report stay interactive.
 const LIVE_CONFIG = { staticPlot: true, responsive: true };
+// Titles and legends are HTML beside the plots (see index.html): Plotly then redraws less
+// on every update.
 function baseLayout(title, ytitle, extra = {}) {
   return Object.assign({
-    title: { text: title, font: { size: 15 } }, margin: { l: 55, r: 10, t: 32, b: 36 },
+    margin: { l: 55, r: 10, t: 8, b: 36 }, showlegend: false,
     xaxis: { title: { text: "t [s]" } }, yaxis: { title: { text: ytitle } },
-    legend: { orientation: "h", y: -0.22, font: { size: 11 } }, uirevision: "keep",
-    paper_bgcolor: "#fff", plot_bgcolor: "#fafbfc",
+    uirevision: "keep", paper_bgcolor: "#fff", plot_bgcolor: "#fafbfc",
   }, extra);
+}
+function drawLegend(id, traces) {
+  const box = document.querySelector(`.legend[data-for="${id}"]`);
+  if (!box) return;
+  box.innerHTML = traces.filter((t) => t.line.dash !== "dash").map((t) =>
+    `<span style="color:${t.line.color}"><i style="background:${t.line.color}"></i></span>${t.name}`).join(" ");
 }
 function line(name, color, dash = "solid", width = 2) {
   return { x: [], y: [], name, mode: "lines", type: "scatter", line: { color, dash, width } };
@@ -291,19 +298,22 @@ function initPlots() {
   const pos = [];
   ["x", "y", "z"].forEach((c, i) => pos.push(line(`${c}`, COLORS[i])));
   ["x", "y", "z"].forEach((c, i) => pos.push(line(`${c} target`, COLORS[i], "dash", 1.5)));
+  drawLegend("plot-position", pos);
   Plotly.newPlot("plot-position", pos, baseLayout("tool0 position against the target", "[m]"), LIVE_CONFIG);
   const ori = [];
   ["roll", "pitch", "yaw"].forEach((c, i) => ori.push(line(c, COLORS[i + 3])));
   ["roll", "pitch", "yaw"].forEach((c, i) => ori.push(line(`${c} target`, COLORS[i + 3], "dash", 1.5)));
+  drawLegend("plot-orientation", ori);
   Plotly.newPlot("plot-orientation", ori, baseLayout("tool0 orientation against the target (within ±180° of it)", "[deg]"), LIVE_CONFIG);
   const sp = [1, 2, 3, 4, 5, 6].map((j) => line(`joint ${j}`, COLORS[j - 1], "solid", 1.6));
+  drawLegend("plot-speeds", sp);
   Plotly.newPlot("plot-speeds", sp, baseLayout("joint-speed commands against their limits (dashed)", "[deg/s]"), LIVE_CONFIG);
   const cost = COST_TERMS.map((k, i) => line(k, COLORS[i], "solid", 1.6));
+  drawLegend("plot-cost", cost);
   Plotly.newPlot("plot-cost", cost, baseLayout("cost terms of the applied plan", "[-]", { yaxis: { title: { text: "[-]" }, type: "log" } }), LIVE_CONFIG);
   const solve = [line("controller time per step", "#444", "solid", 1.4)];
   Plotly.newPlot("plot-solve", solve, baseLayout("controller time per step against the 10 ms deadline", "[ms]", {
     shapes: [{ type: "line", xref: "paper", x0: 0, x1: 1, y0: 10, y1: 10, line: { color: "#b3261e", dash: "dash", width: 1.5 } }],
-    annotations: [{ xref: "paper", x: 1, y: 10, xanchor: "right", yanchor: "bottom", text: "10 ms deadline", showarrow: false, font: { color: "#b3261e", size: 11 } }],
     yaxis: { title: { text: "[ms]" }, rangemode: "tozero" },
   }), LIVE_CONFIG);
   plotsReady = true;

@@ -113,7 +113,7 @@ def _start_server(tmp_dir: Path) -> tuple[subprocess.Popen, LiveServer]:
         cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env,
     )
     server = LiveServer(port, viser_port, log_path)
-    deadline = time.monotonic() + 90
+    deadline = time.monotonic() + 300  # a fresh cache compiles the controller's C first
     while True:
         if proc.poll() is not None:
             raise RuntimeError(f"server exited ({proc.returncode}):\n{server.log_text()}")
