@@ -73,8 +73,10 @@ median / our ``nmpc-rti/daqp`` median on the same loop (standard scenario, ideal
 Differences, all in do-mpc's favour or neutral:
 
 * do-mpc has no control horizon: its 5 moves are all free (30 variables); ours block after
-  m = 3 (18 + 1 slack). The bench also times our RTI with m = 5 (``nmpc-rti-m5/daqp``, same
-  30 free moves) on the same loop and prints that ratio too.
+  m = 3 (18 + 1 slack). The bench also times ``nmpc-rti-m5/daqp`` on the same loop and
+  prints that ratio too: our RTI with m = 5 (the same 30 free moves) and, where
+  ``MPCConfig`` has ``orientation_error``, ``"rpy"`` (wrapped roll/pitch/yaw errors, do-mpc's
+  cost here, where our default may track the rotation vector instead).
 * do-mpc's problem has the MV bounds only: ours also has the hard MV-rate bounds and the
   soft output bounds with a slack (do-mpc cannot bound u(k) - u(k-1) without an extra
   state, which would change the model the brief fixes).
@@ -84,6 +86,10 @@ Differences, all in do-mpc's favour or neutral:
   solution, output suppressed; our ``nmpc-ipopt`` uses tol 1e-10 and a 50 ms wall-time limit.
 * ``store_full_solution = False`` and ``store_lagr_multiplier = False`` (less bookkeeping
   inside ``make_step``).
+
+That it is the same problem is tested (``tests/test_bench.py``): with m = 5, rpy errors and
+the rate and output bounds relaxed, our ``nmpc-ipopt`` and do-mpc return the same first
+move to 1e-5 rad/s.
 
 Noise
 =====
@@ -120,7 +126,7 @@ import tempfile
 import time
 import warnings
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from importlib import metadata
 from pathlib import Path
 
@@ -239,9 +245,24 @@ def _variants() -> tuple[Variant, ...]:
 
 VARIANTS = _variants()
 VARIANT_BY_KEY = {v.key: v for v in VARIANTS}
-#: Our RTI with control horizon 5: the same 30 free moves as do-mpc (comparison only).
+
+
+def _has_config_field(name: str) -> bool:
+    return name in {f.name for f in fields(MPCConfig)}
+
+
+def dompc_shaped_overrides() -> dict:
+    """MPCConfig overrides that give our NMPC do-mpc's problem shape here: all 5 moves free
+    (control horizon = prediction horizon) and wrapped rpy angle errors."""
+    kw = {"control_horizon": MPCConfig().prediction_horizon}
+    if _has_config_field("orientation_error"):
+        kw["orientation_error"] = "rpy"
+    return kw
+
+
+#: Our RTI in do-mpc's problem shape (comparison only, see the module docstring).
 RTI_M5 = Variant("nmpc-rti-m5/daqp", "nmpc", "nmpc-rti",
-                 {"qp_solver": "daqp", "nmpc_method": "rti", "control_horizon": 5})
+                 {"qp_solver": "daqp", "nmpc_method": "rti", **dompc_shaped_overrides()})
 
 
 # ---------------------------------------------------------------------------- utilities
@@ -733,7 +754,8 @@ def _dompc_section(out: dict, proto: dict, log) -> dict:
     )
     d["differences"] = [
         "do-mpc has no control horizon: 5 free moves (30 variables); ours blocks after m=3 "
-        "(18 + slack); nmpc-rti-m5/daqp is ours with m=5",
+        "(18 + slack); nmpc-rti-m5/daqp is ours with m=5 (and rpy angle errors where "
+        "MPCConfig has orientation_error)",
         "do-mpc problem has MV bounds only; ours adds hard MV-rate bounds and soft output "
         "bounds with a slack",
         "IPOPT: do-mpc defaults (tol 1e-8); our nmpc-ipopt: tol 1e-10, 50 ms wall limit",
@@ -856,15 +878,16 @@ def _dompc_lines(d) -> list[str]:
         if key == "nmpc-rti/daqp":
             tail = f"   target >= {TARGET_DOMPC_RATIO:g}x {d['verdict']}"
         elif key == RTI_M5.key:
-            tail = "   (ours with control horizon 5: the same 30 free moves as do-mpc)"
+            tail = "   (ours in do-mpc's shape: 5 free moves" + (
+                ", rpy errors)" if "orientation_error" in RTI_M5.overrides else ")")
         elif key == "nmpc-ipopt":
             tail = "   (ours through IPOPT; our NLP also has rate and output bounds)"
         out.append(f"  ratio do-mpc / {key:<16} = {ratio:8.1f}x  (ours {_t(med)} on the same "
                    f"loop){tail}")
     out.append("  differences: do-mpc's 5 moves are all free (ours: m = 3, blocked); its NLP "
                "has MV bounds only (ours adds")
-    out.append("  MV-rate bounds and soft output bounds); IPOPT at do-mpc's defaults "
-               "(core/bench.py docstring)")
+    out.append("  MV-rate bounds and soft output bounds); its angle errors are wrapped rpy; "
+               "IPOPT at do-mpc's defaults (core/bench.py docstring)")
     return out
 
 

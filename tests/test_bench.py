@@ -111,3 +111,29 @@ def test_dompc_uses_the_project_chain():
         want = robot.pose(qv)
         assert np.allclose(got[:3], want[:3], atol=1e-9)
         assert np.allclose(np.cos(got[3:] - want[3:]), 1.0, atol=1e-9)
+
+
+def test_dompc_solves_the_same_problem_as_our_nlp():
+    """With do-mpc's problem shape (5 free moves, rpy errors) and the bounds do-mpc does not
+    have relaxed (MV rate, soft outputs), our NLP through IPOPT and do-mpc agree."""
+    pytest.importorskip("do_mpc")
+    from core.controllers import MPCConfig, make_controller
+
+    robot = bench.Robot()
+    q0 = np.radians(bench.STANDARD_START_DEG)
+    target = np.asarray(bench.STANDARD_TARGET)
+    wide = (np.pi,) * 3
+    cfg = MPCConfig(nmpc_method="ipopt", mv_rate_max=(100.0,) * 6,
+                    output_min=(-5.0,) * 3 + tuple(-v for v in wide),
+                    output_max=(5.0,) * 3 + wide, solve_time_limit_s=5.0,
+                    **bench.dompc_shaped_overrides())
+    ours = make_controller("nmpc", robot, cfg)
+    ours.reset(q0)
+    u_ours, record = ours.step(q0, target)
+    assert record.ok, record.status
+    mpc = bench.build_dompc(target, MPCConfig(), robot)
+    mpc.x0 = q0.reshape(6, 1)
+    mpc.set_initial_guess()
+    with bench.quiet_stdout():
+        u_dompc = np.asarray(mpc.make_step(q0.reshape(6, 1))).ravel()
+    assert np.max(np.abs(u_ours - u_dompc)) < 1e-5, (u_ours, u_dompc)
