@@ -6,6 +6,8 @@ chain is never retyped; tests check it against Pinocchio at random joint angles.
 
 from __future__ import annotations
 
+import math
+
 import casadi as ca
 import numpy as np
 
@@ -51,10 +53,11 @@ def tool_pose_expression(model: RobotModel, q: ca.SX) -> ca.SX:
     return ca.vertcat(p, rpy_expression(R))
 
 
-def analytic_jacobian_expression(model: RobotModel, q: ca.SX, damping: float | ca.SX = 1e-3):
-    """Symbolic (pose (6,), J (6, 6)): the same damped analytic Jacobian as
-    :meth:`core.robot.Robot.analytic_jacobian`, blockdiag(I, E(rpy)^+) @ J_geometric, finite
-    at the rpy singularity."""
+def kinematics_expression(model: RobotModel, q: ca.SX, damping: float | ca.SX = 1e-3) -> dict:
+    """Symbolic kinematics of tool0 at q: ``p`` (3,), ``R`` (3, 3), ``rpy`` (3,), the
+    geometric Jacobian ``Jg`` (6, 6) (v; omega in the base frame) and the damped analytic
+    Jacobian ``Ja`` (6, 6) = blockdiag(I, E(rpy)^+) Jg, the same as
+    :meth:`core.robot.Robot.analytic_jacobian` (finite at the rpy singularity)."""
     R, p = tool_transform_expression(model, q)
     rpy = rpy_expression(R)
     Jp = ca.jacobian(p, q)
@@ -71,7 +74,50 @@ def analytic_jacobian_expression(model: RobotModel, q: ca.SX, damping: float | c
     )
     lam2 = damping**2 * ca.fmax(0, 1 - ca.fabs(cp) / 1e-2) + 1e-12
     E_pinv = ca.inv(E.T @ E + lam2 * ca.SX.eye(3)) @ E.T
-    return ca.vertcat(p, rpy), ca.vertcat(Jp, E_pinv @ Jw)
+    return {"p": p, "R": R, "rpy": rpy, "Jg": ca.vertcat(Jp, Jw),
+            "Ja": ca.vertcat(Jp, E_pinv @ Jw)}
+
+
+def analytic_jacobian_expression(model: RobotModel, q: ca.SX, damping: float | ca.SX = 1e-3):
+    """Symbolic (pose (6,), Ja (6, 6)); see :func:`kinematics_expression`."""
+    k = kinematics_expression(model, q, damping)
+    return ca.vertcat(k["p"], k["rpy"]), k["Ja"]
+
+
+def rpy_to_matrix_expression(rpy) -> ca.SX:
+    """R = Rz(yaw) Ry(pitch) Rx(roll)."""
+    return _rot("z", rpy[2]) @ _rot("y", rpy[1]) @ _rot("x", rpy[0])
+
+
+def log3_expression(R) -> ca.SX:
+    """The rotation vector (3,) of R (axis * angle, angle in [0, pi]), smooth at 0 and
+    well defined near pi (where the axis comes from the largest diagonal of (R + I) / 2)."""
+    cos_t = ca.fmin(ca.fmax((R[0, 0] + R[1, 1] + R[2, 2] - 1) / 2, -1.0), 1.0)
+    theta = ca.acos(cos_t)
+    w = ca.vertcat(R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]) / 2  # sin(t) a
+    small = theta < 1e-4
+    factor = ca.if_else(small, 1 + theta**2 / 6, theta / ca.sin(ca.fmax(theta, 1e-12)))
+    regular = factor * w
+    # near pi: a a^T = (R + I) / 2 on the axis; take the column of the largest diagonal
+    B = (R + ca.SX.eye(3)) / 2
+    d0, d1, d2 = B[0, 0], B[1, 1], B[2, 2]
+    col = ca.if_else(ca.logic_and(d0 >= d1, d0 >= d2), B[:, 0],
+                     ca.if_else(d1 >= d2, B[:, 1], B[:, 2]))
+    axis = col / ca.sqrt(ca.fmax(ca.sumsqr(col), 1e-24))
+    axis = ca.if_else(ca.dot(axis, w) < 0, -axis, axis)
+    return ca.if_else(theta > math.pi - 1e-3, theta * axis, regular)
+
+
+def exp3_expression(w) -> ca.SX:
+    """Rodrigues: the rotation matrix of the rotation vector w (3,)."""
+    theta2 = ca.sumsqr(w)
+    theta = ca.sqrt(theta2 + 1e-30)
+    K = ca.vertcat(ca.horzcat(0, -w[2], w[1]), ca.horzcat(w[2], 0, -w[0]),
+                   ca.horzcat(-w[1], w[0], 0))
+    small = theta2 < 1e-10
+    a = ca.if_else(small, 1 - theta2 / 6, ca.sin(theta) / theta)
+    b = ca.if_else(small, 0.5 - theta2 / 24, (1 - ca.cos(theta)) / theta2)
+    return ca.SX.eye(3) + a * K + b * (K @ K)
 
 
 def pose_functions(model: RobotModel) -> tuple[ca.Function, ca.Function]:

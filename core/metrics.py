@@ -11,6 +11,9 @@ target r, with ``e(t) = r - y(t)`` (angles wrapped into (-180, 180] deg) and the
 * settling time (2 %): from t0 until |e| stays within 2 % of |s|, s;
 * final error |e(t_end)| in mm or deg.
 
+Besides the channels, ``orientation`` gives the angle between the tool's and the target's
+orientation (final, RMSE; deg), which does not depend on the rpy representation.
+
 A channel whose step is below 1 cm (positions) or 1 deg (angles) reports the metrics that
 are relative to the step (rise, overshoot, accuracy, settling) as ``None``: not applicable.
 """
@@ -108,6 +111,31 @@ def channel_metrics(t, output, target, is_angle: bool) -> dict:
     return out
 
 
+def _rpy_matrices(rpy: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) R = Rz(yaw) Ry(pitch) Rx(roll) of (N, 3) URDF roll, pitch, yaw."""
+    r, p, y = rpy[:, 0], rpy[:, 1], rpy[:, 2]
+    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    return np.stack([
+        np.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], axis=-1),
+        np.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], axis=-1),
+        np.stack([-sp, cp * sr, cp * cr], axis=-1),
+    ], axis=-2)
+
+
+def orientation_metrics(rpy, target_rpy) -> dict:
+    """The angle between the tool's orientation and the target's, free of the rpy
+    representation (which is ambiguous at pitch = +-90 deg): final and RMSE, deg."""
+    rpy = np.asarray(rpy, float).reshape(-1, 3)
+    target = np.broadcast_to(np.asarray(target_rpy, float), rpy.shape)
+    if len(rpy) == 0:
+        return {"final_error_deg": 0.0, "rmse_deg": 0.0, "initial_error_deg": 0.0}
+    rel = np.einsum("nji,njk->nik", _rpy_matrices(target), _rpy_matrices(rpy))
+    cos_angle = np.clip((np.trace(rel, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+    angle = np.degrees(np.arccos(cos_angle))
+    return {"final_error_deg": float(angle[-1]), "rmse_deg": float(np.sqrt(np.mean(angle**2))),
+            "initial_error_deg": float(angle[0])}
+
+
 def solve_time_summary(solve_time_s, sample_time_s: float) -> dict:
     st = np.asarray(solve_time_s, float)
     if len(st) == 0:
@@ -138,9 +166,11 @@ def run_metrics(t, y, target, solve_time_s, sample_time_s: float, *, ok=None, fa
     for j, name in enumerate(CHANNELS):
         channels[name] = channel_metrics(t, y[:, j], target[:, j], is_angle=j >= 3)
     st = np.asarray(solve_time_s, float)[start:]
+    orientation = orientation_metrics(y[:, 3:], target[:, 3:])
     out = {
         "move_start_s": float(t[0]) if len(t) else 0.0,
         "channels": channels,
+        "orientation": orientation,
         "solve_time": solve_time_summary(st, sample_time_s),
     }
     if ok is not None:
@@ -160,9 +190,13 @@ def run_metrics(t, y, target, solve_time_s, sample_time_s: float, *, ok=None, fa
         for s in status[start:]:
             counts[s] = counts.get(s, 0) + 1
         out["status_counts"] = counts
-    settled = [c["settling_time_s"] is not None for c in channels.values() if c["applicable"]]
-    out["completed"] = bool(all(settled)) and all(
-        (c.get("final_error_mm", 0.0) < 1.0) and (c.get("final_error_deg", 0.0) < 0.1)
-        for c in channels.values()
+    # completed: every position channel with a step settled, within 1 mm at the end, and
+    # the orientation within 0.1 deg (as a rotation angle: rpy channels can disagree with the
+    # rotation near pitch = +-90 deg)
+    positions = [channels[c] for c in ("x", "y", "z")]
+    out["completed"] = bool(
+        all(c["settling_time_s"] is not None for c in positions if c["applicable"])
+        and all(c["final_error_mm"] < 1.0 for c in positions)
+        and orientation["final_error_deg"] < 0.1
     )
     return out

@@ -46,6 +46,22 @@ def pose_error(target, pose):
     return err
 
 
+def rpy_matrix(rpy) -> np.ndarray:
+    """R = Rz(yaw) Ry(pitch) Rx(roll) (3, 3) of URDF roll, pitch, yaw [rad]."""
+    return pin.rpy.rpyToMatrix(*np.asarray(rpy, dtype=float))
+
+
+def rotation_error(target_rpy, R) -> np.ndarray:
+    """The rotation vector (3,) [rad] log(R_target R^T) in the base frame: the rotation still
+    to go from R to the target, free of the rpy singularity."""
+    return np.asarray(pin.log3(rpy_matrix(target_rpy) @ np.asarray(R, float).T))
+
+
+def rotation_angle(target_rpy, R) -> float:
+    """The angle [rad] between the target orientation and R."""
+    return float(np.linalg.norm(rotation_error(target_rpy, R)))
+
+
 def rpy_rate_matrix(rpy):
     """E(rpy) (3, 3) with ``omega = E @ d(rpy)/dt`` for ``R = Rz(yaw) Ry(pitch) Rx(roll)``.
 

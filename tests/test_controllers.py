@@ -9,7 +9,7 @@ from scipy.optimize import least_squares
 
 from core.controllers import REGISTRY, MPCConfig, make_controller
 from core.report import make_run_record
-from core.robot import Robot, pose_error, wrap_angle
+from core.robot import Robot, pose_error, rotation_error, wrap_angle
 from core.simulation import STANDARD_TARGET, Simulation, SimulationConfig
 
 ROBOT = Robot()
@@ -53,16 +53,25 @@ def _closed_form(B, error, u_prev, cfg):
     return z
 
 
+def _model(q, target, orientation):
+    """(Jacobian, tracking error) of the output coordinates, written from Pinocchio."""
+    if orientation == "rpy":
+        return ROBOT.analytic_jacobian(q), pose_error(target, ROBOT.pose(q))
+    T = ROBOT.tool_transform(q)
+    err = np.concatenate([target[:3] - T.translation, rotation_error(target[3:], T.rotation)])
+    return ROBOT.geometric_jacobian(q), err
+
+
+@pytest.mark.parametrize("orientation", ["log", "rpy"])
 @pytest.mark.parametrize("solver", ["daqp", "osqp"])
 @pytest.mark.parametrize("name", ["lmpc", "ampc"])
-def test_unconstrained_linear_mpc_equals_least_squares(name, solver):
-    cfg = MPCConfig(qp_solver=solver, **UNCONSTRAINED)
+def test_unconstrained_linear_mpc_equals_least_squares(name, solver, orientation):
+    cfg = MPCConfig(qp_solver=solver, orientation_error=orientation, **UNCONSTRAINED)
     ctrl = make_controller(name, ROBOT, cfg)
     u_prev = np.array([0.1, -0.2, 0.05, 0.0, 0.3, -0.1])
     ctrl.reset(Q_TEST, u_prev)
     u, rec = ctrl.step(Q_TEST, TARGET_NEAR)
-    z = _closed_form(ROBOT.analytic_jacobian(Q_TEST), pose_error(TARGET_NEAR, ROBOT.pose(Q_TEST)),
-                     u_prev, cfg)
+    z = _closed_form(*_model(Q_TEST, TARGET_NEAR, orientation), u_prev, cfg)
     tol = 1e-8 if solver == "daqp" else 1e-4
     np.testing.assert_allclose(u, z[:6], atol=tol, rtol=0)
     assert rec.ok and rec.status == "solved"
@@ -74,11 +83,16 @@ def test_linear_mpc_keeps_its_linearisation_point():
     q_far = Q_TEST + np.radians([20, -10, 15, 0, -20, 10])
     ctrl.reset(Q_TEST)
     u, _ = ctrl.step(q_far, TARGET_NEAR)
-    e = pose_error(TARGET_NEAR, ROBOT.pose(q_far))
-    z_lin = _closed_form(ROBOT.analytic_jacobian(Q_TEST), e, np.zeros(6), cfg)
-    z_adapt = _closed_form(ROBOT.analytic_jacobian(q_far), e, np.zeros(6), cfg)
+    J_far, e = _model(q_far, TARGET_NEAR, "log")
+    z_lin = _closed_form(_model(Q_TEST, TARGET_NEAR, "log")[0], e, np.zeros(6), cfg)
+    z_adapt = _closed_form(J_far, e, np.zeros(6), cfg)
     np.testing.assert_allclose(u, z_lin[:6], atol=1e-8)
     assert np.max(np.abs(z_lin[:6] - z_adapt[:6])) > 1e-3
+
+
+def _error(q, target, orientation):
+    return _model(q, target, orientation)[1] if orientation == "log" else pose_error(
+        target, ROBOT.pose(q))
 
 
 def _nlp_residual(U_flat, q0, target, u_prev, cfg):
@@ -88,17 +102,19 @@ def _nlp_residual(U_flat, q0, target, u_prev, cfg):
     for i in range(p):
         u = U[min(i, m - 1)]
         q = q + T * u
-        res.append(np.asarray(cfg.output_weights) * pose_error(target, ROBOT.pose(q)))
+        res.append(np.asarray(cfg.output_weights) * _error(q, target, cfg.orientation_error))
         res.append(np.asarray(cfg.mv_weights) * u)
     for i in range(m):
         res.append(np.asarray(cfg.mv_rate_weights) * (U[i] - (u_prev if i == 0 else U[i - 1])))
     return np.concatenate(res)
 
 
+@pytest.mark.parametrize("orientation", ["log", "rpy"])
 @pytest.mark.parametrize("method", ["sqp", "ipopt"])
-def test_converged_nmpc_equals_an_independent_nonlinear_least_squares(method):
+def test_converged_nmpc_equals_an_independent_nonlinear_least_squares(method, orientation):
     """Far from the target, so the FK's curvature matters over the horizon."""
-    cfg = MPCConfig(nmpc_method=method, **UNCONSTRAINED, solve_time_limit_s=5.0)
+    cfg = MPCConfig(nmpc_method=method, orientation_error=orientation, **UNCONSTRAINED,
+                    solve_time_limit_s=5.0)
     ctrl = make_controller("nmpc", ROBOT, cfg)
     target = ROBOT.pose(Q_TEST) + np.array([0.3, -0.25, 0.2, 0.8, -0.6, 0.9])
     target[3:] = wrap_angle(target[3:])
@@ -262,11 +278,12 @@ def test_rate_bound_readings():
     np.testing.assert_allclose(per_s2, np.radians(10) * 0.01)
 
 
+@pytest.mark.parametrize("orientation", ["log", "rpy"])
 @pytest.mark.parametrize("name", list(REGISTRY))
-def test_compiled_qp_builder_equals_the_numpy_reference(name):
+def test_compiled_qp_builder_equals_the_numpy_reference(name, orientation):
     """Two implementations of the same QP: the compiled CasADi builder (what runs) and the
     numpy/Pinocchio one (written from the equations, kron-structured)."""
-    ctrl = make_controller(name, ROBOT, MPCConfig())
+    ctrl = make_controller(name, ROBOT, MPCConfig(orientation_error=orientation))
     ctrl.reset(Q_TEST, np.radians([3, -2, 1, 4, -5, 2]))
     rng = np.random.default_rng(7)
     for _ in range(5):

@@ -97,3 +97,14 @@ def test_run_metrics_measures_from_the_given_start():
     assert m["move_start_s"] == pytest.approx(2.0)
     assert m["channels"]["x"]["rise_time_s"] == pytest.approx(0.2 * math.log(9), abs=0.01)
     assert not m["channels"]["y"]["applicable"]
+
+
+def test_orientation_error_is_the_rotation_angle_whatever_the_rpy():
+    from core.metrics import orientation_metrics
+
+    # the same rotation written two ways at pitch = 90 deg: no error
+    same = orientation_metrics(np.radians([[30.0, 90.0, 30.0]]), np.radians([0.0, 90.0, 0.0]))
+    assert same["final_error_deg"] == pytest.approx(0.0, abs=1e-4)
+    # a pure 10 deg turn about base z
+    turn = orientation_metrics(np.radians([[180.0, 0.0, 170.0]]), np.radians([180.0, 0.0, 180.0]))
+    assert turn["final_error_deg"] == pytest.approx(10.0, abs=1e-9)

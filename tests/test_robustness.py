@@ -118,14 +118,20 @@ def test_a_start_on_the_wrist_singularity_is_left_safely(name):
         assert np.linalg.norm(err[:3]) < 0.01
 
 
+@pytest.mark.parametrize("orientation", ["log", "rpy"])
 @pytest.mark.parametrize("name", list(REGISTRY))
-def test_a_target_at_pitch_90_stays_finite(name):
-    target = np.array([0.45, 0.0, 0.45, 0.0, math.pi / 2, 0.0])  # tool z along base x
-    sim = Simulation(SimulationConfig(controller=name, plant="ideal"), target=target)
+def test_a_target_at_pitch_90_stays_finite(name, orientation):
+    """pitch = 90 deg: the rpy representation is singular (tool z along base x)."""
+    target = np.array([0.45, 0.0, 0.45, 0.0, math.pi / 2, 0.0])
+    cfg = SimulationConfig(controller=name, plant="ideal",
+                           mpc=MPCConfig(orientation_error=orientation))
+    sim = Simulation(cfg, target=target)
     sim.run(3.0)
     rec = make_run_record(sim)
     assert np.isfinite(np.asarray(rec["u"], float)).all()
     assert np.isfinite(np.asarray(rec["y"], float)).all()
+    if orientation == "log" and name != "lmpc":  # the rotation-vector error has no
+        assert rec["metrics"]["completed"], rec["metrics"]  # singularity: it gets there
 
 
 def test_an_unreachable_target_is_approached_and_reported():

@@ -14,4 +14,4 @@ class AdaptiveMPC(LinearModelMPC):
     description = "Adaptive MPC: model re-linearised at the measured joints every sample"
 
     def _reference_jacobian(self, q):
-        return self.robot.analytic_jacobian(q)
+        return self.jacobian(q)

@@ -10,7 +10,7 @@ import numpy as np
 from core.controllers.codegen import N_PARAMS, PARAM_SLICES, Buffered, lin_size, qp_functions
 from core.controllers.config import MPCConfig
 from core.controllers.qp import CondensedQP, QPSolution, make_backend
-from core.robot import Robot, pose_error
+from core.robot import Robot, pose_error, rotation_error
 
 FALLBACK_SHIFTED = "shifted"
 FALLBACK_DECELERATE = "decelerate"
@@ -64,8 +64,10 @@ class MPCController:
                            ("T", [cfg.sample_time_s]), ("damping", [1e-3]),
                            ("qlo", lim.lower), ("qhi", lim.upper), ("brake", qp.brake)):
             self.params[PARAM_SLICES[key]] = value
+        self.orientation = cfg.orientation_error
         builder, post = qp_functions(robot.model, self.name, p, m,
-                                     tuple(int(c) for c in qp.bounded_channels))
+                                     tuple(int(c) for c in qp.bounded_channels),
+                                     self.orientation)
         self._q = np.zeros(6)
         self._r = np.zeros(6)
         self._u_prev = np.zeros(6)  # the last applied command, rad/s
@@ -83,7 +85,7 @@ class MPCController:
         self._post = Buffered(
             post,
             inputs=[self._z, self._c, self._S, self._e0, self._u_prev, self.params,
-                    self._command],
+                    self._command, self._r],
             outputs=[np.zeros(4), np.zeros((p, 6)), np.zeros(2)],
         )
         assert rows == qp.A.shape[0]
@@ -215,6 +217,23 @@ class MPCController:
         return ref
 
 
+    def jacobian(self, q) -> np.ndarray:
+        """(6, 6) dy/dq of the output coordinates the MPC predicts: the analytic Jacobian
+        for "rpy", the geometric one for "log" (Pinocchio)."""
+        if self.orientation == "rpy":
+            return self.robot.analytic_jacobian(q)
+        return self.robot.geometric_jacobian(q)
+
+    def output_and_error(self, q, target) -> tuple[np.ndarray, np.ndarray]:
+        """(y (6,), target - y (6,)) in the output coordinates the MPC uses (Pinocchio)."""
+        pose = self.robot.pose(q)
+        if self.orientation == "rpy":
+            return pose, pose_error(target, pose)
+        err = np.concatenate([target[:3] - pose[:3],
+                              rotation_error(target[3:], self.robot.tool_transform(q).rotation)])
+        return np.concatenate([pose[:3], -err[3:]]), err
+
+
 class LinearModelMPC(MPCController):
     """MPC on y(k+1) = y(k) + T B u(k) with B a (6, 6) Jacobian; subclasses choose B."""
 
@@ -223,8 +242,7 @@ class LinearModelMPC(MPCController):
 
     def reference_prediction(self, q, target):
         B = self._reference_jacobian(q)
-        y0 = self.robot.pose(q)
+        y0, err = self.output_and_error(q, target)
         p = self.qp.p
-        return (np.tile(y0, p), self.qp.linear_prediction_matrix(B),
-                np.tile(pose_error(target, y0), p))
+        return np.tile(y0, p), self.qp.linear_prediction_matrix(B), np.tile(err, p)
 

@@ -30,11 +30,18 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from core.kinematics_casadi import analytic_jacobian_expression
+from core.kinematics_casadi import (
+    exp3_expression,
+    kinematics_expression,
+    log3_expression,
+    rpy_expression,
+    rpy_to_matrix_expression,
+)
 from core.robot import RobotModel
 
 INF = 1e30
 KINDS = ("lmpc", "ampc", "nmpc")
+ORIENTATIONS = ("rpy", "log")
 
 # params layout: wy(6) wu(6) wdu(6) rho(1) umax(6) dumax(6) ylo(6) yhi(6) T(1) damping(1)
 #                qlo(6) qhi(6) brake(6)
@@ -72,12 +79,19 @@ def lin_size(kind: str, m: int) -> int:
 
 
 def build_qp_function(model: RobotModel, kind: str, p: int, m: int,
-                      bounded: tuple[int, ...]) -> ca.Function:
+                      bounded: tuple[int, ...], orientation: str = "rpy") -> ca.Function:
     """The symbolic QP builder; see the module docstring. Outputs (numpy shapes when read
     through :class:`Buffered`): H (n, n), f (n,), A (rows, n), bu (n + rows,),
-    bl (n + rows,), c (6p,), S (6p, 6m), error0 (6p,)."""
+    bl (n + rows,), c (6p,), S (6p, 6m), error0 (6p,).
+
+    ``orientation``: "rpy" (the paper: the outputs are roll, pitch, yaw and the analytic
+    Jacobian predicts them) or "log" (the orientation error is the rotation vector
+    log(R_target R^T) and the geometric Jacobian predicts it: no representation singularity;
+    the angular entries of c are then minus that error, so c + error0 = 0 there)."""
     if kind not in KINDS:
         raise ValueError(kind)
+    if orientation not in ORIENTATIONS:
+        raise ValueError(orientation)
     n_u = 6 * m
     q = ca.SX.sym("q", 6)
     r = ca.SX.sym("r", 6)
@@ -89,34 +103,42 @@ def build_qp_function(model: RobotModel, kind: str, p: int, m: int,
     block, cumulative, diff = _structure(p, m)
 
     qs = ca.SX.sym("qs", 6)
-    pose_s, jac_s = analytic_jacobian_expression(model, qs, P["damping"])
-    pose_jac = ca.Function("pose_jac", [qs, prm], [pose_s, jac_s])
+    kin = kinematics_expression(model, qs, P["damping"])
+    if orientation == "rpy":
+        err_s = r - ca.vertcat(kin["p"], kin["rpy"])
+        err_s = ca.vertcat(err_s[:3], _wrap(err_s[3:]))
+        jac_s = kin["Ja"]
+    else:
+        rot_err = log3_expression(rpy_to_matrix_expression(r[3:]) @ kin["R"].T)
+        err_s = ca.vertcat(r[:3] - kin["p"], rot_err)
+        jac_s = kin["Jg"]
+    y_s = ca.vertcat(r[:3] - err_s[:3], kin["rpy"] if orientation == "rpy" else -err_s[3:])
+    # per stage: the output coordinates y, the tracking error r - y, the Jacobian dy/dq
+    pose_jac = ca.Function("pose_jac", [qs, r, prm], [y_s, err_s, jac_s])
 
     # stage Jacobians J_i, nominal outputs y_hat_i, affine offsets
     if kind == "nmpc":
         U_bar = ca.reshape(lin, 6, m)
         qbar = q
-        J_st, y_hat = [], []
+        J_st, y_hat, err = [], [], []
         for i in range(p):
             qbar = qbar + T * U_bar[:, min(i, m - 1)]
-            yi, Ji = pose_jac(qbar, prm)
+            yi, ei, Ji = pose_jac(qbar, r, prm)
             J_st.append(Ji)
             y_hat.append(yi)
+            err.append(ei)
     else:
-        y0, J0 = pose_jac(q, prm)
+        y0, e0, J0 = pose_jac(q, r, prm)
         J = ca.reshape(lin, 6, 6) if kind == "lmpc" else J0
         J_st = [J] * p
         y_hat = [y0] * p
+        err = [e0] * p
 
     rows = []
     for i in range(p):
         rows.append(ca.horzcat(*[T * float(cumulative[i, j]) * J_st[i] for j in range(m)]))
     S = ca.vertcat(*rows)  # (6p, 6m)
     y_hat_v = ca.vertcat(*y_hat)
-    err = []
-    for i in range(p):
-        d = r - y_hat[i]
-        err.append(ca.vertcat(d[:3], _wrap(d[3:])))
     err_v = ca.vertcat(*err)
     if kind == "nmpc":
         Su = S @ ca.vec(U_bar)
@@ -194,16 +216,16 @@ def build_qp_function(model: RobotModel, kind: str, p: int, m: int,
 
     # outputs are read column-major: emit transposes where numpy wants (rows, cols)
     outs = [H, f, A.T, bu, bl, c, S.T, error0]
-    name = f"mpclab_qp_{kind}_p{p}_m{m}_b{''.join(map(str, bounded))}"
+    name = f"mpclab_qp_{kind}_{orientation}_p{p}_m{m}_b{''.join(map(str, bounded))}"
     return ca.Function(name, [q, r, u_prev, lin, prm], [ca.densify(o) for o in outs],
                        ["q", "r", "u_prev", "lin", "params"],
                        ["H", "f", "At", "bu", "bl", "c", "St", "error0"])
 
 
-def build_post_function(p: int, m: int) -> ca.Function:
-    """(z, c, S^T, error0, u_prev, params, command) -> (cost terms J_y, J_u, J_du, J_eps (4,),
-    predicted outputs (6p,) with wrapped angles, (MV components at their bound, components
-    at the rate bound) (2,))."""
+def build_post_function(p: int, m: int, orientation: str = "rpy") -> ca.Function:
+    """(z, c, S^T, error0, u_prev, params, command, r) -> (cost terms J_y, J_u, J_du, J_eps
+    (4,), predicted poses (6p,) as x, y, z, roll, pitch, yaw with wrapped angles, (MV
+    components at their bound, components at the rate bound) (2,))."""
     n_u, n = 6 * m, 6 * m + 1
     z = ca.SX.sym("z", n)
     c = ca.SX.sym("c", 6 * p)
@@ -212,6 +234,7 @@ def build_post_function(p: int, m: int) -> ca.Function:
     u_prev = ca.SX.sym("u_prev", 6)
     prm = ca.SX.sym("params", N_PARAMS)
     command = ca.SX.sym("command", 6)
+    r = ca.SX.sym("r", 6)
     P = {k: prm[s] for k, s in PARAM_SLICES.items()}
     block, _, diff = _structure(p, m)
     u = z[:n_u]
@@ -224,12 +247,21 @@ def build_post_function(p: int, m: int) -> ca.Function:
     Jdu = ca.sumsqr(ca.repmat(P["wdu"], m, 1) * du)
     Jeps = P["rho"] * z[n_u] ** 2
     y = c + Su
-    pred = ca.vertcat(*[
-        ca.vertcat(y[6 * i:6 * i + 3], _wrap(y[6 * i + 3:6 * i + 6])) for i in range(p)
-    ])
+    if orientation == "rpy":
+        pred = ca.vertcat(*[
+            ca.vertcat(y[6 * i:6 * i + 3], _wrap(y[6 * i + 3:6 * i + 6])) for i in range(p)
+        ])
+    else:  # predicted rotation exp(-e) R_target from the predicted rotation error e
+        R_t = rpy_to_matrix_expression(r[3:])
+        pred = ca.vertcat(*[
+            ca.vertcat(y[6 * i:6 * i + 3],
+                       rpy_expression(exp3_expression(-e[6 * i + 3:6 * i + 6]) @ R_t))
+            for i in range(p)
+        ])
     at_mv = ca.sum1(ca.fabs(command) >= P["umax"] - 1e-6)
     at_rate = ca.sum1(ca.fabs(command - u_prev) >= P["dumax"] - 1e-6)
-    return ca.Function(f"mpclab_post_p{p}_m{m}", [z, c, St, e0, u_prev, prm, command],
+    return ca.Function(f"mpclab_post_{orientation}_p{p}_m{m}",
+                       [z, c, St, e0, u_prev, prm, command, r],
                        [ca.vertcat(Jy, Ju, Jdu, Jeps), pred, ca.vertcat(at_mv, at_rate)])
 
 
@@ -320,11 +352,12 @@ class Buffered:
 _FUNCTION_CACHE: dict[tuple, tuple[ca.Function, ca.Function]] = {}
 
 
-def qp_functions(model: RobotModel, kind: str, p: int, m: int, bounded: tuple[int, ...]):
-    """(builder, post), compiled and cached per (kind, p, m, bounded channels)."""
-    key = (id(model), kind, p, m, bounded)
+def qp_functions(model: RobotModel, kind: str, p: int, m: int, bounded: tuple[int, ...],
+                 orientation: str = "rpy"):
+    """(builder, post), compiled and cached per (kind, p, m, bounded channels, orientation)."""
+    key = (id(model), kind, p, m, bounded, orientation)
     if key not in _FUNCTION_CACHE:
-        builder = compiled(build_qp_function(model, kind, p, m, bounded))
-        post = compiled(build_post_function(p, m))
+        builder = compiled(build_qp_function(model, kind, p, m, bounded, orientation))
+        post = compiled(build_post_function(p, m, orientation))
         _FUNCTION_CACHE[key] = (builder, post)
     return _FUNCTION_CACHE[key]

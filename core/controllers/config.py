@@ -13,6 +13,7 @@ RATE_PER_INTERVAL = "per_interval"
 RATE_PER_SECOND_SQUARED = "per_s2"
 RATE_BOUND_READINGS = (RATE_PER_INTERVAL, RATE_PER_SECOND_SQUARED)
 QP_SOLVERS = ("daqp", "osqp")
+ORIENTATION_ERRORS = ("log", "rpy")
 NMPC_METHODS = ("rti", "sqp", "ipopt")
 
 
@@ -49,6 +50,12 @@ class MPCConfig:
     #: LMPC linearisation point [rad]; None = the pose at reset (the start pose).
     linearization_q: tuple[float, ...] | None = None
     qp_solver: str = "daqp"
+    #: How the orientation is tracked. "log" (default): the error is the rotation vector
+    #: log(R_target R^T), predicted through the geometric Jacobian: no singularity at
+    #: pitch = +-90 deg. "rpy": the paper's literal outputs roll, pitch, yaw, predicted
+    #: through the analytic Jacobian (eqs. 4-9); singular at pitch = +-90 deg. Output weights
+    #: 4-6 weigh the rotation-vector components (about base x, y, z) or roll, pitch, yaw.
+    orientation_error: str = "log"
     #: NMPC: "rti" (one Gauss-Newton QP per sample), "sqp" (Gauss-Newton QPs iterated to
     #: convergence) or "ipopt" (the full NLP through IPOPT).
     nmpc_method: str = "rti"
@@ -138,6 +145,8 @@ def validate_config(c: MPCConfig) -> list[str]:
         errs.append("ecr: must be a finite number >= 0")
     if c.rate_bound_reading not in RATE_BOUND_READINGS:
         errs.append(f"rate_bound_reading: one of {RATE_BOUND_READINGS}")
+    if c.orientation_error not in ORIENTATION_ERRORS:
+        errs.append(f"orientation_error: one of {ORIENTATION_ERRORS}")
     if c.qp_solver not in QP_SOLVERS:
         errs.append(f"qp_solver: one of {QP_SOLVERS}")
     if c.nmpc_method not in NMPC_METHODS:

@@ -20,7 +20,7 @@ class LinearMPC(LinearModelMPC):
         super().reset(q0, u0)
         q_lin = self.config.linearization_q
         self.q_lin = np.array(q0 if q_lin is None else q_lin, float)
-        self.B = self.robot.analytic_jacobian(self.q_lin)
+        self.B = self.jacobian(self.q_lin)
         self._lin[:] = self.B.ravel(order="F")  # CasADi reads (6, 6) column-major
 
     def _set_linearisation(self) -> None:

@@ -22,8 +22,12 @@ import numpy as np
 
 from core.controllers.base import MPCController
 from core.controllers.qp import QPSolution
-from core.kinematics_casadi import prediction_function, tool_pose_expression
-from core.robot import pose_error
+from core.kinematics_casadi import (
+    log3_expression,
+    rpy_expression,
+    rpy_to_matrix_expression,
+    tool_transform_expression,
+)
 
 _SQP_TOL = 1e-7  # rad/s, max change of the moves between Gauss-Newton iterations
 
@@ -35,7 +39,6 @@ class NonlinearMPC(MPCController):
     def __init__(self, robot, config=None):
         super().__init__(robot, config)
         self._ipopt = None
-        self._reference_prediction = None
 
     def _initial_guess(self) -> np.ndarray:
         """U_bar (m, 6): the previous plan shifted by one sample (warm start)."""
@@ -68,16 +71,24 @@ class NonlinearMPC(MPCController):
 
     # -- numpy reference (Pinocchio-free CasADi prediction, numpy QP) ----------------
     def reference_prediction(self, q, target, U_bar=None):
-        if self._reference_prediction is None:
-            p, m = self.qp.p, self.qp.m
-            f = prediction_function(self.robot.model, p, m, self.config.sample_time_s)
-            self._reference_prediction = f
-        U_bar = self._initial_guess() if U_bar is None else U_bar
-        Y, S, _ = (np.asarray(x) for x in self._reference_prediction(q, U_bar.T))
-        y = Y.T.ravel()
+        """The Gauss-Newton linearisation along U_bar (m, 6), from Pinocchio in numpy:
+        S[i, j] = T Lc[i, j] J(q_bar_i)."""
+        qp, T = self.qp, self.config.sample_time_s
+        U_bar = self._initial_guess() if U_bar is None else np.asarray(U_bar, float)
+        S = np.zeros((6 * qp.p, 6 * qp.m))
+        ys, errs = [], []
+        q_bar = np.array(q, float)
+        for i in range(qp.p):
+            q_bar = q_bar + T * U_bar[min(i, qp.m - 1)]
+            y, err = self.output_and_error(q_bar, target)
+            ys.append(y)
+            errs.append(err)
+            J = self.jacobian(q_bar)
+            for j in range(qp.m):
+                S[6 * i:6 * i + 6, 6 * j:6 * j + 6] = T * qp.cumulative[i, j] * J
         u_bar = U_bar.ravel()
-        c = y - S @ u_bar
-        error0 = S @ u_bar + pose_error(target, Y.T).ravel()
+        c = np.concatenate(ys) - S @ u_bar
+        error0 = S @ u_bar + np.concatenate(errs)
         return c, S, error0
 
     # -- IPOPT on the full NLP -------------------------------------------------------
@@ -94,15 +105,23 @@ class NonlinearMPC(MPCController):
         wu = ca.DM(cfg.mv_weights)
         wd = ca.DM(cfg.mv_rate_weights)
         q_sym = ca.SX.sym("q", 6)
-        fk = ca.Function("fk_nlp", [q_sym], [tool_pose_expression(self.robot.model, q_sym)])
+        r_sym = ca.SX.sym("r", 6)
+        R_q, p_q = tool_transform_expression(self.robot.model, q_sym)
+        if cfg.orientation_error == "rpy":
+            d = r_sym - ca.vertcat(p_q, rpy_expression(R_q))
+            e_sym = ca.vertcat(d[:3], ca.atan2(ca.sin(d[3:]), ca.cos(d[3:])))
+        else:
+            e_sym = ca.vertcat(r_sym[:3] - p_q,
+                               log3_expression(rpy_to_matrix_expression(r_sym[3:]) @ R_q.T))
+        y_sym = ca.vertcat(p_q, rpy_expression(R_q))
+        stage = ca.Function("stage_nlp", [q_sym, r_sym], [y_sym, e_sym])
         J = 0
         g, lbg, ubg = [], [], []
         q = q0
         for i in range(p):
             u = U[:, min(i, m - 1)]
             q = q + T * u
-            y = fk(q)
-            e = ca.vertcat(r[:3] - y[:3], ca.atan2(ca.sin(r[3:] - y[3:]), ca.cos(r[3:] - y[3:])))
+            y, e = stage(q, r)
             J += ca.sumsqr(wy * e)
             J += ca.sumsqr(wu * u)
             for j in qp.bounded_channels:

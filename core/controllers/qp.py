@@ -80,8 +80,11 @@ class CondensedQP:
         self.brake = 0.5 * self.du_max / config.sample_time_s
         lo = np.asarray(config.output_min, float)
         hi = np.asarray(config.output_max, float)
+        # angle bounds only for the rpy outputs, and only when narrower than the circle
         bounded = [
-            j for j in range(6) if j < 3 or (hi[j] - lo[j]) < 2.0 * math.pi - 1e-9
+            j for j in range(6) if j < 3 or (
+                config.orientation_error == "rpy" and (hi[j] - lo[j]) < 2.0 * math.pi - 1e-9
+            )
         ]
         self.bounded_channels = np.array(bounded, dtype=int)
         self.y_lo, self.y_hi = lo, hi
