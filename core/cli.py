@@ -14,7 +14,12 @@ from pathlib import Path
 import numpy as np
 
 from core.controllers import CONTROLLER_NAMES, MPCConfig
-from core.controllers.config import NMPC_METHODS, QP_SOLVERS, RATE_BOUND_READINGS
+from core.controllers.config import (
+    NMPC_METHODS,
+    ORIENTATION_ERRORS,
+    QP_SOLVERS,
+    RATE_BOUND_READINGS,
+)
 from core.plant import PLANT_KINDS
 from core.simulation import (
     STANDARD_DURATION_S,
@@ -85,6 +90,9 @@ def _add_move_args(p: argparse.ArgumentParser, duration_default: float) -> None:
                    help="QP back end (default daqp)")
     p.add_argument("--nmpc-method", choices=NMPC_METHODS, default="rti",
                    help="NMPC: rti (one QP per sample), sqp (converged), ipopt (default rti)")
+    p.add_argument("--orientation-error", choices=ORIENTATION_ERRORS, default="log",
+                   help="log: rotation-vector error, no singularity (default); rpy: the "
+                        "paper's roll/pitch/yaw outputs, singular at pitch = +-90 deg")
     p.add_argument("--prediction-horizon", type=int, default=5, help="samples (default 5)")
     p.add_argument("--control-horizon", type=int, default=3, help="samples (default 3)")
     p.add_argument("--rate-bound-reading", choices=RATE_BOUND_READINGS, default="per_interval",
@@ -167,6 +175,7 @@ def _sim_config(args, controller: str) -> SimulationConfig:
             prediction_horizon=args.prediction_horizon, control_horizon=args.control_horizon,
             rate_bound_reading=args.rate_bound_reading,
             mv_rate_max=(math.radians(args.mv_rate_limit_deg),) * 6,
+            orientation_error=args.orientation_error,
         )
     except ValueError as exc:
         raise UsageError(str(exc)) from None
