@@ -327,7 +327,8 @@ def machine_info() -> dict:
                                     capture_output=True, text=True, timeout=5
                                     ).stdout.strip() or None
         with contextlib.suppress(Exception):
-            dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+            dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no",
+                                    "--", "core", "urdf"],  # the measured code only
                                    cwd=ROOT, capture_output=True, text=True, timeout=5).stdout
             if commit and dirty.strip():
                 commit += "+dirty"
