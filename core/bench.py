@@ -21,6 +21,8 @@ simulated per run; ``--quick``: the standard scenario only, 200 steps, IPOPT 50)
   over the same kept steps. RTF 10 = ten times faster than real time; below 1 the loop
   could not keep up with a real arm.
 * **fail**: steps whose solve was not accepted (the fallback was used), kept steps only.
+  Solver output (stdout and stderr: OSQP's notes, CasADi's warnings) is silenced while the
+  loops run, so this column is where a failing solver shows.
 * **peak RSS**: memory, measured in a *fresh worker process* (``python -m core.bench
   --memory-worker KEY``) that imports the stack, then resets the kernel's peak-RSS mark
   (``/proc/self/clear_refs``), builds the variant and runs it (standard scenario, ideal
@@ -272,23 +274,29 @@ def _libc_fflush() -> None:
 
 
 @contextlib.contextmanager
-def quiet_stdout():
-    """Send file descriptor 1 to /dev/null (solvers that printf: OSQP's polishing notes)."""
+def quiet_output(fds=(1, 2)):
+    """Send file descriptors 1 and 2 to /dev/null while solvers run: OSQP printf's its
+    polishing notes, CasADi logs its warnings (e.g. NaN in a derivative) to stderr, once per
+    solve, thousands per run. A failed solve still shows, in the table's ``fail`` column."""
     sys.stdout.flush()
+    sys.stderr.flush()
     _libc_fflush()
-    try:
-        saved = os.dup(1)
-    except OSError:
-        yield
-        return
+    saved = []
     devnull = os.open(os.devnull, os.O_WRONLY)
     try:
-        os.dup2(devnull, 1)
+        for fd in fds:
+            with contextlib.suppress(OSError):
+                saved.append((fd, os.dup(fd)))
+                os.dup2(devnull, fd)
         yield
     finally:
+        with contextlib.suppress(Exception):
+            sys.stdout.flush()
+            sys.stderr.flush()
         _libc_fflush()
-        os.dup2(saved, 1)
-        os.close(saved)
+        for fd, copy in saved:
+            os.dup2(copy, fd)
+            os.close(copy)
         os.close(devnull)
 
 
@@ -382,7 +390,7 @@ def run_variant(variant: Variant, scenarios=SCENARIOS, plants=PLANT_KINDS,
     T = MPCConfig().sample_time_s
     runs: dict[tuple[str, str], dict] = {}
     build_s = {}
-    with quiet_stdout():
+    with quiet_output():
         for plant in plants:
             t0 = time.perf_counter()
             sim = Simulation(SimulationConfig(controller=variant.controller, plant=plant,
@@ -504,7 +512,7 @@ def run_dompc(steps: int = STEPS_FULL, warmup: int = WARMUP_STEPS,
     """Closed loop of the do-mpc NMPC on the ideal plant; ``make_step`` timed per step."""
     robot = Robot()
     cfg = MPCConfig()
-    with warnings.catch_warnings(), quiet_stdout():
+    with warnings.catch_warnings(), quiet_output():
         warnings.simplefilter("ignore")
         t0 = time.perf_counter()
         mpc = build_dompc(scenario.target, cfg, robot)
@@ -585,7 +593,7 @@ def _memory_worker(key: str, steps: int, out: Path) -> None:
     else:
         variant = VARIANT_BY_KEY[key] if key in VARIANT_BY_KEY else RTI_M5
         sc = SCENARIOS[0]
-        with quiet_stdout():
+        with quiet_output():
             sim = Simulation(SimulationConfig(controller=variant.controller, plant="ideal",
                                               mpc=variant.config()),
                              start_q=sc.start_q(), target=sc.target)

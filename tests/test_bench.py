@@ -134,6 +134,6 @@ def test_dompc_solves_the_same_problem_as_our_nlp():
     mpc = bench.build_dompc(target, MPCConfig(), robot)
     mpc.x0 = q0.reshape(6, 1)
     mpc.set_initial_guess()
-    with bench.quiet_stdout():
+    with bench.quiet_output():
         u_dompc = np.asarray(mpc.make_step(q0.reshape(6, 1))).ravel()
     assert np.max(np.abs(u_ours - u_dompc)) < 1e-5, (u_ours, u_dompc)
