@@ -87,6 +87,7 @@ def test_no_controller_step_regressed_3x_against_the_baseline(quick_run):
     ) + " (re-record after a deliberate change: python -m core.bench --record-baseline)"
 
 
+@pytest.mark.filterwarnings("ignore::FutureWarning")  # casadi's numpy notice, via do-mpc
 def test_dompc_problem_closes_the_loop():
     pytest.importorskip("do_mpc")
     res = bench.run_dompc(steps=40, warmup=5)
@@ -113,6 +114,7 @@ def test_dompc_uses_the_project_chain():
         assert np.allclose(np.cos(got[3:] - want[3:]), 1.0, atol=1e-9)
 
 
+@pytest.mark.filterwarnings("ignore::FutureWarning")
 def test_dompc_solves_the_same_problem_as_our_nlp():
     """With do-mpc's problem shape (5 free moves, rpy errors) and the bounds do-mpc does not
     have relaxed (MV rate, soft outputs), our NLP through IPOPT and do-mpc agree."""
