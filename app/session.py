@@ -18,8 +18,10 @@ their own buffer of the current move (at most :data:`MOVE_MAX_S`).
 from __future__ import annotations
 
 import collections
+import contextlib
 import logging
 import math
+import os
 import threading
 import time
 from dataclasses import dataclass
@@ -50,6 +52,7 @@ MOVE_MAX_S = 600.0  # s: metrics cover at most the last 10 min of one move
 STREAM_KEEP = 4000  # samples kept for the live stream (40 s at 100 Hz)
 FAST_BATCH = 20  # steps per lock hold when running as fast as possible
 METRICS_PERIOD_S = 0.25  # s between metric computations (4 Hz)
+LOOP_NICE = -10  # scheduling priority asked for the loop thread (Linux; needs privilege)
 
 FALLBACK_CODES = {None: 0, "shifted": 1, "decelerate": 2}
 FALLBACK_NAMES = {0: None, 1: "shifted", 2: "decelerate"}
@@ -201,6 +204,10 @@ class LiveSession:
             self._thread = None
 
     def _run(self) -> None:
+        # Ask the OS to run this thread ahead of other processes (a browser rendering in
+        # software on the same machine); allowed for root, quietly refused otherwise.
+        with contextlib.suppress(OSError, AttributeError):
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), LOOP_NICE)
         T = self.sim.config.mpc.sample_time_s
         t0 = time.perf_counter()
         k = 0
