@@ -18,7 +18,7 @@ const MAX_POINTS = Math.round(WINDOW_S * 100 / DECIMATE);
 const DEG = 180 / Math.PI;
 
 const el = (id) => document.getElementById(id);
-const stats = { extendCalls: 0, extendMs: 0, flushes: 0, flushTimes: [], messages: 0, samples: 0, stateMessages: 0 };
+const stats = { extendCalls: 0, extendMs: 0, flushes: 0, flushTimes: [], plotUpdates: {}, messages: 0, samples: 0, stateMessages: 0 };
 window.__mpclab = stats; // read by the browser tests (plot update rate)
 
 let config = null;       // the configuration as GET /api/config gives it
@@ -327,7 +327,7 @@ function updateSpeedLimitLines() {
   Plotly.relayout("plot-speeds", { shapes });
 }
 function clearPlots() {
-  pending = null;
+  PLOT_IDS.forEach((id) => { pending[id] = null; });
   ["plot-position", "plot-orientation", "plot-speeds", "plot-cost", "plot-solve"].forEach((id) => {
     const div = el(id);
     if (!div || !div.data) return;
@@ -342,37 +342,60 @@ function extend(id, xs, ys) {
   stats.extendCalls += 1;
 }
 
-// Samples wait here until the next plot update; every update extends each plot once.
-let pending = null;
-function newPending() { return { t: [], y: [], target: [], u: [], cost: [], solve: [] }; }
+// Samples wait here, per plot, until that plot's next update. A plot out of view (scrolled
+// away) is not redrawn; it keeps the newest window and catches up when it comes into view.
+const PLOT_IDS = ["plot-position", "plot-orientation", "plot-speeds", "plot-cost", "plot-solve"];
+const pending = {};
+const visible = {};
+PLOT_IDS.forEach((id) => { pending[id] = null; visible[id] = true; stats.plotUpdates[id] = 0; });
+function watchVisibility() {
+  if (!("IntersectionObserver" in window)) return;
+  const io = new IntersectionObserver((entries) => {
+    entries.forEach((e) => { visible[e.target.id] = e.isIntersecting; });
+  });
+  PLOT_IDS.forEach((id) => io.observe(el(id)));
+}
+function queue(id, t, ys) {
+  let p = pending[id];
+  if (!p) { p = pending[id] = { t: [], ys: ys.map(() => []) }; }
+  p.t.push(...t);
+  ys.forEach((y, i) => p.ys[i].push(...y));
+  if (p.t.length > MAX_POINTS) { // fell behind (or out of view): keep the newest window
+    const k = p.t.length - MAX_POINTS;
+    p.t.splice(0, k);
+    p.ys.forEach((y) => y.splice(0, k));
+  }
+}
 function onSamples(msg) {
   stats.samples += msg.t.length;
-  if (!pending) pending = newPending();
-  pending.t.push(...msg.t); pending.y.push(...msg.y); pending.target.push(...msg.target);
-  pending.u.push(...msg.u); pending.cost.push(...msg.cost); pending.solve.push(...msg.solve_time_s);
-  if (pending.t.length > MAX_POINTS) { // the page fell behind: keep the newest window
-    const k = pending.t.length - MAX_POINTS;
-    Object.keys(pending).forEach((key) => pending[key].splice(0, k));
-  }
+  const t = msg.t;
+  const col = (rows, j, f = (v) => v) => rows.map((r) => f(r[j]));
+  // positions and their targets [m]
+  queue("plot-position", t, [0, 1, 2].map((j) => col(msg.y, j)).concat([0, 1, 2].map((j) => col(msg.target, j))));
+  // angles [deg], shown within ±180 deg of the target so that the wrap does not cut the line
+  const ang = [3, 4, 5].map((j) => msg.y.map((r, k) => {
+    const tg = msg.target[k][j] * DEG;
+    return tg + wrapDeg(r[j] * DEG - tg);
+  }));
+  queue("plot-orientation", t, ang.concat([3, 4, 5].map((j) => col(msg.target, j, (v) => v * DEG))));
+  queue("plot-speeds", t, [0, 1, 2, 3, 4, 5].map((j) => col(msg.u, j, (v) => v * DEG)));
+  queue("plot-cost", t, [0, 1, 2, 3].map((j) => col(msg.cost, j, (v) => (v > 0 ? v : null))));
+  queue("plot-solve", t, [msg.solve_time_s.map((v) => v * 1e3)]);
 }
 
 function flushPlots() {
-  if (!plotsReady || !pending || !pending.t.length || document.hidden) return 0;
-  const p = pending;
-  pending = null;
+  if (!plotsReady || document.hidden) return 0;
   const t0 = performance.now();
-  const col = (rows, j, f = (v) => v) => rows.map((r) => f(r[j]));
-  // positions and their targets [m]
-  extend("plot-position", p.t, [0, 1, 2].map((j) => col(p.y, j)).concat([0, 1, 2].map((j) => col(p.target, j))));
-  // angles [deg], shown within ±180 deg of the target so that the wrap does not cut the line
-  const ang = [3, 4, 5].map((j) => p.y.map((r, k) => {
-    const tg = p.target[k][j] * DEG;
-    return tg + wrapDeg(r[j] * DEG - tg);
-  }));
-  extend("plot-orientation", p.t, ang.concat([3, 4, 5].map((j) => col(p.target, j, (v) => v * DEG))));
-  extend("plot-speeds", p.t, [0, 1, 2, 3, 4, 5].map((j) => col(p.u, j, (v) => v * DEG)));
-  extend("plot-cost", p.t, [0, 1, 2, 3].map((j) => col(p.cost, j, (v) => (v > 0 ? v : null))));
-  extend("plot-solve", p.t, [p.solve.map((v) => v * 1e3)]);
+  let drawn = 0;
+  PLOT_IDS.forEach((id) => {
+    const p = pending[id];
+    if (!p || !p.t.length || !visible[id]) return;
+    pending[id] = null;
+    extend(id, p.t, p.ys);
+    stats.plotUpdates[id] += 1;
+    drawn += 1;
+  });
+  if (!drawn) return 0;
   const cost = performance.now() - t0;
   stats.extendMs += cost;
   stats.flushes += 1;
@@ -509,6 +532,7 @@ async function main() {
   renderConfig(true);
   renderState(state);
   connect();
+  watchVisibility();
   plotLoop();
 }
 main().catch((e) => showMessage(`could not start: ${e.message}`));

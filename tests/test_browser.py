@@ -123,6 +123,8 @@ def test_controller_and_weight_changed_through_the_page(shot_on_failure, live_se
 
 def test_plots_grow_with_extend_traces(shot_on_failure, live_server):
     page = shot_on_failure.page
+    page.locator("#plot-position").scroll_into_view_if_needed()
+    time.sleep(1.0)
 
     def length():
         return page.evaluate("() => document.getElementById('plot-position').data[0].x.length")
@@ -131,15 +133,18 @@ def test_plots_grow_with_extend_traces(shot_on_failure, live_server):
     time.sleep(5.0)
     s1, n1, w1 = shot_on_failure.stats(), length(), time.monotonic()
     assert n1 > n0 or n1 >= 200, (n0, n1)  # grows until the rolling window is full
+    updates = {k: s1["plotUpdates"][k] - s0["plotUpdates"][k] for k in s1["plotUpdates"]}
+    assert updates["plot-position"] >= 2, updates
+    assert s1["extendCalls"] - s0["extendCalls"] == sum(updates.values())  # one call each
+    rate = updates["plot-position"] / (w1 - w0)
     flushes = s1["flushes"] - s0["flushes"]
-    assert flushes >= 2, s1
-    assert s1["extendCalls"] - s0["extendCalls"] == 5 * flushes  # every plot, every update
-    rate = flushes / (w1 - w0)
-    ms = (s1["extendMs"] - s0["extendMs"]) / max(flushes, 1)
     OUTPUT.mkdir(exist_ok=True)
-    (OUTPUT / "browser-plot-rate.json").write_text(json.dumps(
-        {"plot_updates_per_s": rate, "ms_per_update_of_5_plots": ms, "points": n1}))
+    (OUTPUT / "browser-plot-rate.json").write_text(json.dumps({
+        "plot_position_updates_per_s": rate, "updates_per_plot": updates,
+        "ms_per_update_tick": (s1["extendMs"] - s0["extendMs"]) / max(flushes, 1),
+        "points": n1}))
     assert page.locator("#cards .card").count() == 7  # 6 channels + controller time
+    page.locator("#viser").scroll_into_view_if_needed()
 
 
 def test_export_downloads_a_report_that_opens(shot_on_failure, live_server, browser):
