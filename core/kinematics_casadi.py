@@ -6,8 +6,6 @@ chain is never retyped; tests check it against Pinocchio at random joint angles.
 
 from __future__ import annotations
 
-import math
-
 import casadi as ca
 import numpy as np
 
@@ -90,22 +88,35 @@ def rpy_to_matrix_expression(rpy) -> ca.SX:
 
 
 def log3_expression(R) -> ca.SX:
-    """The rotation vector (3,) of R (axis * angle, angle in [0, pi]), smooth at 0 and
-    well defined near pi (where the axis comes from the largest diagonal of (R + I) / 2)."""
-    cos_t = ca.fmin(ca.fmax((R[0, 0] + R[1, 1] + R[2, 2] - 1) / 2, -1.0), 1.0)
-    theta = ca.acos(cos_t)
-    w = ca.vertcat(R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]) / 2  # sin(t) a
-    small = theta < 1e-4
-    factor = ca.if_else(small, 1 + theta**2 / 6, theta / ca.sin(ca.fmax(theta, 1e-12)))
-    regular = factor * w
-    # near pi: a a^T = (R + I) / 2 on the axis; take the column of the largest diagonal
-    B = (R + ca.SX.eye(3)) / 2
-    d0, d1, d2 = B[0, 0], B[1, 1], B[2, 2]
-    col = ca.if_else(ca.logic_and(d0 >= d1, d0 >= d2), B[:, 0],
-                     ca.if_else(d1 >= d2, B[:, 1], B[:, 2]))
+    """The rotation vector (3,) of R (axis * angle, angle in [0, pi]).
+
+    Three branches, each fed only values at which it and its derivatives stay finite (SX
+    evaluates both sides of an if_else, also in derivatives):
+
+    * tiny angle: w (1 + |w|^2 / 6), w = vee(R - R^T) / 2 = sin(theta) a;
+    * angle up to 90 deg: theta / sin(theta) * w, theta = atan2(|w|, cos(theta));
+    * beyond 90 deg (up to 180): the axis from the symmetric part,
+      a a^T = ((R + R^T) / 2 - cos(theta) I) / (1 - cos(theta)), exact at every angle,
+      its sign taken from w.
+    """
+    cos_t = (R[0, 0] + R[1, 1] + R[2, 2] - 1) / 2
+    w = ca.vertcat(R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]) / 2
+    s2 = ca.sumsqr(w)
+    tiny = s2 < 1e-12
+    wide = cos_t < 0
+    small_branch = w * (1 + s2 / 6)
+    s2_safe = ca.if_else(tiny, 1.0, s2)
+    sin_t = ca.sqrt(s2_safe)
+    regular = ca.atan2(sin_t, ca.if_else(tiny, 1.0, cos_t)) / sin_t * w
+    c_safe = ca.if_else(wide, cos_t, -0.5)
+    theta_w = ca.acos(ca.fmax(c_safe, -1 + 1e-12))
+    M = ((R + R.T) / 2 - c_safe * ca.SX.eye(3)) / (1 - c_safe)
+    d0, d1, d2 = M[0, 0], M[1, 1], M[2, 2]
+    col = ca.if_else(ca.logic_and(d0 >= d1, d0 >= d2), M[:, 0],
+                     ca.if_else(d1 >= d2, M[:, 1], M[:, 2]))
     axis = col / ca.sqrt(ca.fmax(ca.sumsqr(col), 1e-24))
     axis = ca.if_else(ca.dot(axis, w) < 0, -axis, axis)
-    return ca.if_else(theta > math.pi - 1e-3, theta * axis, regular)
+    return ca.if_else(wide, theta_w * axis, ca.if_else(tiny, small_branch, regular))
 
 
 def exp3_expression(w) -> ca.SX:

@@ -302,3 +302,14 @@ def test_compiled_qp_builder_equals_the_numpy_reference(name, orientation):
         for attr in ("H", "f", "A", "bu", "bl"):
             np.testing.assert_allclose(getattr(ctrl.qp, attr), getattr(ref, attr),
                                        rtol=1e-9, atol=1e-9, err_msg=attr)
+
+
+def test_ipopt_solves_when_the_orientation_is_already_on_target():
+    """The rotation-log error must keep finite derivatives at zero error (IPOPT reported a
+    NaN gradient there once)."""
+    ctrl = make_controller("nmpc", ROBOT, MPCConfig(nmpc_method="ipopt", solve_time_limit_s=5.0))
+    ctrl.reset(Q_TEST)
+    target = ROBOT.pose(Q_TEST) + np.array([0.05, 0.0, -0.05, 0.0, 0.0, 0.0])
+    u, rec = ctrl.step(Q_TEST, target)
+    assert rec.ok and rec.status == "Solve_Succeeded", rec.status
+    assert np.abs(u).max() > 0.01
