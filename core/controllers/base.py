@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -16,7 +17,7 @@ FALLBACK_SHIFTED = "shifted"
 FALLBACK_DECELERATE = "decelerate"
 
 
-@dataclass
+@dataclass(slots=True)
 class StepRecord:
     """What one controller step did, for the app to draw and the run record to keep."""
 
@@ -68,8 +69,9 @@ class MPCController:
         builder, post = qp_functions(robot.model, self.name, p, m,
                                      tuple(int(c) for c in qp.bounded_channels),
                                      self.orientation)
-        self._q = np.zeros(6)
-        self._r = np.zeros(6)
+        self._qr = np.zeros(12)  # one buffer: a single finiteness check covers both
+        self._q = self._qr[:6]  # measured joints, rad
+        self._r = self._qr[6:]  # target pose, m and rad
         self._u_prev = np.zeros(6)  # the last applied command, rad/s
         self._lin = np.zeros(lin_size(self.name, m))
         self._c = np.zeros(6 * p)
@@ -77,6 +79,9 @@ class MPCController:
         self._e0 = np.zeros(6 * p)
         self._z = np.zeros(n)
         self._command = np.zeros(6)
+        self._lo = np.zeros(6)
+        self._hi = np.zeros(6)
+        self._neg_mv_max = -self.mv_max
         self._build = Buffered(
             builder,
             inputs=[self._q, self._r, self._u_prev, self._lin, self.params],
@@ -90,12 +95,25 @@ class MPCController:
         )
         assert rows == qp.A.shape[0]
         self.backend = make_backend(cfg.qp_solver, qp, cfg.solve_time_limit_s)
-        self.plan: np.ndarray | None = None  # (m, 6) last accepted moves
+        self._has_plan = False
         self.consecutive_failures = 0
         self.failures = 0
         self.fault_injector = None  # callable(step_index) -> bool: force a failed solve
         self._step_index = 0
         self._built_once = False
+
+    @property
+    def plan(self) -> np.ndarray | None:
+        """(m, 6) the moves being applied (the last accepted plan, shifted after a failure)."""
+        return self._z[: self.qp.n_u].reshape(self.qp.m, 6) if self._has_plan else None
+
+    @plan.setter
+    def plan(self, moves) -> None:
+        if moves is None:
+            self._has_plan = False
+        else:
+            self._z[: self.qp.n_u] = np.asarray(moves, float).ravel()
+            self._has_plan = True
 
     @property
     def u_prev(self) -> np.ndarray:
@@ -117,53 +135,57 @@ class MPCController:
         self._built_once = False
 
     def step(self, q, target) -> tuple[np.ndarray, StepRecord]:
+        # the hot path: few numpy calls, preallocated buffers, dot products as finiteness
+        # checks (NaN and inf propagate through them)
         t0 = time.perf_counter()
-        self._q[:] = q
-        self._r[:] = target
-        if np.count_nonzero(~np.isfinite(self._q)) or np.count_nonzero(~np.isfinite(self._r)):
+        qr = self._qr
+        qr[:6] = q
+        qr[6:] = target
+        if not math.isfinite(qr @ qr):
             # a corrupt measurement or set-point never reaches a solver
             solution, extra = QPSolution(None, "non-finite measurement", False, 0), {}
-            self._q[:] = np.where(np.isfinite(self._q), self._q, 0.0)
-            self._r[:] = np.where(np.isfinite(self._r), self._r, 0.0)
+            qr[~np.isfinite(qr)] = 0.0
             self._build.trigger()  # finite QP data for the record's prediction
         else:
             solution, extra = self._solve()
         if self.fault_injector is not None and self.fault_injector(self._step_index):
             solution = QPSolution(None, "injected fault", False, solution.iterations)
         self._step_index += 1
-        qp = self.qp
+        n_u = self.qp.n_u
         z = solution.x
         fallback = None
-        u_prev = self._u_prev
-        command = self._command
+        u_prev, command, lo, hi = self._u_prev, self._command, self._lo, self._hi
         # the hard MV and MV-rate bounds of u(k), independent of what the solver said
-        lo = np.maximum(-self.mv_max, u_prev - self.du_max)
-        hi = np.minimum(self.mv_max, u_prev + self.du_max)
+        np.subtract(u_prev, self.du_max, out=lo)
+        np.maximum(lo, self._neg_mv_max, out=lo)
+        np.add(u_prev, self.du_max, out=hi)
+        np.minimum(hi, self.mv_max, out=hi)
         accepted = False
-        if solution.ok and z is not None and not np.count_nonzero(~np.isfinite(z)):
-            np.clip(z[:6], lo, hi, out=command)
-            accepted = bool(np.abs(command - z[:6]).max() <= 1e-6)
+        if solution.ok and z is not None and math.isfinite(z @ z):
+            np.minimum(np.maximum(z[:6], lo, out=command), hi, out=command)
+            d = command - z[:6]
+            accepted = bool(d @ d <= 1e-12)
         if accepted:
             self.consecutive_failures = 0
             self._z[:] = z
-            self.plan = z[: qp.n_u].reshape(qp.m, 6).copy()
-            slack = max(float(z[qp.n_u]), 0.0)
+            self._has_plan = True
+            slack = max(float(z[n_u]), 0.0)
         else:
             self.failures += 1
             self.consecutive_failures += 1
-            if self.plan is not None and self.consecutive_failures < (
+            plan = self.plan
+            if plan is not None and self.consecutive_failures < (
                 self.config.max_consecutive_failures
             ):
-                self.plan = np.vstack([self.plan[1:], self.plan[-1:]])
+                plan[:-1] = plan[1:].copy()  # shift by one sample, hold the last move
                 fallback = FALLBACK_SHIFTED
             else:
                 decel = u_prev - np.clip(u_prev, -self.du_max, self.du_max)
-                self.plan = np.tile(decel, (qp.m, 1))
+                self.plan = np.tile(decel, (self.qp.m, 1))
                 fallback = FALLBACK_DECELERATE
-            self._z[: qp.n_u] = self.plan.ravel()
-            self._z[qp.n_u] = 0.0
+            self._z[n_u] = 0.0
             slack = 0.0
-            np.clip(self.plan[0], lo, hi, out=command)
+            np.minimum(np.maximum(self._z[:6], lo, out=command), hi, out=command)
             if not np.isfinite(command).all():  # cannot happen; never reach the plant
                 command[:] = 0.0
             for buf in (self._c, self._S, self._e0):
@@ -173,19 +195,11 @@ class MPCController:
         cost_v, predicted, counts = self._post.outputs
         u_prev[:] = command
         record = StepRecord(
-            status=solution.status,
-            ok=accepted,
-            iterations=solution.iterations,
-            solve_time_s=0.0,
-            cost={"J_y": float(cost_v[0]), "J_u": float(cost_v[1]),
-                  "J_du": float(cost_v[2]), "J_eps": float(cost_v[3])},
-            predicted_outputs=predicted.copy(),
-            slack=slack,
-            fallback=fallback,
-            mv_at_bound=int(counts[0]),
-            rate_at_bound=int(counts[1]),
-            alarm=fallback == FALLBACK_DECELERATE,
-            extra=extra,
+            solution.status, accepted, solution.iterations, 0.0,
+            {"J_y": float(cost_v[0]), "J_u": float(cost_v[1]), "J_du": float(cost_v[2]),
+             "J_eps": float(cost_v[3])},
+            predicted.copy(), slack, fallback, int(counts[0]), int(counts[1]),
+            fallback == FALLBACK_DECELERATE, extra,
         )
         out = command.copy()
         record.solve_time_s = time.perf_counter() - t0
