@@ -195,7 +195,7 @@ function renderConfig(force = false) {
     const v = getPath(config, input.dataset.vfield);
     if (Array.isArray(v)) {
       const x = v[Number(input.dataset.index)];
-      input.value = x === null || x === undefined ? "" : String(Math.round(x * 1e6) / 1e6);
+      input.value = x === null || x === undefined ? "" : String(Math.round(x * 1e3) / 1e3);
     }
   });
   const perInterval = config.mpc.rate_bound_reading === "per_interval";
@@ -239,11 +239,11 @@ function metricRows(ch, m) {
   const pos = ch === "x" || ch === "y" || ch === "z";
   const rmse = pos ? m.rmse_m * 1e3 : m.rmse_rad * DEG;
   return [
-    ["rise time (10-90 %)", m.rise_time_s, "s", 3],
+    ["rise 10-90 %", m.rise_time_s, "s", 3],
     ["overshoot", m.overshoot_pct, "%", 2],
     ["accuracy", m.accuracy_pct, "%", 2],
     ["RMSE", rmse, pos ? "mm" : "deg", 2],
-    ["settling (2 %)", m.settling_time_s, "s", 2],
+    ["settling 2 %", m.settling_time_s, "s", 2],
     ["final error", pos ? m.final_error_mm : m.final_error_deg, pos ? "mm" : "deg", 3],
   ];
 }
@@ -264,7 +264,7 @@ function renderMetrics(m) {
   const ms = (v) => (v === null || v === undefined ? null : v * 1e3);
   const solverRows = [
     ["median", ms(st.median_s), "ms", 3], ["p99", ms(st.p99_s), "ms", 3], ["max", ms(st.max_s), "ms", 3],
-    ["deadline misses (> 10 ms)", st.deadline_misses, "", 0], ["fallbacks", m.fallbacks, "", 0],
+    ["over 10 ms", st.deadline_misses, "", 0], ["fallbacks", m.fallbacks, "", 0],
     ["failed solves", m.failed_solves, "", 0],
   ].map(([name, v, unit, d]) => `<tr><td>${name}</td><td class="v">${fmt(v, d)} ${unit}</td></tr>`).join("");
   parts.push(`<div class="card" data-channel="solver"><h3><span>controller time per step</span></h3><table>${solverRows}</table></div>`);
