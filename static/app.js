@@ -91,6 +91,9 @@ function buildVectorInputs() {
 
 async function applyChange(body, inputs) {
   inputs.forEach((i) => i.classList.remove("invalid"));
+  // New horizons build a new QP function (compiled to C once, then cached): say so if slow.
+  const slow = setTimeout(() => showMessage("building the controller for these settings " +
+    "(the first use of new horizons compiles it, which can take a minute); the arm keeps running…", "info"), 800);
   try {
     config = await api("PUT", "/api/config", body);
     renderConfig(true);
@@ -99,6 +102,8 @@ async function applyChange(body, inputs) {
     inputs.forEach((i) => i.classList.add("invalid"));
     showMessage(e.message);
     renderConfig(true);
+  } finally {
+    clearTimeout(slow);
   }
 }
 
