@@ -34,12 +34,12 @@ function fmt(v, digits = 3) {
   return Number(v).toFixed(digits);
 }
 function wrapDeg(a) { return 180 - ((((180 - a) % 360) + 360) % 360); }
-function showMessage(text, kind = "error") {
+function showMessage(text, kind = "error", ms = null) {
   const box = el("messages");
   box.className = kind === "info" ? "info" : "";
   box.textContent = text;
   clearTimeout(showMessage.timer);
-  showMessage.timer = setTimeout(() => { box.textContent = ""; }, kind === "info" ? 2500 : 9000);
+  showMessage.timer = setTimeout(() => { box.textContent = ""; }, ms || (kind === "info" ? 2500 : 9000));
 }
 function describe422(body) {
   if (!body || !Array.isArray(body.detail)) return body && body.detail ? String(body.detail) : "rejected";
@@ -93,7 +93,7 @@ async function applyChange(body, inputs) {
   inputs.forEach((i) => i.classList.remove("invalid"));
   // New horizons build a new QP function (compiled to C once, then cached): say so if slow.
   const slow = setTimeout(() => showMessage("building the controller for these settings " +
-    "(the first use of new horizons compiles it, which can take a minute); the arm keeps running…", "info"), 800);
+    "(the first use of new horizons compiles it, which can take a minute); the arm keeps running…", "info", 300000), 800);
   try {
     config = await api("PUT", "/api/config", body);
     renderConfig(true);
