@@ -53,7 +53,8 @@ class LiveServer:
         self.viser_port = viser_port
         self.base = f"http://127.0.0.1:{port}"
         self.log_path = log_path
-        self.client = httpx.Client(base_url=self.base, timeout=30.0)
+        # long: the first use of new horizons or a controller compiles its C function
+        self.client = httpx.Client(base_url=self.base, timeout=300.0)
 
     def get(self, path: str, **kw) -> httpx.Response:
         return self.client.get(path, **kw)

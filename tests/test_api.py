@@ -231,7 +231,7 @@ def test_change_in_one_client_shows_in_another(server):
     assert m["mpc"]["ecr"] == 123.0
 
 
-@pytest.mark.timeout(180)
+@pytest.mark.timeout(400)
 def test_compare_runs_the_three_in_the_background(server):
     server.wait_for(lambda s: s["t"] > 0.3)
     r = server.post("/api/compare", {"duration_s": 2.0})
@@ -239,7 +239,7 @@ def test_compare_runs_the_three_in_the_background(server):
     assert details(server.post("/api/compare", {"duration_s": 1000}))["duration_s"]
     t0 = time.monotonic()
     progress = []
-    while time.monotonic() - t0 < 150:
+    while time.monotonic() - t0 < 350:  # a fresh machine compiles each controller first
         c = server.get("/api/compare").json()
         progress.append(c["progress"])
         if c["status"] != "running":

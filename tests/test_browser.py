@@ -16,7 +16,7 @@ from conftest_app import GIZMO_HOME, OUTPUT
 
 from app.scene import CAMERA_FOV_DEG, CAMERA_LOOK_AT, CAMERA_POSITION, GIZMO_SCALE
 
-pytestmark = [pytest.mark.browser, pytest.mark.timeout(180)]
+pytestmark = [pytest.mark.browser, pytest.mark.timeout(400)]
 
 
 def _wait_viewer(server, timeout=90.0) -> dict:
@@ -105,7 +105,8 @@ def test_target_fields_set_the_target(shot_on_failure, live_server):
 def test_controller_and_weight_changed_through_the_page(shot_on_failure, live_server):
     page = shot_on_failure.page
     page.select_option("#controller", "nmpc")
-    s = live_server.wait_for(lambda s: s["controller"] == "nmpc", timeout=10)
+    # (long: on a fresh machine the first NMPC compiles its C function)
+    s = live_server.wait_for(lambda s: s["controller"] == "nmpc", timeout=240)
     assert s["controller"] == "nmpc"
     weight = page.locator("#mpc-output_weights-0")
     weight.fill("77")
