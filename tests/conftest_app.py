@@ -33,6 +33,8 @@ CHROMIUM_ARGS = [
     "--no-sandbox", "--disable-background-networking", "--disable-component-update",
     "--disable-sync", "--no-first-run", "--use-gl=angle", "--use-angle=swiftshader",
     "--enable-unsafe-swiftshader",
+    # offline: no host name resolves (the page and the 3D view are on 127.0.0.1)
+    "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1",
 ]
 #: The pose at the fixed camera's look-at point (app.scene.CAMERA_LOOK_AT): a gizmo here
 #: sits in the middle of the 3D view with its x arrow pointing right. m and deg.
@@ -205,13 +207,21 @@ class PageWatch:
         self.page = page
         self.console: list[tuple[str, str]] = []
         self.errors: list[str] = []
+        self.external: list[str] = []  # requests to other hosts (none resolve: offline)
         page.on("console", self._console)
+        page.on("request", self._request)
         page.on("pageerror", lambda exc: self.errors.append(f"pageerror: {exc}"))
 
     def _console(self, msg) -> None:
         self.console.append((msg.type, msg.text))
         if msg.type == "error":
             self.errors.append(f"console.error: {msg.text}")
+
+    def _request(self, request) -> None:
+        # (observed, not intercepted: a routed request waits for the test thread)
+        if not request.url.startswith(("http://127.0.0.1:", "ws://127.0.0.1:", "data:",
+                                       "blob:")):
+            self.external.append(request.url)
 
     def stats(self) -> dict:
         return self.page.evaluate("() => JSON.parse(JSON.stringify(window.__mpclab))")

@@ -7,6 +7,7 @@ import asyncio
 import itertools
 import json
 import math
+import os
 import time
 
 import pytest
@@ -274,3 +275,28 @@ def test_page_and_plotly_are_served_locally(server):
     if swagger_assets() is not None:  # swagger-ui-bundle installed: /docs works offline
         assert "/docs-assets/swagger-ui-bundle.js" in docs.text and "cdn" not in docs.text
         assert server.get("/docs-assets/swagger-ui-bundle.js").status_code == 200
+
+
+def _listening(port: int) -> set[str]:
+    """Local addresses listening on a TCP port, from /proc/net/tcp{,6} (hex)."""
+    out = set()
+    for name in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            lines = open(name).read().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            local, state = line.split()[1], line.split()[3]
+            addr, hexport = local.split(":")
+            if state == "0A" and int(hexport, 16) == port:
+                out.add(addr)
+    return out
+
+
+def test_server_and_3d_view_listen_on_loopback_only(server):
+    if not os.path.exists("/proc/net/tcp"):
+        pytest.skip("needs Linux /proc/net/tcp")
+    loopback = {"0100007F", "00000000000000000000000001000000"}  # 127.0.0.1, ::1
+    for port in (server.port, server.get("/api/info").json()["viser_port"]):
+        addrs = _listening(port)
+        assert addrs and addrs <= loopback, (port, addrs)

@@ -34,6 +34,7 @@ def test_page_loads_with_its_controls_and_no_errors(shot_on_failure, live_server
     for label in ("x [m]", "roll [deg]", "MV limit, joint speed [deg/s]", "[deg/s per control"):
         assert label in text, label
     assert shot_on_failure.errors == []
+    assert shot_on_failure.external == []  # nothing asked of another host (offline)
 
 
 def test_3d_view_connects_and_draws(shot_on_failure, live_server):
@@ -177,3 +178,4 @@ def test_no_console_errors_in_the_whole_session(dashboard):
     errors = [e for e in dashboard.errors if expected not in e]
     assert errors == [], errors
     assert sum(expected in e for e in dashboard.errors) <= 1
+    assert dashboard.external == [], dashboard.external
