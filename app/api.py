@@ -97,6 +97,9 @@ class MPCConfigIn(BaseModel):
         None, description="LMPC linearisation joints [deg]; null = the start pose")
     qp_solver: Literal["daqp", "osqp"] | None = None
     nmpc_method: Literal["rti", "sqp", "ipopt"] | None = None
+    orientation_error: Literal["log", "rpy"] | None = Field(
+        None, description="log: rotation vector log(R_target R^T); rpy: the paper's roll, "
+                          "pitch, yaw outputs")
     nmpc_max_iterations: int | None = Field(None, ge=1, le=100)
     solve_time_limit_s: float | None = Field(None, ge=0.001, le=0.1, description="s")
     max_consecutive_failures: int | None = Field(None, ge=1, le=1000)
@@ -346,6 +349,7 @@ def config_out(cfg: SimulationConfig, robot) -> dict:
                                     else np.degrees(m.linearization_q)),
             "qp_solver": m.qp_solver,
             "nmpc_method": m.nmpc_method,
+            "orientation_error": getattr(m, "orientation_error", "rpy"),
             "nmpc_max_iterations": m.nmpc_max_iterations,
             "solve_time_limit_s": m.solve_time_limit_s,
             "max_consecutive_failures": m.max_consecutive_failures,
@@ -377,10 +381,10 @@ def merged_config(current: SimulationConfig, change: ConfigIn, robot) -> Simulat
             raise FieldError("mpc.sample_time_s", "fixed in the live lab",
                              f"exactly {m.sample_time_s:g}")
         for name in ("prediction_horizon", "control_horizon", "ecr", "rate_bound_reading",
-                     "qp_solver", "nmpc_method", "nmpc_max_iterations", "solve_time_limit_s",
-                     "max_consecutive_failures"):
+                     "qp_solver", "nmpc_method", "orientation_error", "nmpc_max_iterations",
+                     "solve_time_limit_s", "max_consecutive_failures"):
             v = getattr(c, name)
-            if v is not None:
+            if v is not None and (name in MPCConfig.__dataclass_fields__):
                 kw[name] = v
         for name in ("output_weights", "mv_weights", "mv_rate_weights"):
             v = getattr(c, name)

@@ -19,6 +19,7 @@ from fastapi.responses import FileResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 
 from .api import FieldError, field_error_handler, make_router, validation_error_handler
+from .classroom import make_router as make_classroom_router
 from .compare import Comparison
 from .session import LiveSession
 
@@ -136,6 +137,7 @@ def create_app(session: LiveSession | None = None, host: str = "127.0.0.1",
     app.add_exception_handler(RequestValidationError, validation_error_handler)
     app.add_exception_handler(FieldError, field_error_handler)
     app.include_router(make_router(ctx))
+    app.include_router(make_classroom_router())
 
     @app.get("/", include_in_schema=False)
     def index():

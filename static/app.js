@@ -265,6 +265,13 @@ function renderMetrics(m) {
       `<tr><td>${name}</td><td class="v${v === null ? " na" : ""}" title="${v === null ? "not applicable: step below 1 cm / 1 deg, or not reached yet" : ""}">${fmt(v, d)} ${v === null ? "" : unit}</td></tr>`).join("");
     parts.push(`<div class="card${c.settling_time_s !== null ? " done" : ""}" data-channel="${ch}"><h3><span>${ch} [${pos ? "m" : "deg"}]</span><span class="sub">${step}</span></h3><table>${rows}</table></div>`);
   });
+  const o = m.orientation;
+  if (o) {
+    const rows = [["initial", o.initial_error_deg, "deg", 2], ["RMSE", o.rmse_deg, "deg", 2],
+      ["final error", o.final_error_deg, "deg", 3]]
+      .map(([name, v, unit, d]) => `<tr><td>${name}</td><td class="v">${fmt(v, d)} ${unit}</td></tr>`).join("");
+    parts.push(`<div class="card" data-channel="orientation"><h3><span>orientation</span><span class="sub">rotation angle</span></h3><table>${rows}</table></div>`);
+  }
   const st = m.solve_time || {};
   const ms = (v) => (v === null || v === undefined ? null : v * 1e3);
   const solverRows = [

@@ -108,6 +108,8 @@ def test_config_get_and_put(server):
     assert c["mpc"]["output_weights"] == [80, 90, 90, 50, 50, 40]
     assert (c["mpc"]["prediction_horizon"], c["mpc"]["control_horizon"]) == (8, 4)
     assert c["pid"]["kd"][0] == 0.1
+    r = server.put("/api/config", {"mpc": {"orientation_error": "rpy"}})
+    assert r.status_code == 200 and r.json()["mpc"]["orientation_error"] == "rpy"
     r = server.put("/api/config", {"mpc": {"rate_bound_reading": "per_s2",
                                            "mv_rate_max_deg": [1000] * 6}})
     assert r.status_code == 200 and "deg/s^2" in r.json()["units"]["mv_rate_max_deg"]

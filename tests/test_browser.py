@@ -145,7 +145,8 @@ def test_plots_grow_with_extend_traces(shot_on_failure, live_server):
         "plot_position_updates_per_s": rate, "updates_per_plot": updates,
         "ms_per_update_tick": (s1["extendMs"] - s0["extendMs"]) / max(flushes, 1),
         "points": n1}))
-    assert page.locator("#cards .card").count() == 7  # 6 channels + controller time
+    # 6 channels, the orientation as one rotation angle, the controller time
+    assert page.locator("#cards .card").count() == 8
     page.locator("#viser").scroll_into_view_if_needed()
 
 
