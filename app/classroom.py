@@ -320,7 +320,7 @@ class ClassSession:
                            "output_max": list(mpc.output_max[:3])},
                 "runs": [{"id": r["id"], "label": r["label"]} for r in self.runs],
             }
-        for name, lane in lanes.items():
+        for lane in lanes.values():
             lane["points"] = kin.points(lane["q"])
             y = np.asarray(lane["y"], float)
             lane["y"] = [*y[:3].tolist(), *np.degrees(y[3:]).tolist()]
