@@ -326,8 +326,10 @@ async function sendTarget(pose) {
 const PLOTS = [["plot-x", "x", "x [m]"], ["plot-y", "y", "y [m]"], ["plot-z", "z", "z [m]"],
   ["plot-solve", "solve", "solve time [ms]"]];
 
+let dataRevision = 0;
+
 function plotLayout(title, cursor) {
-  const layout = { title: { text: title, font: { size: 12 } }, margin: { l: 45, r: 8, t: 24, b: 28 },
+  const layout = { datarevision: dataRevision, title: { text: title, font: { size: 12 } }, margin: { l: 45, r: 8, t: 24, b: 28 },
     showlegend: false, xaxis: { title: { text: "t [s]", font: { size: 10 } } } };
   if (cursor !== undefined) {
     layout.shapes = [{ type: "line", xref: "x", yref: "paper", x0: cursor, x1: cursor, y0: 0,
@@ -339,9 +341,10 @@ function plotLayout(title, cursor) {
 function drawPlots(cursor) {
   const src = replay ? replayBuffers() : buffers;
   const lanes = Object.keys(src);
+  dataRevision += 1;
   for (const [id, field, title] of PLOTS) {
     if (replay && field === "solve") continue;
-    const traces = lanes.map((n, i) => ({ x: src[n].t, y: src[n][field], name: n.toUpperCase(),
+    const traces = lanes.map((n, i) => ({ x: src[n].t.slice(), y: src[n][field].slice(), name: n.toUpperCase(),
       mode: "lines", line: { color: colorOf(n, i), width: 1.6 }, type: "scatter" }));
     Plotly.react($(id), traces, plotLayout(title, cursor), { displayModeBar: false,
       staticPlot: true });
