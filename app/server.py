@@ -21,6 +21,8 @@ from fastapi.staticfiles import StaticFiles
 from .api import FieldError, field_error_handler, make_router, validation_error_handler
 from .classroom import make_router as make_classroom_router
 from .compare import Comparison
+from .security import MAX_CONNECTIONS, MAX_WS_MESSAGE_BYTES
+from .security import install as install_guards
 from .session import LiveSession
 
 log = logging.getLogger("mpclab.server")
@@ -138,6 +140,7 @@ def create_app(session: LiveSession | None = None, host: str = "127.0.0.1",
     app.add_exception_handler(FieldError, field_error_handler)
     app.include_router(make_router(ctx))
     app.include_router(make_classroom_router())
+    install_guards(app, ctx)  # Host/Origin checks, body cap, rate limits: app/security.py
 
     @app.get("/", include_in_schema=False)
     def index():
@@ -195,11 +198,19 @@ def serve(host: str = "127.0.0.1", port: int = 8000, viser_port: int = 8081) -> 
     if port and not _port_free(host, port):
         log.error("port %s on %s is already in use (try --port)", port, host)
         return 1
+    # a new horizon or controller never waits for the C compiler: CasADi's virtual machine
+    # runs it until its compiled library is ready; the defaults start compiling now
+    from core.controllers import codegen
+    from core.robot import default_model
+
+    codegen.set_background_compile(True)
+    codegen.prewarm(default_model(), [(k, 5, 3, (0, 1, 2), "log") for k in codegen.KINDS])
     app = create_app(host=host, viser_port=viser_port)
     shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
     log.info("MPC Lab dashboard: http://%s:%s  (API docs: /docs)", shown, port)
     try:
-        uvicorn.run(app, host=host, port=port, log_level="info")
+        uvicorn.run(app, host=host, port=port, log_level="info",
+                    ws_max_size=MAX_WS_MESSAGE_BYTES, limit_concurrency=MAX_CONNECTIONS)
     except SystemExit as exc:  # uvicorn exits on a bind failure
         return int(exc.code or 0)
     except KeyboardInterrupt:

@@ -270,41 +270,79 @@ def _compiler() -> str | None:
     return shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
 
 
-def compiled(function: ca.Function) -> ca.Function:
+_background = False
+_compiling: set[str] = set()
+
+
+def set_background_compile(enabled: bool) -> None:
+    """Compile in a background thread and use CasADi's virtual machine meanwhile (the live
+    server turns this on, so a new horizon never stalls a request for the C compiler)."""
+    global _background
+    _background = bool(enabled)
+
+
+def _compile_to(so: Path, source: bytes, cc: str) -> bool:
+    try:
+        so.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=so.parent) as tmp:
+            c_file = Path(tmp, so.stem + ".c")
+            c_file.write_bytes(source)
+            out = Path(tmp, so.name)
+            subprocess.run([cc, "-O1", "-fPIC", "-shared", str(c_file), "-o", str(out), "-lm"],
+                           check=True, capture_output=True, timeout=300)
+            os.replace(out, so)  # atomic: concurrent builders never see half a file
+        return True
+    except (OSError, subprocess.SubprocessError):
+        return False
+
+
+def compiled(function: ca.Function, on_ready=None) -> ca.Function:
     """The function compiled to a shared library (cached on disk by a hash of its C code),
-    or the function itself where that is not possible."""
+    or the function itself where that is not possible. With background compiling on and no
+    library on disk yet, returns the function itself at once and calls ``on_ready(compiled)``
+    from a worker thread when the library is built."""
     if os.environ.get("MPCLAB_NO_COMPILE"):
         return function
     cc = _compiler()
     if cc is None:
         return function
     name = function.name()
+    with tempfile.TemporaryDirectory() as tmp:
+        cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+        cg.add(function)
+        cg.generate(tmp + os.sep)
+        source = Path(tmp, f"{name}.c").read_bytes()
+    key = hashlib.sha256(source + ca.__version__.encode()).hexdigest()[:16]
+    so = cache_dir() / f"{name}_{key}.so"
+
+    def load() -> ca.Function:
+        with _lock:
+            if key not in _loaded:
+                _loaded[key] = ca.external(name, str(so))
+            return _loaded[key]
+
     with _lock:
-        with tempfile.TemporaryDirectory() as tmp:
-            cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-            cg.add(function)
-            cg.generate(tmp + os.sep)
-            source = Path(tmp, f"{name}.c").read_bytes()
-        key = hashlib.sha256(source + ca.__version__.encode()).hexdigest()[:16]
         if key in _loaded:
             return _loaded[key]
-        directory = cache_dir()
-        so = directory / f"{name}_{key}.so"
-        if not so.exists():
-            try:
-                directory.mkdir(parents=True, exist_ok=True)
-                with tempfile.TemporaryDirectory(dir=directory) as tmp:
-                    c_file = Path(tmp, f"{name}.c")
-                    c_file.write_bytes(source)
-                    out = Path(tmp, so.name)
-                    subprocess.run([cc, "-O1", "-fPIC", "-shared", str(c_file), "-o", str(out),
-                                    "-lm"], check=True, capture_output=True, timeout=300)
-                    os.replace(out, so)  # atomic: concurrent builders never see half a file
-            except (OSError, subprocess.SubprocessError):
+    if so.exists():
+        return load()
+    if _background:
+        with _lock:
+            if key in _compiling:
                 return function
-        loaded = ca.external(name, str(so))
-        _loaded[key] = loaded
-        return loaded
+            _compiling.add(key)
+
+        def work():
+            try:
+                if _compile_to(so, source, cc) and on_ready is not None:
+                    on_ready(load())
+            finally:
+                with _lock:
+                    _compiling.discard(key)
+
+        threading.Thread(target=work, name=f"compile-{name}", daemon=True).start()
+        return function
+    return load() if _compile_to(so, source, cc) else function
 
 
 class Buffered:
@@ -349,15 +387,36 @@ class Buffered:
         return self.outputs
 
 
-_FUNCTION_CACHE: dict[tuple, tuple[ca.Function, ca.Function]] = {}
+_FUNCTION_CACHE: dict[tuple, list] = {}
 
 
 def qp_functions(model: RobotModel, kind: str, p: int, m: int, bounded: tuple[int, ...],
                  orientation: str = "rpy"):
-    """(builder, post), compiled and cached per (kind, p, m, bounded channels, orientation)."""
+    """(builder, post), compiled and cached per (kind, p, m, bounded channels, orientation).
+    While a background compile runs, the virtual-machine functions are returned; controllers
+    built after it finishes get the compiled ones."""
     key = (id(model), kind, p, m, bounded, orientation)
-    if key not in _FUNCTION_CACHE:
-        builder = compiled(build_qp_function(model, kind, p, m, bounded, orientation))
-        post = compiled(build_post_function(p, m, orientation))
-        _FUNCTION_CACHE[key] = (builder, post)
-    return _FUNCTION_CACHE[key]
+    with _lock:
+        entry = _FUNCTION_CACHE.get(key)
+    if entry is None:
+        entry = [None, None]
+
+        def setter(i):
+            def on_ready(fn):
+                with _lock:
+                    _FUNCTION_CACHE[key][i] = fn
+            return on_ready
+
+        entry[0] = compiled(build_qp_function(model, kind, p, m, bounded, orientation),
+                            setter(0))
+        entry[1] = compiled(build_post_function(p, m, orientation), setter(1))
+        with _lock:
+            entry = _FUNCTION_CACHE.setdefault(key, entry)
+    return entry[0], entry[1]
+
+
+def prewarm(model: RobotModel, configs) -> None:
+    """Build (and, in the background if so set, compile) the functions for these
+    (kind, p, m, bounded, orientation) tuples, e.g. the defaults at server start."""
+    for kind, p, m, bounded, orientation in configs:
+        qp_functions(model, kind, p, m, bounded, orientation)
