@@ -179,7 +179,11 @@ def test_every_lesson_runs_its_variants_and_checks(srv, sessions):
         assert lesson["text"] and lesson["question"] and lesson["variants"]
         r = srv.post(f"/api/classroom/sessions/{a['id']}/lessons/{lesson['id']}/start")
         assert r.status_code == 200, r.text
-        r = srv.post(f"/api/classroom/sessions/{a['id']}/lessons/{lesson['id']}/variants")
+        url = f"/api/classroom/sessions/{a['id']}/lessons/{lesson['id']}/variants"
+        r = srv.post(url)
+        while r.status_code == 429:  # the server's rate limit on costly calls: wait as told
+            time.sleep(float(r.headers.get("Retry-After", 5)))
+            r = srv.post(url)
         assert r.status_code == 200, (lesson["id"], r.text)
         body = r.json()
         assert body["check"]["ok"], (lesson["id"], body["check"])
