@@ -479,6 +479,13 @@ async function revealAnswer() {
   const l = currentLesson();
   let check = lessonCheck[l.id];
   if (!check && role === "leader") check = await runVariants();
+  if (!check && latest) { // a follower: the leader's measured run, when there is one
+    const run = latest.runs.slice().reverse().find((r) => r.label === `lesson ${l.id}: variants`);
+    if (run) {
+      const res = await api("GET", sessionPath(`/runs/${run.id}`));
+      if (res.ok && res.data.check) check = { check: res.data.check };
+    }
+  }
   $("lesson-answer-text").textContent = l.answer;
   $("lesson-check").textContent = check ? `${check.check.ok ? "✔" : "✘"} ${check.check.message}`
     : "run the variants to measure it";
