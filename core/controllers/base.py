@@ -79,13 +79,16 @@ class MPCController:
         self._e0 = np.zeros(6 * p)
         self._z = np.zeros(n)
         self._command = np.zeros(6)
+        self._z_unc = np.zeros(n)
+        self._violation = np.zeros(1)
         self._lo = np.zeros(6)
         self._hi = np.zeros(6)
         self._neg_mv_max = -self.mv_max
         self._build = Buffered(
             builder,
             inputs=[self._q, self._r, self._u_prev, self._lin, self.params],
-            outputs=[qp.H, qp.f, qp.A, qp.bu, qp.bl, self._c, self._S, self._e0],
+            outputs=[qp.H, qp.f, qp.A, qp.bu, qp.bl, self._c, self._S, self._e0,
+                     self._z_unc, self._violation],
         )
         self._post = Buffered(
             post,
@@ -212,9 +215,17 @@ class MPCController:
     def _solve(self) -> tuple[QPSolution, dict]:
         self._set_linearisation()
         self._build.trigger()
+        return self._solve_built(), {}
+
+    def _solve_built(self) -> QPSolution:
+        """Solve the QP the builder just filled. When its unconstrained minimiser (computed
+        by the builder) breaks no constraint, that is the solution and no solver runs."""
+        v = self._violation[0]
+        if v <= 1e-9 and math.isfinite(v):
+            return QPSolution(self._z_unc.copy(), "solved", True, 0)
         changed = self.structure_changes or not self._built_once
         self._built_once = True
-        return self.backend.solve(structure_changed=changed), {}
+        return self.backend.solve(structure_changed=changed)
 
     # -- the numpy reference of the same QP (tests compare the compiled builder to it) ---
     def reference_prediction(self, q, target):

@@ -82,7 +82,8 @@ def build_qp_function(model: RobotModel, kind: str, p: int, m: int,
                       bounded: tuple[int, ...], orientation: str = "rpy") -> ca.Function:
     """The symbolic QP builder; see the module docstring. Outputs (numpy shapes when read
     through :class:`Buffered`): H (n, n), f (n,), A (rows, n), bu (n + rows,),
-    bl (n + rows,), c (6p,), S (6p, 6m), error0 (6p,).
+    bl (n + rows,), c (6p,), S (6p, 6m), error0 (6p,), z_unc (n,) the unconstrained
+    minimiser, violation (1,) its largest constraint violation.
 
     ``orientation``: "rpy" (the paper: the outputs are roll, pitch, yaw and the analytic
     Jacobian predicts them) or "log" (the orientation error is the rotation vector
@@ -215,11 +216,17 @@ def build_qp_function(model: RobotModel, kind: str, p: int, m: int,
     bl = ca.vertcat(bl_u, 0, -rate, -INF * ca.SX.ones(nb, 1), ylo - cb)
 
     # outputs are read column-major: emit transposes where numpy wants (rows, cols)
-    outs = [H, f, A.T, bu, bl, c, S.T, error0]
+    # the unconstrained minimiser and how far it breaks a constraint: when it breaks none it
+    # is the QP's solution (strictly convex), and no solver needs to run
+    z_unc = ca.solve(H, -f)
+    zz = ca.vertcat(z_unc, A @ z_unc)
+    violation = ca.mmax(ca.vertcat(bl - zz, zz - bu))
+
+    outs = [H, f, A.T, bu, bl, c, S.T, error0, z_unc, violation]
     name = f"mpclab_qp_{kind}_{orientation}_p{p}_m{m}_b{''.join(map(str, bounded))}"
     return ca.Function(name, [q, r, u_prev, lin, prm], [ca.densify(o) for o in outs],
                        ["q", "r", "u_prev", "lin", "params"],
-                       ["H", "f", "At", "bu", "bl", "c", "St", "error0"])
+                       ["H", "f", "At", "bu", "bl", "c", "St", "error0", "z_unc", "violation"])
 
 
 def build_post_function(p: int, m: int, orientation: str = "rpy") -> ca.Function:

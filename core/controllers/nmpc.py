@@ -57,7 +57,7 @@ class NonlinearMPC(MPCController):
         solution = QPSolution(None, "not solved", False, 0)
         for _ in range(max_iter):
             self._build.trigger()
-            solution = self.backend.solve(structure_changed=True)
+            solution = self._solve_built()
             iterations += solution.iterations
             sqp_iterations += 1
             if not solution.ok:
