@@ -34,6 +34,7 @@ from .session import SPEEDS, clean_json
 DEG = math.pi / 180.0
 STREAM_PERIOD_S = 0.05  # the WebSocket pushes increments at 20 Hz
 STATE_PERIOD_S = 0.25  # and the state (with the metrics) at 4 Hz
+STREAM_CHUNK = 100  # samples per message at most (a catch-up goes in several)
 
 ControllerName = Literal["lmpc", "ampc", "nmpc"]
 PlantKind = Literal["dynamic", "ideal"]
@@ -615,16 +616,20 @@ def make_router(ctx) -> APIRouter:
                     epoch = ep
                     await ws.send_json({"type": "reset", "epoch": ep})
                 items = [it for it in items if it[0] % decimate == 0]
-                if items:
+                # in chunks: a catch-up (or a slow client's backlog) encoded in one piece
+                # holds the GIL for >10 ms and makes the live loop late
+                for k in range(0, len(items), STREAM_CHUNK):
+                    part = items[k:k + STREAM_CHUNK]
                     await ws.send_json(clean_json({
-                        "type": "samples", "epoch": ep, "seq": items[-1][0],
-                        "t": [it[1] for it in items],
-                        "y": [it[2] for it in items],
-                        "target": [it[3] for it in items],
-                        "u": [it[4] for it in items],
-                        "cost": [it[5] for it in items],
-                        "solve_time_s": [it[6] for it in items],
+                        "type": "samples", "epoch": ep, "seq": part[-1][0],
+                        "t": [it[1] for it in part],
+                        "y": [it[2] for it in part],
+                        "target": [it[3] for it in part],
+                        "u": [it[4] for it in part],
+                        "cost": [it[5] for it in part],
+                        "solve_time_s": [it[6] for it in part],
                     }))
+                    await asyncio.sleep(0)
                 now = loop.time()
                 if now - last_state >= STATE_PERIOD_S:
                     last_state = now

@@ -1,0 +1,402 @@
+"""Soak test of the live dashboard: many WebSocket clients for a long time, one of them slow,
+then many clients connecting and leaving. Talks to 127.0.0.1 only; every loop is bounded in
+count and time, and the script stops by itself.
+
+    .venv/bin/python scripts/soak.py                      # 20 clients x 10 min, 1000 cycles
+    .venv/bin/python scripts/soak.py --clients 20 --minutes 1 --cycles 200
+    .venv/bin/python scripts/soak.py --url http://127.0.0.1:8000 --minutes 2   # a running one
+
+Without ``--url`` it starts a real ``mpclab serve`` (a subprocess on loopback, free ports)
+and stops it at the end. Phases:
+
+1. hold: ``--clients`` WebSocket clients on ``/api/stream`` for ``--minutes``; one of them
+   (``--slow``) has a 4 KiB receive buffer and reads one message per ``--slow-period`` s, so
+   the server must coalesce or drop it rather than buffer for it. The others read
+   everything and check that sample times only increase.
+2. cycles: ``--cycles`` connect/leave cycles (a clean close, every third an abrupt one, every
+   tenth a 3D-view client on the Viser port), a few at a time.
+
+It reports the live loop's steps, late steps (a step whose start slipped by more than one
+period) and max lag (``GET /api/state`` ``loop``), the server's RSS (``/proc/<pid>/status``
+VmRSS) before and after, threads, asyncio tasks, open files and stream clients (``GET
+/api/health``), and the clients dropped. Exit status 0 when the checks pass (``--max-late``,
+``--max-rss-growth-mb``, no residue after the cycles), 1 otherwise. ``--json`` prints the
+result as JSON. Not part of ``make test``: a short run is (tests/test_security.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import ipaddress
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from urllib.parse import urlsplit
+
+import httpx
+from websockets.asyncio.client import connect
+
+ROOT = Path(__file__).resolve().parent.parent
+MAX_MINUTES = 24 * 60  # a bound on --minutes
+MAX_CYCLES = 100_000  # and on --cycles
+CYCLE_PARALLEL = 4  # connect/leave cycles at once
+SETTLE_S = 3.0  # s after the cycles before the residue is measured
+
+
+def _loopback_url(url: str) -> str:
+    parts = urlsplit(url)
+    host = parts.hostname or ""
+    ok = host == "localhost"
+    with contextlib.suppress(ValueError):
+        ok = ok or ipaddress.ip_address(host).is_loopback
+    if parts.scheme != "http" or not ok or parts.port is None:
+        raise SystemExit(f"--url must be http://127.0.0.1:PORT (loopback only), not {url!r}")
+    return f"http://{parts.hostname}:{parts.port}"
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def rss_kb(pid: int) -> int | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    except (OSError, ValueError):
+        return None
+    return None
+
+
+class Server:
+    """A real ``mpclab serve`` on loopback (or an attached one)."""
+
+    def __init__(self, url: str | None = None, log_dir: Path | None = None):
+        self.proc: subprocess.Popen | None = None
+        self._log = None
+        if url is not None:
+            self.base = _loopback_url(url)
+            return
+        port, viser_port = free_port(), free_port()
+        self.base = f"http://127.0.0.1:{port}"
+        log_dir = log_dir or Path(tempfile.mkdtemp(prefix="mpclab-soak-"))
+        self.log_path = log_dir / "server.log"
+        self._log = open(self.log_path, "w")  # closed in stop()
+        exe = Path(sys.executable).with_name("mpclab")
+        cmd = ([str(exe)] if exe.exists() else [sys.executable, "-m", "core.cli"])
+        self.proc = subprocess.Popen(
+            [*cmd, "serve", "--host", "127.0.0.1", "--port", str(port),
+             "--viser-port", str(viser_port)],
+            cwd=ROOT, stdout=self._log, stderr=subprocess.STDOUT,
+            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+
+    def wait_ready(self, timeout_s: float = 300.0) -> None:
+        deadline = time.monotonic() + timeout_s  # a fresh cache compiles the controller first
+        with httpx.Client(base_url=self.base, timeout=5.0, trust_env=False) as c:
+            while True:
+                if self.proc is not None and self.proc.poll() is not None:
+                    raise RuntimeError(f"server exited ({self.proc.returncode}): "
+                                       f"{self.log_path.read_text()[-2000:]}")
+                with contextlib.suppress(httpx.HTTPError):
+                    if c.get("/api/state").status_code == 200:
+                        return
+                if time.monotonic() > deadline:
+                    raise RuntimeError("server did not start in time")
+                time.sleep(0.25)
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(15)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        if self._log is not None:
+            self._log.close()
+
+
+@dataclass
+class ClientStats:
+    messages: int = 0
+    samples: int = 0
+    bytes: int = 0
+    drops: int = 0  # connections the server ended (the client then reconnects)
+    reconnects: int = 0
+    errors: list = field(default_factory=list)
+    order_violations: int = 0  # sample times that did not increase within an epoch
+    largest_message: int = 0
+
+
+def _ws_url(base: str, decimate: int = 2) -> str:
+    return base.replace("http://", "ws://", 1) + f"/api/stream?decimate={decimate}"
+
+
+async def _slow_socket(base: str) -> socket.socket:
+    """A connected socket with a small receive buffer: the server sees a slow reader."""
+    parts = urlsplit(base)
+    s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    s.setblocking(False)
+    await asyncio.get_running_loop().sock_connect(s, (parts.hostname, parts.port))
+    return s
+
+
+async def stream_client(base: str, stop_at: float, stats: ClientStats, slow: bool,
+                        slow_period_s: float) -> None:
+    """Read /api/stream until stop_at; reconnect when the server drops the connection."""
+    loop = asyncio.get_running_loop()
+    while loop.time() < stop_at:
+        kw = dict(max_size=16 * 1024 * 1024, proxy=None, open_timeout=10, close_timeout=2)
+        try:
+            if slow:
+                kw.update(sock=await _slow_socket(base), max_queue=1)
+            async with connect(_ws_url(base), **kw) as ws:
+                last_t = None
+                epoch = None
+                while loop.time() < stop_at:
+                    timeout = max(0.1, min(10.0, stop_at - loop.time()))
+                    try:
+                        raw = await asyncio.wait_for(ws.recv(), timeout)
+                    except TimeoutError:
+                        continue
+                    stats.messages += 1
+                    stats.bytes += len(raw)
+                    stats.largest_message = max(stats.largest_message, len(raw))
+                    msg = json.loads(raw)
+                    if msg.get("type") == "reset":
+                        epoch, last_t = msg.get("epoch"), None
+                    elif msg.get("type") == "samples":
+                        if msg.get("epoch") != epoch:
+                            epoch, last_t = msg.get("epoch"), None
+                        ts = msg.get("t") or []
+                        stats.samples += len(ts)
+                        for t in ts:
+                            if t is not None and last_t is not None and t <= last_t:
+                                stats.order_violations += 1
+                            last_t = t if t is not None else last_t
+                    if slow:
+                        await asyncio.sleep(slow_period_s)
+                return
+        except Exception as exc:  # the server ended it (a drop), or it could not connect
+            if loop.time() >= stop_at:
+                return
+            stats.drops += 1
+            if len(stats.errors) < 5:
+                stats.errors.append(f"{type(exc).__name__}: {exc}"[:200])
+            stats.reconnects += 1
+            await asyncio.sleep(0.5)
+
+
+async def connect_leave(base: str, viser_url: str | None, i: int,
+                        viser_every: int = 10) -> str | None:
+    """One cycle: connect, read the first message, leave. None when fine, else the error.
+    Every viser_every-th cycle is a 3D-view client on the Viser port (0: none)."""
+    try:
+        if viser_url is not None and viser_every and i % viser_every == viser_every - 1:
+            import viser
+
+            async with connect(viser_url, subprotocols=[f"viser-v{viser.__version__}"],
+                               proxy=None, open_timeout=10, max_size=None) as ws:
+                await asyncio.wait_for(ws.recv(), 10)
+            return None
+        async with connect(_ws_url(base), proxy=None, open_timeout=10,
+                           max_size=16 * 1024 * 1024) as ws:
+            await asyncio.wait_for(ws.recv(), 10)
+            if i % 3 == 2:  # abrupt: no closing handshake
+                ws.transport.abort()
+        return None
+    except Exception as exc:
+        return f"{type(exc).__name__}: {exc}"[:200]
+
+
+def _get(client: httpx.Client, path: str) -> dict:
+    r = client.get(path)
+    r.raise_for_status()
+    return r.json()
+
+
+async def _poll(client: httpx.Client, stop_at: float, samples: list, period_s: float) -> None:
+    loop = asyncio.get_running_loop()
+    while loop.time() < stop_at:
+        with contextlib.suppress(httpx.HTTPError):
+            h = await asyncio.to_thread(_get, client, "/api/health")
+            samples.append(h)
+        await asyncio.sleep(min(period_s, max(0.0, stop_at - loop.time())))
+
+
+def _snapshot(client: httpx.Client, pid: int | None) -> dict:
+    h = _get(client, "/api/health")
+    s = _get(client, "/api/state")
+    pid = pid or h.get("pid")
+    return {"loop": s["loop"], "viewers": s.get("viewers", h.get("viewers")),
+            "rss_kb": rss_kb(pid) if pid else h.get("rss_kb"),
+            "threads": h.get("threads"), "asyncio_tasks": h.get("asyncio_tasks"),
+            "open_fds": h.get("open_fds"), "stream_clients": h["guards"]["stream_clients"],
+            "stream_dropped": h["guards"]["stream_dropped"], "pid": pid}
+
+
+async def soak(base: str, pid: int | None, clients: int = 20, seconds: float = 600.0,
+               cycles: int = 1000, slow: int = 1, slow_period_s: float = 1.0,
+               warmup_s: float = 3.0, viser_every: int = 10,
+               parallel: int = CYCLE_PARALLEL) -> dict:
+    """The soak against a running server at base (loopback); returns the measurements."""
+    clients, slow = max(0, min(clients, 500)), max(0, min(slow, clients))
+    seconds = max(0.0, min(seconds, MAX_MINUTES * 60.0))
+    cycles = max(0, min(cycles, MAX_CYCLES))
+    loop = asyncio.get_running_loop()
+    with httpx.Client(base_url=base, timeout=10.0, trust_env=False) as http:
+        info = _get(http, "/api/info")
+        viser_url = (f"ws://127.0.0.1:{info['viser_port']}" if info.get("viser_port")
+                     else None)
+        await asyncio.sleep(warmup_s)
+        before = _snapshot(http, pid)
+        # ---------------------------------------------------------------- hold
+        t0 = loop.time()
+        stop_at = t0 + seconds
+        stats = [ClientStats() for _ in range(clients)]
+        health: list[dict] = []
+        tasks = [asyncio.create_task(stream_client(base, stop_at, st, i < slow, slow_period_s))
+                 for i, st in enumerate(stats)]
+        poller = asyncio.create_task(_poll(http, stop_at, health, 5.0))
+        await asyncio.wait_for(asyncio.gather(*tasks, poller), seconds + 60)
+        hold_wall = loop.time() - t0
+        await asyncio.sleep(SETTLE_S)
+        after_hold = _snapshot(http, pid)
+        # ---------------------------------------------------------------- cycles
+        t1 = loop.time()
+        failures: list[str] = []
+        sem = asyncio.Semaphore(max(1, parallel))
+
+        async def one(i: int) -> None:
+            async with sem:
+                err = await asyncio.wait_for(connect_leave(base, viser_url, i, viser_every), 30)
+                if err:
+                    failures.append(err)
+
+        deadline = max(60.0, cycles * 2.0)  # s: the cycles' time bound
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(asyncio.gather(*(one(i) for i in range(cycles))), deadline)
+        cycles_wall = loop.time() - t1
+        await asyncio.sleep(SETTLE_S)
+        after = _snapshot(http, pid)
+    peak_rss = max([h.get("rss_kb") or 0 for h in health] + [after["rss_kb"] or 0])
+    normal = stats[slow:]
+    return {
+        "url": base, "clients": clients, "slow_clients": slow, "hold_s": round(hold_wall, 1),
+        "cycles": cycles, "cycle_failures": len(failures), "cycle_errors": failures[:5],
+        "cycles_s": round(cycles_wall, 1),
+        "steps": after["loop"]["steps"] - before["loop"]["steps"],
+        "late_steps": after["loop"]["late_steps"] - before["loop"]["late_steps"],
+        "late_steps_hold": after_hold["loop"]["late_steps"] - before["loop"]["late_steps"],
+        "resyncs": after["loop"]["resyncs"] - before["loop"]["resyncs"],
+        "max_lag_s_before": before["loop"]["max_lag_s"],
+        "max_lag_s_after": after["loop"]["max_lag_s"],
+        "rss_kb_before": before["rss_kb"], "rss_kb_after_hold": after_hold["rss_kb"],
+        "rss_kb_after": after["rss_kb"], "rss_kb_peak": peak_rss,
+        "threads": [before["threads"], after_hold["threads"], after["threads"]],
+        "asyncio_tasks": [before["asyncio_tasks"], after_hold["asyncio_tasks"],
+                          after["asyncio_tasks"]],
+        "open_fds": [before["open_fds"], after_hold["open_fds"], after["open_fds"]],
+        "viewers": [before["viewers"], after_hold["viewers"], after["viewers"]],
+        "stream_clients_after": after["stream_clients"],
+        "server_dropped": after["stream_dropped"] - before["stream_dropped"],
+        "client_drops": {"normal": sum(s.drops for s in normal),
+                         "slow": sum(s.drops for s in stats[:slow])},
+        "client_errors": [e for s in stats for e in s.errors][:5],
+        "messages": {"normal_min": min((s.messages for s in normal), default=0),
+                     "normal_max": max((s.messages for s in normal), default=0),
+                     "slow": [s.messages for s in stats[:slow]]},
+        "samples_per_normal_client_min": min((s.samples for s in normal), default=0),
+        "order_violations": sum(s.order_violations for s in stats),
+        "largest_message_bytes": max((s.largest_message for s in stats), default=0),
+    }
+
+
+def verdict(r: dict, max_late: int, max_rss_growth_mb: float) -> list[str]:
+    """The failed checks of a soak result (empty: passed)."""
+    bad = []
+    if r["late_steps"] > max_late:
+        bad.append(f"late steps {r['late_steps']} > {max_late}")
+    growth_mb = ((r["rss_kb_after"] or 0) - (r["rss_kb_before"] or 0)) / 1024
+    if growth_mb > max_rss_growth_mb:
+        bad.append(f"RSS grew {growth_mb:.1f} MB > {max_rss_growth_mb} MB")
+    if r["stream_clients_after"] != 0:
+        bad.append(f"{r['stream_clients_after']} stream clients left after the cycles")
+    if r["cycle_failures"]:
+        bad.append(f"{r['cycle_failures']} connect/leave cycles failed")
+    if r["asyncio_tasks"][2] > r["asyncio_tasks"][0] + 2:
+        bad.append(f"asyncio tasks grew {r['asyncio_tasks']}")
+    if r["threads"][2] > r["threads"][1] + 2:
+        bad.append(f"threads grew in the cycles {r['threads']}")
+    if r["viewers"][2] > r["viewers"][0]:
+        bad.append(f"3D viewers left after the cycles {r['viewers']}")
+    if r["client_drops"]["normal"]:
+        bad.append(f"{r['client_drops']['normal']} drops of clients that read everything")
+    if r["order_violations"]:
+        bad.append(f"{r['order_violations']} sample times out of order")
+    return bad
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="scripts/soak.py", description=__doc__.split("\n")[0])
+    p.add_argument("--url", help="attach to a running server (http://127.0.0.1:PORT)")
+    p.add_argument("--clients", type=int, default=20)
+    p.add_argument("--minutes", type=float, default=10.0)
+    p.add_argument("--cycles", type=int, default=1000)
+    p.add_argument("--slow", type=int, default=1, help="slow clients among --clients")
+    p.add_argument("--slow-period", type=float, default=1.0, help="s between slow reads")
+    p.add_argument("--viser-every", type=int, default=10,
+                   help="every N-th cycle is a 3D-view client (0: none)")
+    p.add_argument("--parallel", type=int, default=CYCLE_PARALLEL, help="cycles at once")
+    p.add_argument("--max-late", type=int, default=0, help="late steps allowed")
+    p.add_argument("--max-rss-growth-mb", type=float, default=50.0)
+    p.add_argument("--json", action="store_true")
+    a = p.parse_args(argv)
+    if not 0 < a.minutes <= MAX_MINUTES or not 0 <= a.cycles <= MAX_CYCLES:
+        p.error(f"--minutes in (0, {MAX_MINUTES}], --cycles in [0, {MAX_CYCLES}]")
+    server = Server(a.url)
+    try:
+        server.wait_ready()
+        pid = server.proc.pid if server.proc is not None else None
+        result = asyncio.run(soak(server.base, pid, a.clients, a.minutes * 60.0, a.cycles,
+                                  a.slow, a.slow_period, viser_every=a.viser_every,
+                                  parallel=a.parallel))
+    finally:
+        server.stop()
+    failed = verdict(result, a.max_late, a.max_rss_growth_mb)
+    result["failed"] = failed
+    if a.json:
+        print(json.dumps(result, indent=1))
+    else:
+        rb, ra = result["rss_kb_before"] or 0, result["rss_kb_after"] or 0
+        print(f"soak {result['url']}: {result['clients']} clients ({result['slow_clients']} "
+              f"slow) for {result['hold_s']} s, then {result['cycles']} connect/leave cycles "
+              f"in {result['cycles_s']} s")
+        print(f"  steps {result['steps']}, late {result['late_steps']} (in the hold "
+              f"{result['late_steps_hold']}), resyncs {result['resyncs']}, max lag "
+              f"{result['max_lag_s_before'] * 1e3:.1f} -> {result['max_lag_s_after'] * 1e3:.1f}"
+              " ms (lifetime max before -> after)")
+        print(f"  server RSS {rb / 1024:.1f} -> {ra / 1024:.1f} MB (peak "
+              f"{result['rss_kb_peak'] / 1024:.1f}), threads {result['threads']}, tasks "
+              f"{result['asyncio_tasks']}, fds {result['open_fds']}, viewers "
+              f"{result['viewers']}")
+        print(f"  dropped by the server {result['server_dropped']}, client drops "
+              f"{result['client_drops']}, cycle failures {result['cycle_failures']}, "
+              f"messages {result['messages']}, largest {result['largest_message_bytes']} B")
+        print("  PASS" if not failed else "  FAIL: " + "; ".join(failed))
+    return 0 if not failed else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
