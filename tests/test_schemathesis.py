@@ -1,0 +1,144 @@
+"""Schemathesis over the server's own /openapi.json, against a real server on loopback
+(``python -m app.server``, this module's own): every operation, valid and invalid input
+(positive and negative generation), and not one 5xx; every JSON answer is strict JSON.
+
+Bounded: MAX_EXAMPLES per operation (~20 s in all), no shrinking. Valid horizons are mapped to the
+default ones (5, 3) and a valid comparison to 0.5 s, so the run never starts minutes of C
+compiles or long comparisons (those paths have their own tests); everything else goes to
+the server as generated. The WebSocket is not in the OpenAPI schema (tests/test_security.py
+and scripts/soak.py cover it)."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import subprocess
+import time
+
+import pytest
+import requests
+import schemathesis
+from conftest_app import _start_server
+from hypothesis import HealthCheck, Phase, given, settings
+from hypothesis.errors import Unsatisfiable
+from schemathesis import GenerationMode
+
+MAX_EXAMPLES = 40  # per operation: half positive, half negative (fewer when fewer exist)
+
+
+@contextlib.contextmanager
+def _env(**values):
+    old = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+@pytest.fixture(scope="module")
+def fuzz_server(tmp_path_factory):
+    # classroom sessions made by the fuzzer pause soon, so their races stop using the CPU
+    with _env(MPCLAB_IDLE_PAUSE_S="3", MPCLAB_IDLE_REAP_S="30"):
+        proc, server = _start_server(tmp_path_factory.mktemp("mpclab-fuzz"))
+    try:
+        yield server
+    finally:
+        server.client.close()
+        proc.terminate()
+        try:
+            proc.wait(15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def tame(case) -> None:
+    """Valid horizons -> (5, 3); a valid comparison -> 0.5 s. Invalid values stay."""
+    body = case.body
+    if not isinstance(body, dict):
+        return
+    if case.method == "PUT" and case.path == "/api/config":
+        mpc = body.get("mpc")
+        if isinstance(mpc, dict):
+            for name, default in (("prediction_horizon", 5), ("control_horizon", 3)):
+                v = mpc.get(name)
+                if _is_int(v) and 1 <= v <= 100:
+                    mpc[name] = default
+    if case.method == "POST" and case.path == "/api/compare":
+        v = body.get("duration_s")
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and 0.5 <= v <= 60:
+            body["duration_s"] = 0.5
+
+
+def _strict(text: str):
+    def bad(name):
+        raise ValueError(f"bare {name} in a JSON answer")
+    return json.loads(text, parse_constant=bad)
+
+
+@pytest.mark.timeout(600)
+def test_schemathesis_finds_no_server_error(fuzz_server):
+    """Every operation of /openapi.json, positive and negative cases. (Driven through
+    schemathesis' strategies here: its pytest plugin's lazy loader does not run on this
+    pytest.)"""
+    schema = schemathesis.openapi.from_url(f"{fuzz_server.base}/openapi.json")
+    schema.config.update(base_url=fuzz_server.base)
+    operations = [r.ok() for r in schema.get_all_operations()]
+    assert len(operations) >= 20
+    # the classroom's {key} routes get a real session's key (random keys are only 404s);
+    # not the lesson variants, which run simulations (their own tests cover them)
+    key = fuzz_server.client.post("/api/classroom/sessions").json()["id"]
+    http = requests.Session()
+    http.trust_env = False  # loopback only, never a proxy
+    counts = {"cases": 0, "by_status": {}}
+    errors = []
+    t0 = time.monotonic()
+    for op in operations:
+        for mode in (GenerationMode.POSITIVE, GenerationMode.NEGATIVE):
+            real_key = "{key}" in op.path and not op.path.endswith("/variants")
+            strategy = op.as_strategy(mode, path_parameters={"key": key} if real_key else None)
+
+            @given(case=strategy)
+            @settings(max_examples=MAX_EXAMPLES // 2 + 1, deadline=None, derandomize=True,
+                      database=None, phases=[Phase.explicit, Phase.generate],
+                      suppress_health_check=list(HealthCheck))
+            def run(case):
+                tame(case)
+                response = case.call(session=http, timeout=120)
+                counts["cases"] += 1
+                code = response.status_code
+                counts["by_status"][code] = counts["by_status"].get(code, 0) + 1
+                if code >= 500:
+                    errors.append((case.method, case.path, repr(case.body)[:300],
+                                   response.text[:300]))
+                content_type = response.headers.get("content-type") or [""]
+                if str(content_type[0]).startswith("application/json"):
+                    _strict(response.text)
+
+            try:
+                run()
+            except (Unsatisfiable, schemathesis.errors.SchemathesisError) as exc:
+                if mode is GenerationMode.POSITIVE:
+                    raise
+                print(f"  {op.label} {mode.value}: {type(exc).__name__}")
+    wall = time.monotonic() - t0
+    print(f"schemathesis: {len(operations)} operations, {counts['cases']} cases in {wall:.0f} s, "
+          f"{len(errors)} 5xx, by status {dict(sorted(counts['by_status'].items()))}")
+    assert not errors, errors[:5]
+    assert counts["cases"] >= 10 * len(operations)
+    # and the live loop still runs
+    fuzz_server.post("/api/resume").raise_for_status()
+    fuzz_server.post("/api/speed", {"mode": "realtime"}).raise_for_status()
+    t1 = fuzz_server.state()["t"]
+    s = fuzz_server.wait_for(lambda s: s["t"] > t1 + 0.2 or s["t"] < t1, timeout=10)
+    assert s["t"] > t1 + 0.2 or s["t"] < t1
