@@ -413,6 +413,7 @@ class LiveSession:
                 "config_version": self.config_version,
                 "loop": self.loop.to_dict(),
                 "metrics": self._metrics,
+                "diagnostics": getattr(self, "_diagnostics", None),
             }
             if latest is not None:
                 r = latest.record
@@ -447,12 +448,33 @@ class LiveSession:
                 "t": self.sim.t,
             }
 
+    def update_diagnostics(self) -> dict:
+        """The arm's state as the user should read it (outside the loop's lock, on a robot
+        workspace of its own): Jacobian condition number and "near singular" at the current
+        joints; whether the target can be reached (IK, recomputed when the target changes)."""
+        with self.lock:
+            q = self.sim.plant.q.copy()
+            target = self.sim.target.copy()
+        if not hasattr(self, "_diag_robot"):
+            self._diag_robot = Robot(self.sim.robot.model)
+            self._reach_key = None
+        robot = self._diag_robot
+        d = robot.singularity(q)
+        key = tuple(np.round(target, 9))
+        if key != self._reach_key:
+            self._reach = robot.reach(target, q)
+            self._reach_key = key
+        d["target"] = self._reach
+        self._diagnostics = clean_json(d)
+        return self._diagnostics
+
     def update_metrics(self, force: bool = False) -> dict | None:
         """Recompute the metrics of the current move at most every METRICS_PERIOD_S."""
         now = time.perf_counter()
         if not force and now - self._metrics_time < METRICS_PERIOD_S:
             return self._metrics
         self._metrics_time = now
+        self.update_diagnostics()
         with self.lock:
             if self._move.n < 2:
                 return self._metrics

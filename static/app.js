@@ -229,6 +229,7 @@ function renderState(s) {
   el("st-run").className = `chip ${s.paused ? "bad" : "good"}`;
   const L = s.loop;
   el("st-loop").textContent = `loop: ${L.late_steps} late of ${L.steps} steps, max lag ${(L.max_lag_s * 1e3).toFixed(1)} ms`;
+  renderDiagnostics(s.diagnostics);
   el("st-plots").textContent = `plots ${plotRate().toFixed(1)} Hz`;
   el("st-viewers").textContent = `${s.viewers} viewer${s.viewers === 1 ? "" : "s"}`;
   el("btn-pause").textContent = s.paused ? "Resume" : "Pause";
@@ -238,6 +239,21 @@ function renderState(s) {
   if (s.metrics) renderMetrics(s.metrics);
   el("move-since").textContent = `since the last set-point change at t = ${s.move_start_s.toFixed(2)} s`;
   renderCompareStatus(s.compare);
+}
+
+function renderDiagnostics(d) {
+  const chip = el("st-arm");
+  if (!d) return;
+  const cond = d.condition_number == null ? "∞" : d.condition_number.toFixed(0);
+  const parts = [];
+  if (d.target && d.target.reachable === false) {
+    parts.push(d.target.wrist_distance_m > d.target.max_reach_m
+      ? `target unreachable (wrist ${(d.target.wrist_distance_m * 1e3).toFixed(0)} mm from the shoulder, reach ${(d.target.max_reach_m * 1e3).toFixed(0)} mm)`
+      : "target unreachable within the joint ranges");
+  }
+  if (d.near_singular) parts.push(`near singular (Jacobian condition ${cond})`);
+  chip.textContent = parts.length ? parts.join(" · ") : `arm ok (condition ${cond})`;
+  chip.className = `chip ${parts.length ? "bad" : "good"}`;
 }
 
 function metricRows(ch, m) {

@@ -1,0 +1,22 @@
+"""The state says when the target is unreachable or the arm near a singularity, with the
+measure (real server on loopback)."""
+
+from __future__ import annotations
+
+from conftest_app import *  # noqa: F403 - the fixtures
+
+
+def test_state_says_unreachable_and_then_reachable(server):
+    far = {"x": 0.55, "y": 0.35, "z": 0.35, "roll": 180.0, "pitch": 0.0, "yaw": 180.0}
+    assert server.post("/api/target", far).status_code == 200
+    s = server.wait_for(
+        lambda s: s.get("diagnostics") and s["diagnostics"]["target"]["reachable"] is False,
+        timeout=15)
+    d = s["diagnostics"]
+    assert d["target"]["wrist_distance_m"] > d["target"]["max_reach_m"]
+    assert d["condition_number"] is None or d["condition_number"] >= 1.0
+    near = {"x": 0.40, "y": 0.20, "z": 0.40, "roll": 180.0, "pitch": 0.0, "yaw": 150.0}
+    assert server.post("/api/target", near).status_code == 200
+    server.wait_for(
+        lambda s: s.get("diagnostics") and s["diagnostics"]["target"]["reachable"] is True,
+        timeout=15)
