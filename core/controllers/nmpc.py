@@ -140,6 +140,8 @@ class NonlinearMPC(MPCController):
             "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
             "ipopt.max_wall_time": float(cfg.solve_time_limit_s),
             "ipopt.tol": 1e-10, "ipopt.max_iter": 200,
+            # the MX graph expanded to SX: evaluations several times faster
+            "expand": True,
         }
         self._ipopt = ca.nlpsol("nmpc_ipopt", "ipopt", nlp, opts)
         self._ipopt_lbg = np.array(lbg, float)
