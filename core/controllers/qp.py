@@ -115,19 +115,17 @@ class CondensedQP:
         return np.kron(self.cumulative, self.T * B)
 
     def build(self, c: np.ndarray, S: np.ndarray, error0: np.ndarray, u_prev: np.ndarray,
-              SQS: np.ndarray | None = None, q: np.ndarray | None = None):
-        """Fill H, f, A, bu, bl for prediction ``Y = c + S u``.
+              q: np.ndarray | None = None):
+        """Fill H, f, A, bu, bl for prediction ``Y = c + S u`` (the numpy reference of the
+        compiled builder in :mod:`core.controllers.codegen`).
 
         ``error0`` (6p,) is (reference - c) with the angle channels unwrapped so that
-        ``error0 - S u`` is the tracking error. ``SQS`` may pass a precomputed S^T Q S.
+        ``error0 - S u`` is the tracking error; ``q`` (6,) the measured joints, for the
+        braking bounds near the joint ranges.
         """
         n_u = self.n_u
-        if SQS is None:
-            SQ = S.T * self.qy_stacked
-            SQS = SQ @ S
-        else:
-            SQ = S.T * self.qy_stacked
-        self.H[:n_u, :n_u] = 2.0 * (SQS + self.H_const)
+        SQ = S.T * self.qy_stacked
+        self.H[:n_u, :n_u] = 2.0 * (SQ @ S + self.H_const)
         d = np.zeros(n_u)
         d[:6] = u_prev
         self.f[:n_u] = -2.0 * (SQ @ error0 + self.diff_u.T @ (self.rd_stacked * d))
