@@ -14,7 +14,8 @@ and stops it at the end. Phases:
    the server must coalesce or drop it rather than buffer for it. The others read
    everything and check that sample times only increase.
 2. cycles: ``--cycles`` connect/leave cycles (a clean close, every third an abrupt one, every
-   tenth a 3D-view client on the Viser port), a few at a time.
+   tenth a 3D-view client on the Viser port), a few at a time. ``--stalled N`` adds clients
+   that never read during the hold: the server must drop them.
 
 It reports the live loop's steps, late steps (a step whose start slipped by more than one
 period) and max lag (``GET /api/state`` ``loop``), the server's RSS (``/proc/<pid>/status``
@@ -198,6 +199,29 @@ async def stream_client(base: str, stop_at: float, stats: ClientStats, slow: boo
             await asyncio.sleep(0.5)
 
 
+async def stalled_client(base: str, stop_at: float) -> None:
+    """Handshake, then never read until stop_at (the server should drop it: by its send
+    timeout, or by uvicorn's keepalive ping timeout, whichever comes first)."""
+    parts = urlsplit(base)
+    reader, writer = await asyncio.open_connection(parts.hostname, parts.port)
+    try:
+        sock = writer.get_extra_info("socket")
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        writer.write((f"GET /api/stream?decimate=1 HTTP/1.1\r\nHost: {parts.netloc}\r\n"
+                      "Upgrade: websocket\r\nConnection: Upgrade\r\n"
+                      "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
+                      "Sec-WebSocket-Version: 13\r\n\r\n").encode())
+        await writer.drain()
+        await asyncio.wait_for(reader.readuntil(b"\r\n\r\n"), 10)
+        transport = writer.transport
+        transport.pause_reading()  # from now on nothing is read
+        loop = asyncio.get_running_loop()
+        while loop.time() < stop_at:
+            await asyncio.sleep(min(1.0, max(0.0, stop_at - loop.time())))
+    finally:
+        writer.transport.abort()
+
+
 async def connect_leave(base: str, viser_url: str | None, i: int,
                         viser_every: int = 10) -> str | None:
     """One cycle: connect, read the first message, leave. None when fine, else the error.
@@ -228,9 +252,11 @@ def _get(client: httpx.Client, path: str) -> dict:
 
 async def _poll(client: httpx.Client, stop_at: float, samples: list, period_s: float) -> None:
     loop = asyncio.get_running_loop()
+    t0 = loop.time()
     while loop.time() < stop_at:
         with contextlib.suppress(httpx.HTTPError):
             h = await asyncio.to_thread(_get, client, "/api/health")
+            h["at_s"] = loop.time() - t0
             samples.append(h)
         await asyncio.sleep(min(period_s, max(0.0, stop_at - loop.time())))
 
@@ -249,7 +275,7 @@ def _snapshot(client: httpx.Client, pid: int | None) -> dict:
 async def soak(base: str, pid: int | None, clients: int = 20, seconds: float = 600.0,
                cycles: int = 1000, slow: int = 1, slow_period_s: float = 1.0,
                warmup_s: float = 3.0, viser_every: int = 10,
-               parallel: int = CYCLE_PARALLEL) -> dict:
+               parallel: int = CYCLE_PARALLEL, stalled: int = 0) -> dict:
     """The soak against a running server at base (loopback); returns the measurements."""
     clients, slow = max(0, min(clients, 500)), max(0, min(slow, clients))
     seconds = max(0.0, min(seconds, MAX_MINUTES * 60.0))
@@ -268,7 +294,9 @@ async def soak(base: str, pid: int | None, clients: int = 20, seconds: float = 6
         health: list[dict] = []
         tasks = [asyncio.create_task(stream_client(base, stop_at, st, i < slow, slow_period_s))
                  for i, st in enumerate(stats)]
-        poller = asyncio.create_task(_poll(http, stop_at, health, 5.0))
+        tasks += [asyncio.create_task(stalled_client(base, stop_at))
+                  for _ in range(max(0, min(stalled, 10)))]
+        poller = asyncio.create_task(_poll(http, stop_at - 1.0, health, 5.0))
         await asyncio.wait_for(asyncio.gather(*tasks, poller), seconds + 60)
         hold_wall = loop.time() - t0
         await asyncio.sleep(SETTLE_S)
@@ -310,6 +338,9 @@ async def soak(base: str, pid: int | None, clients: int = 20, seconds: float = 6
         "open_fds": [before["open_fds"], after_hold["open_fds"], after["open_fds"]],
         "viewers": [before["viewers"], after_hold["viewers"], after["viewers"]],
         "stream_clients_after": after["stream_clients"],
+        "stalled_clients": stalled,
+        "stream_clients_end_of_hold": (health[-1]["guards"]["stream_clients"] if health
+                                       else None),
         "server_dropped": after["stream_dropped"] - before["stream_dropped"],
         "client_drops": {"normal": sum(s.drops for s in normal),
                          "slow": sum(s.drops for s in stats[:slow])},
@@ -320,6 +351,10 @@ async def soak(base: str, pid: int | None, clients: int = 20, seconds: float = 6
         "samples_per_normal_client_min": min((s.samples for s in normal), default=0),
         "order_violations": sum(s.order_violations for s in stats),
         "largest_message_bytes": max((s.largest_message for s in stats), default=0),
+        # (s into the hold, RSS MB, late steps so far) about every 30 s
+        "timeline": [(round(h["at_s"]), round((h.get("rss_kb") or 0) / 1024, 1),
+                      h["loop"]["late_steps"] - before["loop"]["late_steps"])
+                     for h in health[::6]],
     }
 
 
@@ -345,6 +380,9 @@ def verdict(r: dict, max_late: int, max_rss_growth_mb: float) -> list[str]:
         bad.append(f"{r['client_drops']['normal']} drops of clients that read everything")
     if r["order_violations"]:
         bad.append(f"{r['order_violations']} sample times out of order")
+    end = r.get("stream_clients_end_of_hold")
+    if r.get("stalled_clients") and end is not None and end > r["clients"]:
+        bad.append(f"stalled clients still connected at the end of the hold ({end} clients)")
     return bad
 
 
@@ -356,6 +394,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cycles", type=int, default=1000)
     p.add_argument("--slow", type=int, default=1, help="slow clients among --clients")
     p.add_argument("--slow-period", type=float, default=1.0, help="s between slow reads")
+    p.add_argument("--stalled", type=int, default=0,
+                   help="extra clients that never read (the server must drop them)")
     p.add_argument("--viser-every", type=int, default=10,
                    help="every N-th cycle is a 3D-view client (0: none)")
     p.add_argument("--parallel", type=int, default=CYCLE_PARALLEL, help="cycles at once")
@@ -371,7 +411,7 @@ def main(argv: list[str] | None = None) -> int:
         pid = server.proc.pid if server.proc is not None else None
         result = asyncio.run(soak(server.base, pid, a.clients, a.minutes * 60.0, a.cycles,
                                   a.slow, a.slow_period, viser_every=a.viser_every,
-                                  parallel=a.parallel))
+                                  parallel=a.parallel, stalled=a.stalled))
     finally:
         server.stop()
     failed = verdict(result, a.max_late, a.max_rss_growth_mb)
@@ -391,6 +431,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{result['rss_kb_peak'] / 1024:.1f}), threads {result['threads']}, tasks "
               f"{result['asyncio_tasks']}, fds {result['open_fds']}, viewers "
               f"{result['viewers']}")
+        print(f"  stalled clients {result['stalled_clients']} (stream clients at the end of "
+              f"the hold: {result['stream_clients_end_of_hold']})")
         print(f"  dropped by the server {result['server_dropped']}, client drops "
               f"{result['client_drops']}, cycle failures {result['cycle_failures']}, "
               f"messages {result['messages']}, largest {result['largest_message_bytes']} B")
