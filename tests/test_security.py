@@ -1,8 +1,8 @@
 """Robustness and security of the web edge (app/security.py and the API's validation):
 bad input of every kind is a JSON-safe 422 that changes nothing; loopback binds; Host and
 Origin checks; body caps (chunked too); rate limits on the expensive calls; one comparison at
-a time; reports by opaque id only; slow and stalled stream clients; and a short soak
-(scripts/soak.py) of 20 clients with connect/leave cycles.
+a time; reports by opaque id only; slow and stalled stream clients. (The short soak is
+tests/test_soak.py.)
 
 The real server (``python -m app.server`` on loopback, free ports) is this module's own, so
 its rate limits and loads never reach the shared server of tests/test_api.py."""
@@ -10,19 +10,17 @@ its rate limits and loads never reach the shared server of tests/test_api.py."""
 from __future__ import annotations
 
 import asyncio
-import importlib.util
 import json
 import logging
 import math
 import re
 import socket
 import subprocess
-import sys
 import time
 
 import httpx
 import pytest
-from conftest_app import ROOT, _start_server, details
+from conftest_app import _start_server, details
 from fastapi import FastAPI, WebSocket, WebSocketDisconnect
 
 from app import security
@@ -625,44 +623,3 @@ def test_stream_client_cap_and_send_timeout_in_process():
     assert peak == 2
     assert sent[2][0]["type"] == "websocket.http.response.start" and sent[2][0]["status"] == 503
     assert stats.refused_full == 1 and stats.stream_dropped == 1 and stats.stream_clients == 0
-
-
-# --------------------------------------------------------------------------- short soak
-def _soak_module():
-    spec = importlib.util.spec_from_file_location("mpclab_soak", ROOT / "scripts" / "soak.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # (its dataclasses look their module up)
-    spec.loader.exec_module(module)
-    return module
-
-
-SOAK_CLIENTS, SOAK_S, SOAK_CYCLES = 20, 20.0, 100
-SOAK_LATE_FRACTION = 0.02  # late steps allowed: 2 % of the steps (a dedicated 2-core machine)
-SOAK_RSS_GROWTH_MB = 60.0  # the recorder fills for its first 300 s: ~1 MB per 1.5 s of run
-
-
-@pytest.mark.timeout(300)
-def test_short_soak_twenty_clients_one_slow_then_connect_leave_cycles(tmp_path):
-    soak = _soak_module()
-    server = soak.Server(log_dir=tmp_path)
-    try:
-        server.wait_ready()
-        r = asyncio.run(soak.soak(server.base, server.proc.pid, clients=SOAK_CLIENTS,
-                                  seconds=SOAK_S, cycles=SOAK_CYCLES, slow=1))
-    finally:
-        server.stop()
-    report = json.dumps(r, indent=1)
-    assert r["steps"] > 0.8 * 100 * (SOAK_S + r["cycles_s"]), report  # kept real time
-    assert r["late_steps"] <= SOAK_LATE_FRACTION * r["steps"], report
-    growth_mb = (r["rss_kb_after"] - r["rss_kb_before"]) / 1024
-    assert growth_mb < SOAK_RSS_GROWTH_MB, report
-    assert r["cycle_failures"] == 0 and r["stream_clients_after"] == 0, report
-    assert r["asyncio_tasks"][2] <= r["asyncio_tasks"][0] + 2, report  # no residue
-    assert r["threads"][2] <= r["threads"][1] + 2, report
-    assert r["open_fds"][2] <= r["open_fds"][1] + 2, report
-    assert r["viewers"][2] <= r["viewers"][0], report
-    assert r["client_drops"]["normal"] == 0 and r["order_violations"] == 0, report
-    # every client that reads kept up: ~20 messages/s of samples
-    assert r["messages"]["normal_min"] > 10 * SOAK_S, report
-    assert not soak.verdict(r, max_late=int(SOAK_LATE_FRACTION * r["steps"]),
-                            max_rss_growth_mb=SOAK_RSS_GROWTH_MB), report
