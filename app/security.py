@@ -40,6 +40,7 @@ stream (clients, peak, total, dropped) and what was refused; ``scripts/soak.py``
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import ipaddress
 import json
 import math
@@ -57,6 +58,7 @@ MAX_WS_MESSAGE_BYTES = 64 * 1024  # B: the largest WebSocket message a client ma
 MAX_CONNECTIONS = 256  # uvicorn's limit_concurrency: connections + tasks (503 beyond)
 MAX_STREAM_CLIENTS = 64  # live stream WebSocket clients at once (503 beyond)
 SEND_TIMEOUT_S = 5.0  # s a stream client may take no data before it is dropped
+DISCONNECT_GRACE_S = 0.05  # s a WebSocket route has to end by itself once its client left
 BUILD_PER_CLIENT = 2  # configuration changes in flight per client address
 BUILD_MAX = 8  # and server-wide (uvicorn's worker threads: 40)
 BUILD_ROUTES = frozenset({("PUT", "/api/config"), ("POST", "/api/controller"),
@@ -439,10 +441,43 @@ class Guard:
             await send(message)
 
         try:
-            await self.app(scope, receive, guarded_send)
+            await self._run_until_gone(scope, receive, guarded_send)
         finally:
             if accepted:
                 stats.stream_clients -= 1
+
+    async def _run_until_gone(self, scope, receive, send) -> None:
+        """Run a WebSocket route, and end it as soon as its client is gone. A route that
+        only sends (the stream) would notice a departed client at its next send only (a
+        quarter of a second while the simulation is paused); so the client's messages are
+        read here, handed to the route through a small queue, and on the disconnect the
+        route gets a moment to see it, then is cancelled. (A full queue stops the reading:
+        the client is slowed down, nothing piles up.)"""
+        inbox: asyncio.Queue = asyncio.Queue(maxsize=16)
+
+        async def pump():
+            while True:
+                message = await receive()
+                await inbox.put(message)
+                if message["type"] == "websocket.disconnect":
+                    return
+
+        route = asyncio.create_task(self.app(scope, inbox.get, send))
+        reader = asyncio.create_task(pump())
+        try:
+            await asyncio.wait({route, reader}, return_when=asyncio.FIRST_COMPLETED)
+            if not route.done():
+                await asyncio.wait({route}, timeout=DISCONNECT_GRACE_S)
+            if not route.done():
+                route.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await route
+            if not route.cancelled():
+                route.result()  # the route's own error, if any, goes to the server's log
+        finally:
+            for task in (route, reader):
+                task.cancel()
+            await asyncio.gather(route, reader, return_exceptions=True)
 
 
 class _Replay:

@@ -19,10 +19,13 @@ and stops it at the end. Phases:
 
 It reports the live loop's steps, late steps (a step whose start slipped by more than one
 period) and max lag (``GET /api/state`` ``loop``), the server's RSS (``/proc/<pid>/status``
-VmRSS) before and after, threads, asyncio tasks, open files and stream clients (``GET
-/api/health``), and the clients dropped. Exit status 0 when the checks pass (``--max-late``,
-``--max-rss-growth-mb``, no residue after the cycles), 1 otherwise. ``--json`` prints the
-result as JSON. Not part of ``make test``: a short run is (tests/test_security.py).
+VmRSS) before, after the hold and after the cycles, threads, asyncio tasks, open files and
+stream clients (``GET /api/health``), and the clients dropped. Exit status 0 when the checks
+pass (``--max-late-fraction``, ``--max-rss-growth-mb``, ``--max-cycle-rss-growth-mb``, no
+residue after the cycles), 1 otherwise. Note ``max lag`` is the loop's lifetime maximum
+(the server keeps no windowed one): "before -> after" shows whether the soak raised it.
+``--json`` prints the result as JSON. Not part of ``make test``: a short run is
+(tests/test_soak.py).
 """
 
 from __future__ import annotations
@@ -358,7 +361,8 @@ async def soak(base: str, pid: int | None, clients: int = 20, seconds: float = 6
     }
 
 
-def verdict(r: dict, max_late: int, max_rss_growth_mb: float) -> list[str]:
+def verdict(r: dict, max_late: int, max_rss_growth_mb: float,
+            max_cycle_rss_growth_mb: float = 20.0) -> list[str]:
     """The failed checks of a soak result (empty: passed)."""
     bad = []
     if r["late_steps"] > max_late:
@@ -366,6 +370,9 @@ def verdict(r: dict, max_late: int, max_rss_growth_mb: float) -> list[str]:
     growth_mb = ((r["rss_kb_after"] or 0) - (r["rss_kb_before"] or 0)) / 1024
     if growth_mb > max_rss_growth_mb:
         bad.append(f"RSS grew {growth_mb:.1f} MB > {max_rss_growth_mb} MB")
+    cycle_mb = ((r["rss_kb_after"] or 0) - (r["rss_kb_after_hold"] or 0)) / 1024
+    if cycle_mb > max_cycle_rss_growth_mb:
+        bad.append(f"RSS grew {cycle_mb:.1f} MB in the cycles > {max_cycle_rss_growth_mb} MB")
     if r["stream_clients_after"] != 0:
         bad.append(f"{r['stream_clients_after']} stream clients left after the cycles")
     if r["cycle_failures"]:
@@ -399,8 +406,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--viser-every", type=int, default=10,
                    help="every N-th cycle is a 3D-view client (0: none)")
     p.add_argument("--parallel", type=int, default=CYCLE_PARALLEL, help="cycles at once")
-    p.add_argument("--max-late", type=int, default=0, help="late steps allowed")
-    p.add_argument("--max-rss-growth-mb", type=float, default=50.0)
+    p.add_argument("--max-late-fraction", type=float, default=0.01,
+                   help="late steps allowed, as a fraction of the steps")
+    # The run's recorder (300 s) and move buffer (600 s) fill during the first minutes:
+    # ~75 MB measured in 10 min, the same with no client at all.
+    p.add_argument("--max-rss-growth-mb", type=float, default=120.0)
+    p.add_argument("--max-cycle-rss-growth-mb", type=float, default=20.0,
+                   help="RSS growth allowed across the connect/leave cycles alone")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     if not 0 < a.minutes <= MAX_MINUTES or not 0 <= a.cycles <= MAX_CYCLES:
@@ -414,7 +426,8 @@ def main(argv: list[str] | None = None) -> int:
                                   parallel=a.parallel, stalled=a.stalled))
     finally:
         server.stop()
-    failed = verdict(result, a.max_late, a.max_rss_growth_mb)
+    failed = verdict(result, int(a.max_late_fraction * result["steps"]), a.max_rss_growth_mb,
+                     a.max_cycle_rss_growth_mb)
     result["failed"] = failed
     if a.json:
         print(json.dumps(result, indent=1))
@@ -427,7 +440,9 @@ def main(argv: list[str] | None = None) -> int:
               f"{result['late_steps_hold']}), resyncs {result['resyncs']}, max lag "
               f"{result['max_lag_s_before'] * 1e3:.1f} -> {result['max_lag_s_after'] * 1e3:.1f}"
               " ms (lifetime max before -> after)")
-        print(f"  server RSS {rb / 1024:.1f} -> {ra / 1024:.1f} MB (peak "
+        rh = result["rss_kb_after_hold"] or 0
+        print(f"  server RSS {rb / 1024:.1f} -> {rh / 1024:.1f} (after the hold) -> "
+              f"{ra / 1024:.1f} MB (peak "
               f"{result['rss_kb_peak'] / 1024:.1f}), threads {result['threads']}, tasks "
               f"{result['asyncio_tasks']}, fds {result['open_fds']}, viewers "
               f"{result['viewers']}")

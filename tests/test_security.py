@@ -623,3 +623,45 @@ def test_stream_client_cap_and_send_timeout_in_process():
     assert peak == 2
     assert sent[2][0]["type"] == "websocket.http.response.start" and sent[2][0]["status"] == 503
     assert stats.refused_full == 1 and stats.stream_dropped == 1 and stats.stream_clients == 0
+
+
+def test_a_departed_client_ends_its_route_at_once_in_process():
+    """A route that only sends (the stream, paused: a message every 0.25 s) would see its
+    client gone at its next send; the guard reads the disconnect and ends it within
+    DISCONNECT_GRACE_S instead, so clients coming and going leave nothing behind."""
+    ended = {}
+
+    async def sender_only(scope, receive, send):
+        await receive()  # websocket.connect
+        await send({"type": "websocket.accept"})
+        try:
+            while True:
+                await asyncio.sleep(10)  # a long time between two sends
+                await send({"type": "websocket.send", "text": "x"})
+        except asyncio.CancelledError:
+            ended["cancelled"] = True
+            raise
+
+    stats = GuardStats()
+    guard = Guard(sender_only, Settings(), stats)
+    scope = {"type": "websocket", "path": "/api/stream", "query_string": b"",
+             "headers": [(b"host", b"127.0.0.1:8000")]}
+
+    async def go():
+        messages = asyncio.Queue()
+        await messages.put({"type": "websocket.connect"})
+
+        async def send(m):
+            pass
+
+        task = asyncio.create_task(guard(scope, messages.get, send))
+        await asyncio.sleep(0.05)
+        assert stats.stream_clients == 1
+        t0 = time.monotonic()
+        await messages.put({"type": "websocket.disconnect", "code": 1001})
+        await asyncio.wait_for(task, 2)
+        return time.monotonic() - t0
+
+    took = asyncio.run(go())
+    assert took < security.DISCONNECT_GRACE_S + 0.5
+    assert ended == {"cancelled": True} and stats.stream_clients == 0

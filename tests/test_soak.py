@@ -26,6 +26,7 @@ def _soak_module():
 
 SOAK_CLIENTS, SOAK_S, SOAK_CYCLES = 20, 20.0, 100
 SOAK_RSS_GROWTH_MB = 60.0  # the recorder fills for its first 300 s: ~1 MB per 1.5 s of run
+SOAK_CYCLE_RSS_GROWTH_MB = 20.0  # MB across the 100 cycles alone (the recorder still fills)
 
 
 @pytest.mark.timeout(300)
@@ -46,6 +47,7 @@ def test_short_soak_twenty_clients_one_slow_then_connect_leave_cycles(tmp_path):
     assert r["steps"] > 0.5 * 100 * (SOAK_S + r["cycles_s"]), report  # the loop kept going
     growth_mb = (r["rss_kb_after"] - r["rss_kb_before"]) / 1024
     assert growth_mb < SOAK_RSS_GROWTH_MB, report
+    assert (r["rss_kb_after"] - r["rss_kb_after_hold"]) / 1024 < SOAK_CYCLE_RSS_GROWTH_MB, report
     assert r["cycle_failures"] == 0 and r["stream_clients_after"] == 0, report
     assert r["asyncio_tasks"][2] <= r["asyncio_tasks"][0] + 2, report  # no residue
     assert r["threads"][2] <= r["threads"][1] + 2, report
