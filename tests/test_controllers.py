@@ -302,6 +302,13 @@ def test_compiled_qp_builder_equals_the_numpy_reference(name, orientation):
         for attr in ("H", "f", "A", "bu", "bl"):
             np.testing.assert_allclose(getattr(ctrl.qp, attr), getattr(ref, attr),
                                        rtol=1e-9, atol=1e-9, err_msg=attr)
+        # the builder's unconstrained minimiser (its own Cholesky) and how far it breaks
+        # the constraints, against numpy's solve of the reference QP
+        z = np.linalg.solve(ref.H, -ref.f)
+        np.testing.assert_allclose(ctrl._z_unc, z, rtol=1e-8, atol=1e-10)
+        Az = np.concatenate([z, ref.A @ z])
+        violation = max(np.max(ref.bl - Az), np.max(Az - ref.bu))
+        assert ctrl._violation[0] == pytest.approx(violation, rel=1e-6, abs=1e-9)
 
 
 def test_ipopt_solves_when_the_orientation_is_already_on_target():

@@ -78,6 +78,39 @@ def lin_size(kind: str, m: int) -> int:
     return {"lmpc": 36, "ampc": 1, "nmpc": 6 * m}[kind]
 
 
+def cholesky_solve(H: ca.SX, b: ca.SX) -> ca.SX:
+    """x = H^-1 b for a symmetric positive definite H, as a symbolic Cholesky
+    factorisation H = L L^T and two triangular solves: about n^3 / 6 multiplications,
+    a quarter of the instructions of ``ca.solve`` (symbolic QR) at n = 18. A singular H
+    gives inf or NaN, which the caller's finiteness check catches."""
+    n = H.shape[0]
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        s = H[j, j]
+        for k in range(j):
+            s = s - L[j][k] * L[j][k]
+        L[j][j] = ca.sqrt(s)
+        inv = 1 / L[j][j]
+        for i in range(j + 1, n):
+            s = H[i, j]
+            for k in range(j):
+                s = s - L[i][k] * L[j][k]
+            L[i][j] = s * inv
+    y = [None] * n
+    for i in range(n):
+        s = b[i]
+        for k in range(i):
+            s = s - L[i][k] * y[k]
+        y[i] = s / L[i][i]
+    x = [None] * n
+    for i in reversed(range(n)):
+        s = y[i]
+        for k in range(i + 1, n):
+            s = s - L[k][i] * x[k]
+        x[i] = s / L[i][i]
+    return ca.vertcat(*x)
+
+
 def build_qp_function(model: RobotModel, kind: str, p: int, m: int,
                       bounded: tuple[int, ...], orientation: str = "rpy") -> ca.Function:
     """The symbolic QP builder; see the module docstring. Outputs (numpy shapes when read
@@ -218,7 +251,8 @@ def build_qp_function(model: RobotModel, kind: str, p: int, m: int,
     # outputs are read column-major: emit transposes where numpy wants (rows, cols)
     # the unconstrained minimiser and how far it breaks a constraint: when it breaks none it
     # is the QP's solution (strictly convex), and no solver needs to run
-    z_unc = ca.solve(H, -f)
+    # H = diag(Huu, 2 rho): the slack's minimiser is 0 (its gradient is 0)
+    z_unc = ca.vertcat(cholesky_solve(Huu, -fu), 0)
     zz = ca.vertcat(z_unc, A @ z_unc)
     violation = ca.mmax(ca.vertcat(bl - zz, zz - bu))
 
@@ -277,6 +311,10 @@ def _compiler() -> str | None:
     return shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
 
 
+# -O2: the builder calls 25 % faster than at -O1 for a compile 15 % longer; no -march=native
+# (a cache built in an image must run on any x86-64 it is started on)
+CFLAGS = ("-O2", "-fPIC", "-shared")
+
 _background = False
 _compiling: set[str] = set()
 
@@ -295,7 +333,7 @@ def _compile_to(so: Path, source: bytes, cc: str) -> bool:
             c_file = Path(tmp, so.stem + ".c")
             c_file.write_bytes(source)
             out = Path(tmp, so.name)
-            subprocess.run([cc, "-O1", "-fPIC", "-shared", str(c_file), "-o", str(out), "-lm"],
+            subprocess.run([cc, *CFLAGS, str(c_file), "-o", str(out), "-lm"],
                            check=True, capture_output=True, timeout=300)
             os.replace(out, so)  # atomic: concurrent builders never see half a file
         return True
@@ -319,7 +357,8 @@ def compiled(function: ca.Function, on_ready=None) -> ca.Function:
         cg.add(function)
         cg.generate(tmp + os.sep)
         source = Path(tmp, f"{name}.c").read_bytes()
-    key = hashlib.sha256(source + ca.__version__.encode()).hexdigest()[:16]
+    key = hashlib.sha256(source + ca.__version__.encode() + " ".join(CFLAGS).encode()
+                         ).hexdigest()[:16]
     so = cache_dir() / f"{name}_{key}.so"
 
     def load() -> ca.Function:
