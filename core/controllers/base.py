@@ -15,6 +15,7 @@ from core.robot import Robot, pose_error, rotation_error
 
 FALLBACK_SHIFTED = "shifted"
 FALLBACK_DECELERATE = "decelerate"
+COST_TERMS = ("J_y", "J_u", "J_du", "J_eps")  # the order of the post function's output
 
 
 @dataclass(slots=True)
@@ -84,6 +85,7 @@ class MPCController:
         self._lo = np.zeros(6)
         self._hi = np.zeros(6)
         self._neg_mv_max = -self.mv_max
+        self._diff = np.zeros(6)
         self._build = Buffered(
             builder,
             inputs=[self._q, self._r, self._u_prev, self._lin, self.params],
@@ -159,14 +161,16 @@ class MPCController:
         fallback = None
         u_prev, command, lo, hi = self._u_prev, self._command, self._lo, self._hi
         # the hard MV and MV-rate bounds of u(k), independent of what the solver said
+        # (four 6-vector ufuncs: faster than one broadcast over a (2, 6) box)
         np.subtract(u_prev, self.du_max, out=lo)
         np.maximum(lo, self._neg_mv_max, out=lo)
         np.add(u_prev, self.du_max, out=hi)
         np.minimum(hi, self.mv_max, out=hi)
         accepted = False
         if solution.ok and z is not None and math.isfinite(z @ z):
-            np.minimum(np.maximum(z[:6], lo, out=command), hi, out=command)
-            d = command - z[:6]
+            z6 = z[:6]
+            np.minimum(np.maximum(z6, lo, out=command), hi, out=command)
+            d = np.subtract(command, z6, out=self._diff)
             accepted = bool(d @ d <= 1e-12)
         if accepted:
             self.consecutive_failures = 0
@@ -197,11 +201,11 @@ class MPCController:
         self._post.trigger()
         cost_v, predicted, counts = self._post.outputs
         u_prev[:] = command
+        at_mv, at_rate = counts.tolist()
         record = StepRecord(
             solution.status, accepted, solution.iterations, 0.0,
-            {"J_y": float(cost_v[0]), "J_u": float(cost_v[1]), "J_du": float(cost_v[2]),
-             "J_eps": float(cost_v[3])},
-            predicted.copy(), slack, fallback, int(counts[0]), int(counts[1]),
+            dict(zip(COST_TERMS, cost_v.tolist(), strict=True)),
+            predicted.copy(), slack, fallback, int(at_mv), int(at_rate),
             fallback == FALLBACK_DECELERATE, extra,
         )
         out = command.copy()

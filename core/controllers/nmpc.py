@@ -50,8 +50,17 @@ class NonlinearMPC(MPCController):
         if self.config.nmpc_method == "ipopt":
             return self._solve_ipopt()
         n_u = self.qp.n_u
-        self._lin[:] = self._initial_guess().ravel()
-        max_iter = 1 if self.config.nmpc_method == "rti" else self.config.nmpc_max_iterations
+        lin = self._lin
+        if self._has_plan:  # the previous plan shifted by one sample, in place
+            lin[:-6] = self._z[6:n_u]
+            lin[-6:] = self._z[n_u - 6:n_u]
+        else:
+            lin[:] = np.tile(self._u_prev, self.qp.m)
+        if self.config.nmpc_method == "rti":  # one Gauss-Newton QP
+            self._build.trigger()
+            solution = self._solve_built()
+            return solution, {"sqp_iterations": 1}
+        max_iter = self.config.nmpc_max_iterations
         iterations = 0
         sqp_iterations = 0
         solution = QPSolution(None, "not solved", False, 0)
