@@ -3,12 +3,16 @@
     python -m app.loadcheck --duration 300            # the server alone
     python -m app.loadcheck --duration 300 --browser  # with the dashboard open in headless
                                                       # Chromium (software WebGL)
+    python -m app.loadcheck --duration 300 --browsers 5  # five pages, each in its own
+                                                         # browser context
 
 Starts ``mpclab serve`` on free ports, waits, reads ``GET /api/state`` at the start and the
 end of the window and prints JSON: steps, late steps (start slipped by more than one 10 ms
 period), max lag, simulated vs wall time, and with ``--browser`` the plot updates per second
-the page managed (``window.__mpclab``). ``--tall`` gives the page a viewport tall enough to
-show every plot (plots out of view are not redrawn).
+each page managed (``window.__mpclab``), with ``--browsers N`` per page and their mean. Note
+the pages render on the server's own cores here: on a 2-core machine N local pages take CPU
+from the loop that browsers on other machines would not. ``--tall`` gives the pages a
+viewport tall enough to show every plot (plots out of view are not redrawn).
 """
 
 from __future__ import annotations
@@ -40,7 +44,8 @@ def _get(base: str, path: str) -> dict:
         return json.load(r)
 
 
-def measure(duration_s: float, browser: bool, tall: bool, chromium: str) -> dict:
+def measure(duration_s: float, browser: bool, tall: bool, chromium: str,
+            browsers: int = 1) -> dict:
     port, viser_port = _free_port(), _free_port()
     base = f"http://127.0.0.1:{port}"
     root = Path(__file__).resolve().parent.parent
@@ -54,26 +59,30 @@ def measure(duration_s: float, browser: bool, tall: bool, chromium: str) -> dict
                 break
             except OSError:
                 time.sleep(0.25)
-        page = pw = chrome = None
+        pages = []
+        pw = chrome = None
         if browser:
             from playwright.sync_api import sync_playwright
 
             pw = sync_playwright().start()
             chrome = pw.chromium.launch(executable_path=chromium, args=CHROMIUM_ARGS)
-            page = chrome.new_page(viewport={"width": 1280, "height": 2600 if tall else 800})
-            page.goto(base + "/")
-            page.wait_for_timeout(10000)
+            for _ in range(browsers):
+                context = chrome.new_context(
+                    viewport={"width": 1280, "height": 2600 if tall else 800})
+                page = context.new_page()
+                page.goto(base + "/")
+                pages.append(page)
+            pages[0].wait_for_timeout(10000)
 
         def stats():
-            if page is None:
-                return None
-            return page.evaluate("() => JSON.parse(JSON.stringify(window.__mpclab))")
+            return [pg.evaluate("() => JSON.parse(JSON.stringify(window.__mpclab))")
+                    for pg in pages]
 
         p0 = stats()
         w0 = time.monotonic()
         s0 = _get(base, "/api/state")
-        if page is not None:
-            page.wait_for_timeout(duration_s * 1000)
+        if pages:
+            pages[0].wait_for_timeout(duration_s * 1000)
         else:
             time.sleep(duration_s)
         s1 = _get(base, "/api/state")
@@ -84,14 +93,21 @@ def measure(duration_s: float, browser: bool, tall: bool, chromium: str) -> dict
             "steps": s1["loop"]["steps"] - s0["loop"]["steps"],
             "late_steps": s1["loop"]["late_steps"] - s0["loop"]["late_steps"],
             "max_lag_s": s1["loop"]["max_lag_s"], "resyncs": s1["loop"]["resyncs"],
-            "browser": browser,
+            "browsers": len(pages),
         }
-        if p0 is not None and p1 is not None:
-            ticks = p1["flushes"] - p0["flushes"]
-            out["plot_update_ticks_per_s"] = ticks / (w1 - w0)
-            out["plot_updates_per_s"] = {k: (p1["plotUpdates"][k] - p0["plotUpdates"][k])
-                                         / (w1 - w0) for k in p1["plotUpdates"]}
-            out["ms_per_tick"] = (p1["extendMs"] - p0["extendMs"]) / max(ticks, 1)
+        if pages:
+            per_page = []
+            for a, b in zip(p0, p1, strict=True):
+                ticks = b["flushes"] - a["flushes"]
+                per_page.append({
+                    "plot_update_ticks_per_s": ticks / (w1 - w0),
+                    "plot_updates_per_s": {k: (b["plotUpdates"][k] - a["plotUpdates"][k])
+                                           / (w1 - w0) for k in b["plotUpdates"]},
+                    "ms_per_tick": (b["extendMs"] - a["extendMs"]) / max(ticks, 1),
+                })
+            out["pages"] = per_page
+            out["plot_update_ticks_per_s_mean"] = (
+                sum(pg["plot_update_ticks_per_s"] for pg in per_page) / len(per_page))
         if chrome is not None:
             chrome.close()
             pw.stop()
@@ -106,10 +122,15 @@ def main(argv=None) -> int:
         "\n")[0])
     p.add_argument("--duration", type=float, default=300.0, help="measured window [s]")
     p.add_argument("--browser", action="store_true", help="open the page in headless Chromium")
+    p.add_argument("--browsers", type=int, default=1,
+                   help="with --browser: this many pages, each in its own context (1-20)")
     p.add_argument("--tall", action="store_true", help="a viewport that shows every plot")
     p.add_argument("--chromium", default="/usr/bin/chromium")
     a = p.parse_args(argv)
-    print(json.dumps(measure(a.duration, a.browser, a.tall, a.chromium), indent=1))
+    if not 1 <= a.browsers <= 20 or not a.duration > 0:
+        p.error("--browsers must be 1 to 20 and --duration > 0")
+    print(json.dumps(measure(a.duration, a.browser or a.browsers > 1, a.tall, a.chromium,
+                             a.browsers), indent=1))
     return 0
 
 
