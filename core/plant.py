@@ -1,7 +1,8 @@
 """The plant under the MPC: six joint-speed PID loops on the arm's rigid-body dynamics.
 
-``DynamicPlant``: Pinocchio forward dynamics (ABA) integrated at 1 kHz (semi-implicit
-Euler); each joint's torque is
+``DynamicPlant``: rigid-body forward dynamics integrated at 1 kHz (semi-implicit Euler;
+one compiled function per control period, checked against Pinocchio's ABA stepped in
+Python); each joint's torque is
 
     tau = g(q) + kp (u_ref - qd) + ki * integral(u_ref - qd) + kd * d/dt(u_ref - qd)
 
@@ -19,6 +20,14 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from core.controllers.codegen import Buffered
+from core.dynamics_casadi import (
+    N_PLANT_PARAMS,
+    N_STATE,
+    PLANT_PARAM_SLICES,
+    STATE_SLICES,
+    plant_function,
+)
 from core.robot import Robot
 
 PLANT_KINDS = ("dynamic", "ideal")
@@ -111,12 +120,29 @@ class IdealPlant(Plant):
 
 
 class DynamicPlant(Plant):
-    """Rigid-body dynamics driven by the joint-speed PID loops."""
+    """Rigid-body dynamics driven by the joint-speed PID loops.
+
+    ``advance`` runs a whole control period through one compiled CasADi function
+    (:func:`core.dynamics_casadi.plant_function`: the same step, its dynamics an independent
+    Newton-Euler implementation); ``compiled=False`` steps in Python with Pinocchio's ABA
+    instead, the reference the compiled period is tested against."""
 
     kind = "dynamic"
 
-    def __init__(self, robot: Robot, gains: PIDGains | None = None, dt_s: float = 0.001):
+    def __init__(self, robot: Robot, gains: PIDGains | None = None, dt_s: float = 0.001,
+                 compiled: bool = True):
         super().__init__(robot, dt_s)
+        self.compiled = bool(compiled)
+        self._x = np.zeros(N_STATE)
+        self._x_next = np.zeros(N_STATE)  # not aliased with the input
+        self._u = np.zeros(6)
+        self._prm = np.zeros(N_PLANT_PARAMS)
+        self._hits = np.zeros(1)
+        self._periods: dict[int, tuple[object, Buffered]] = {}
+        P = PLANT_PARAM_SLICES
+        self._prm[P["tau_max"]] = robot.limits.effort
+        self._prm[P["lower"]] = robot.limits.lower
+        self._prm[P["upper"]] = robot.limits.upper
         self.set_gains(gains or PIDGains())
         self.tau_max = np.asarray(robot.limits.effort, float)
         self.integral = np.zeros(6)
@@ -131,11 +157,39 @@ class DynamicPlant(Plant):
         self._ki = np.asarray(gains.ki, float)
         self._kd = np.asarray(gains.kd, float)
         self._use_kd = bool(np.any(self._kd))
+        if hasattr(self, "_prm"):
+            P = PLANT_PARAM_SLICES
+            self._prm[P["kp"]], self._prm[P["ki"]] = self._kp, self._ki
+            self._prm[P["kd"]], self._prm[P["use_kd"]] = self._kd, float(self._use_kd)
 
     def reset(self, q0, qd0=None) -> None:
         super().reset(q0, qd0)
         self.integral = np.zeros(6)
         self._prev_error = np.zeros(6)
+        self._at_limit = bool(np.count_nonzero(np.abs(self.q - self._mid) >= self._half))
+
+    def advance(self, u_ref, duration_s: float) -> None:
+        if not self.compiled:
+            return super().advance(u_ref, duration_s)
+        n = max(1, round(duration_s / self.dt_s))
+        fn = plant_function(self.robot.model, n)
+        entry = self._periods.get(n)
+        if entry is None or entry[0] is not fn:  # first use, or the compiled one is ready
+            entry = (fn, Buffered(fn, inputs=[self._x, self._u, self._prm],
+                                  outputs=[self._x_next, self._hits]))
+            self._periods[n] = entry
+        x, S = self._x, STATE_SLICES
+        x[S["q"]], x[S["qd"]], x[S["integral"]] = self.q, self.qd, self.integral
+        x[S["tau"]], x[S["prev_error"]] = self.tau, self._prev_error
+        self._u[:] = u_ref
+        self._prm[PLANT_PARAM_SLICES["dt"]] = self.dt_s
+        self._prm[PLANT_PARAM_SLICES["tau_max"]] = self.tau_max  # an attribute users may set
+        entry[1].trigger()
+        x = self._x_next
+        self.q, self.qd = x[S["q"]].copy(), x[S["qd"]].copy()
+        self.integral, self.tau = x[S["integral"]].copy(), x[S["tau"]].copy()
+        self._prev_error = x[S["prev_error"]].copy()
+        self.limit_hits += int(self._hits[0])
         self._at_limit = bool(np.count_nonzero(np.abs(self.q - self._mid) >= self._half))
 
     def _substep(self, u_ref):
