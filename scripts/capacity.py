@@ -4,16 +4,17 @@
     .venv/bin/python scripts/capacity.py --mode nmpc --sessions 4 8 12
     .venv/bin/python scripts/capacity.py --mode race --sessions 2 4 6
 
-Starts a real ``mpclab serve`` on loopback (free ports, ``MPCLAB_MAX_SESSIONS`` raised to the
-largest count asked for), then for each count N: opens N sessions in ``--mode`` (one
+Starts a real ``mpclab serve`` on loopback (free ports, ``MPCLAB_MAX_SESSIONS`` raised to
+the largest count asked for), then for each count N: opens N sessions in ``--mode`` (one
 controller, or ``race``: the three at once), polls each one's state as the page does (every
-150 ms, ``since`` the last sample), gives each a new target every ``--move-every`` s (the
-standard scenario's target and a second pose, alternating, so the controllers work rather
-than idle at rest), and after ``--warmup`` s counts over ``--window`` s the steps, late steps
-(a step whose start slipped by more than one 10 ms period) and resyncs of every session's
-loop (``state.loop``). A count is held in real time when the late steps stay under
-``--max-late-fraction`` of the steps and no loop resynced. The sessions are closed before
-the next count. Prints a table, or JSON with ``--json``; exit status 0.
+150 ms, ``since`` the last sample, with the live Table 3 every 2 s), gives each a new target
+every ``--move-every`` s (the standard scenario's target and a second pose, alternating, so
+the controllers work rather than idle at rest), and after ``--warmup`` s counts over
+``--window`` s the steps, late steps (a step whose start slipped by more than one 10 ms
+period) and resyncs of every session's loop (``state.loop``). A count is held in real time
+when the late steps stay under ``--max-late-fraction`` of the steps and no loop resynced.
+The sessions are closed before the next count. Prints a table, or JSON with ``--json``; exit
+status 0.
 
 The polling client runs on the same machine and takes some of its CPU: the figures are a
 lower bound for students whose browsers run elsewhere.
@@ -36,6 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from soak import Server as _SoakServer  # the same loopback server starter
 
 POLL_S = 0.15  # the classroom page's poll period
+TABLE_EVERY_S = 2.0  # and how often it asks for the live Table 3
 TARGETS = (  # m and deg, as POST .../target takes them
     {"x": 0.40, "y": 0.20, "z": 0.40, "roll": 180.0, "pitch": 0.0, "yaw": 150.0},
     {"x": 0.35, "y": -0.15, "z": 0.45, "roll": 170.0, "pitch": 20.0, "yaw": -160.0},
@@ -64,8 +66,14 @@ async def _drive(client, sid: str, stop: asyncio.Event, move_every: float, offse
     """Poll like the page; move the target every move_every s."""
     since, k = 0, 0
     next_move = time.monotonic() + offset
+    last_table = -TABLE_EVERY_S
     while not stop.is_set():
-        r = await client.get(f"/api/classroom/sessions/{sid}/state", params={"since": since})
+        now = time.monotonic()
+        with_table = now - last_table > TABLE_EVERY_S
+        if with_table:
+            last_table = now
+        r = await client.get(f"/api/classroom/sessions/{sid}/state",
+                             params={"since": since, "table": str(with_table).lower()})
         if r.status_code == 200:
             since = r.json().get("seq", since)
         if time.monotonic() >= next_move:
