@@ -205,6 +205,9 @@ def serve(host: str = "127.0.0.1", port: int = 8000, viser_port: int = 8081) -> 
 
     codegen.set_background_compile(True)
     codegen.prewarm(default_model(), [(k, 5, 3, (0, 1, 2), "log") for k in codegen.KINDS])
+    from core.dynamics_casadi import plant_function
+
+    plant_function(default_model(), 10)  # the dynamic plant's 10 ms period
     app = create_app(host=host, viser_port=viser_port)
     shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
     log.info("MPC Lab dashboard: http://%s:%s  (API docs: /docs)", shown, port)
