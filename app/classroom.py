@@ -34,8 +34,9 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from core.controllers import CONTROLLER_NAMES, MPCConfig
 from core.lessons import LESSONS, run_variant
+from core.metrics import run_metrics
 from core.race import Race
-from core.report import COST_TERMS, RunRecordError, load_run_record
+from core.report import COST_TERMS, RunRecordError, load_run_record, table3_rows
 from core.robot import Robot
 from core.simulation import STANDARD_START_DEG, STANDARD_TARGET, SimulationConfig
 
@@ -52,6 +53,8 @@ REPLAY_EVERY = 4  # replay frames: one per 4 samples (25 Hz)
 TABLE_PERIOD_S = 1.0
 _RECORDER_LISTS = ("t", "q", "qd", "u", "y", "target", "solve_time_s", "status", "ok",
                    "fallback", "iterations", "cost", "slack", "mv_at_bound", "rate_at_bound")
+_METRIC_LISTS = ("t", "y", "target", "solve_time_s", "ok", "fallback", "slack", "mv_at_bound",
+                 "rate_at_bound", "status")
 _LESSONS = {lesson.id: lesson for lesson in LESSONS}
 
 
@@ -271,11 +274,25 @@ class ClassSession:
         now = time.monotonic()
         if self._table is not None and now - self._table_time < TABLE_PERIOD_S:
             return self._table
+        # the session's loop waits for its lock: take only a shallow copy of the current
+        # move's samples under it (the metrics over a minute of a race took 50-300 ms)
         with self.lock:
             if any(len(sim.recorder) < 2 for sim in self.race.lanes.values()):
                 return None
-            rows = self.race.table()
-        self._table, self._table_time = clean_json(rows), now
+            moves = {}
+            for name, sim in self.race.lanes.items():
+                rec = sim.recorder
+                start = sim.target_changes[-1][1] if sim.target_changes else 0
+                start = min(start, max(len(rec) - 1, 0))
+                moves[name] = ({k: getattr(rec, k)[start:] for k in _METRIC_LISTS},
+                               sim.config.mpc.sample_time_s)
+        records = {}
+        for name, (m, T) in moves.items():
+            records[name] = {"metrics": run_metrics(
+                m["t"], m["y"], m["target"], m["solve_time_s"], T, ok=m["ok"],
+                fallback=m["fallback"], slack=m["slack"], mv_at_bound=m["mv_at_bound"],
+                rate_at_bound=m["rate_at_bound"], status=m["status"])}
+        self._table, self._table_time = clean_json(table3_rows(records)), now
         return self._table
 
     def state(self, since: int = 0, with_table: bool = False) -> dict:

@@ -241,3 +241,27 @@ def test_idle_sessions_are_paused_then_reclaimed():
         assert not mgr.sessions and mgr.reaped == 2
     finally:
         mgr.stop()
+
+
+def test_the_live_table_equals_the_one_from_the_full_run_records():
+    """The live Table 3 is computed from a copy of the current move taken under the
+    session's lock (so the loop never waits for the metrics): it must equal Table 3 of the
+    full run records of the same samples."""
+    from app.session import clean_json
+
+    mgr = ClassroomManager(max_sessions=1)
+    try:
+        s = mgr.create()
+        time.sleep(1.0)
+        s.set_target([0.35, -0.1, 0.45, 3.0, 0.2, -2.8])  # a second move: metrics from here
+        time.sleep(1.5)
+        s.set_paused(True)
+        time.sleep(0.2)
+        s._table = None
+        live = s.table()
+        with s.lock:
+            reference = clean_json(s.race.table())
+        assert live is not None and len(live) == 13
+        assert json.dumps(live, sort_keys=True) == json.dumps(reference, sort_keys=True)
+    finally:
+        mgr.stop()
