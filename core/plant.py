@@ -31,6 +31,7 @@ from core.dynamics_casadi import (
 from core.robot import Robot
 
 PLANT_KINDS = ("dynamic", "ideal")
+MAX_STEPS_PER_CALL = 100  # plant steps per compiled call (longer holds are split)
 
 
 @dataclass(frozen=True)
@@ -172,6 +173,12 @@ class DynamicPlant(Plant):
         if not self.compiled:
             return super().advance(u_ref, duration_s)
         n = max(1, round(duration_s / self.dt_s))
+        while n > MAX_STEPS_PER_CALL:  # a long hold: in pieces (one compiled size)
+            self._advance_steps(u_ref, MAX_STEPS_PER_CALL)
+            n -= MAX_STEPS_PER_CALL
+        self._advance_steps(u_ref, n)
+
+    def _advance_steps(self, u_ref, n: int) -> None:
         fn = plant_function(self.robot.model, n)
         entry = self._periods.get(n)
         if entry is None or entry[0] is not fn:  # first use, or the compiled one is ready

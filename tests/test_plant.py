@@ -126,3 +126,13 @@ def test_compiled_period_follows_a_gain_and_step_change():
     np.testing.assert_allclose(fast.q, ref.q, atol=1e-9, rtol=0)
     # joint 6's stiff loop (kp dt / M near its stability edge) amplifies round-off
     np.testing.assert_allclose(fast.qd, ref.qd, atol=1e-6, rtol=0)
+
+
+def test_a_long_hold_runs_in_pieces_and_equals_the_python_steps():
+    fast, ref = DynamicPlant(ROBOT), DynamicPlant(ROBOT, compiled=False)
+    u = np.array([0.2, -0.3, 0.25, 0.4, -0.5, 0.6])
+    for p in (fast, ref):
+        p.reset(Q0)
+        p.advance(u, 0.35)  # 350 steps: 100 + 100 + 100 + 50
+    np.testing.assert_allclose(fast.q, ref.q, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(fast.qd, ref.qd, atol=1e-6, rtol=0)
