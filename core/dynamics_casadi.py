@@ -19,8 +19,8 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from core.controllers.codegen import cholesky_solve
 from core.kinematics_casadi import _rot
+from core.native import _lock, cholesky_solve, compiled
 from core.robot import RobotModel
 
 _AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
@@ -156,8 +156,6 @@ _PLANT_CACHE: dict[tuple[int, int], list] = {}
 def plant_function(model: RobotModel, steps: int) -> ca.Function:
     """The plant period function for ``steps`` steps, compiled and cached (the virtual
     machine's while a background compile runs; later calls get the compiled one)."""
-    from core.controllers.codegen import _lock, compiled
-
     key = (id(model), int(steps))
     with _lock:
         entry = _PLANT_CACHE.get(key)

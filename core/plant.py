@@ -20,7 +20,6 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from core.controllers.codegen import Buffered
 from core.dynamics_casadi import (
     N_PLANT_PARAMS,
     N_STATE,
@@ -28,6 +27,7 @@ from core.dynamics_casadi import (
     STATE_SLICES,
     plant_function,
 )
+from core.native import Buffered
 from core.robot import Robot
 
 PLANT_KINDS = ("dynamic", "ideal")

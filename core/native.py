@@ -1,0 +1,190 @@
+"""CasADi functions compiled to native code once and cached on disk, and called through
+preallocated numpy buffers; shared by the controllers' QP builders and the plant.
+
+``compiled(f)`` generates C for ``f``, compiles it with the C compiler found (``$CC``, else
+``gcc`` or ``cc``) at :data:`CFLAGS` and loads it; the library is cached under
+``$MPCLAB_CACHE_DIR`` (else ``~/.cache/mpclab``) by a hash of its source, the CasADi version
+and the flags. With no compiler (or ``MPCLAB_NO_COMPILE`` set) the function runs in CasADi's
+virtual machine: slower, the same numbers. :class:`Buffered` calls a function on numpy
+buffers with no per-call conversion; :func:`cholesky_solve` is a symbolic SPD solve.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import threading
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+_lock = threading.Lock()
+_loaded: dict[str, ca.Function] = {}
+
+
+def cache_dir() -> Path:
+    d = os.environ.get("MPCLAB_CACHE_DIR")
+    return Path(d) if d else Path.home() / ".cache" / "mpclab"
+
+
+def cholesky_solve(H: ca.SX, b: ca.SX) -> ca.SX:
+    """x = H^-1 b for a symmetric positive definite H, as a symbolic Cholesky
+    factorisation H = L L^T and two triangular solves: about n^3 / 6 multiplications,
+    a quarter of the instructions of ``ca.solve`` (symbolic QR) at n = 18. A singular H
+    gives inf or NaN, which the caller's finiteness check catches."""
+    n = H.shape[0]
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        s = H[j, j]
+        for k in range(j):
+            s = s - L[j][k] * L[j][k]
+        L[j][j] = ca.sqrt(s)
+        inv = 1 / L[j][j]
+        for i in range(j + 1, n):
+            s = H[i, j]
+            for k in range(j):
+                s = s - L[i][k] * L[j][k]
+            L[i][j] = s * inv
+    y = [None] * n
+    for i in range(n):
+        s = b[i]
+        for k in range(i):
+            s = s - L[i][k] * y[k]
+        y[i] = s / L[i][i]
+    x = [None] * n
+    for i in reversed(range(n)):
+        s = y[i]
+        for k in range(i + 1, n):
+            s = s - L[k][i] * x[k]
+        x[i] = s / L[i][i]
+    return ca.vertcat(*x)
+
+
+def _compiler() -> str | None:
+    return shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
+
+
+# -O2: the builder calls 25 % faster than at -O1 for a compile 15 % longer; no -march=native
+# (a cache built in an image must run on any x86-64 it is started on)
+CFLAGS = ("-O2", "-fPIC", "-shared")
+
+_background = False
+_compiling: set[str] = set()
+
+
+def set_background_compile(enabled: bool) -> None:
+    """Compile in a background thread and use CasADi's virtual machine meanwhile (the live
+    server turns this on, so a new horizon never stalls a request for the C compiler)."""
+    global _background
+    _background = bool(enabled)
+
+
+def _compile_to(so: Path, source: bytes, cc: str) -> bool:
+    try:
+        so.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=so.parent) as tmp:
+            c_file = Path(tmp, so.stem + ".c")
+            c_file.write_bytes(source)
+            out = Path(tmp, so.name)
+            subprocess.run([cc, *CFLAGS, str(c_file), "-o", str(out), "-lm"],
+                           check=True, capture_output=True, timeout=300)
+            os.replace(out, so)  # atomic: concurrent builders never see half a file
+        return True
+    except (OSError, subprocess.SubprocessError):
+        return False
+
+
+def compiled(function: ca.Function, on_ready=None) -> ca.Function:
+    """The function compiled to a shared library (cached on disk by a hash of its C code),
+    or the function itself where that is not possible. With background compiling on and no
+    library on disk yet, returns the function itself at once and calls ``on_ready(compiled)``
+    from a worker thread when the library is built."""
+    if os.environ.get("MPCLAB_NO_COMPILE"):
+        return function
+    cc = _compiler()
+    if cc is None:
+        return function
+    name = function.name()
+    with tempfile.TemporaryDirectory() as tmp:
+        cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+        cg.add(function)
+        cg.generate(tmp + os.sep)
+        source = Path(tmp, f"{name}.c").read_bytes()
+    key = hashlib.sha256(source + ca.__version__.encode() + " ".join(CFLAGS).encode()
+                         ).hexdigest()[:16]
+    so = cache_dir() / f"{name}_{key}.so"
+
+    def load() -> ca.Function:
+        with _lock:
+            if key not in _loaded:
+                _loaded[key] = ca.external(name, str(so))
+            return _loaded[key]
+
+    with _lock:
+        if key in _loaded:
+            return _loaded[key]
+    if so.exists():
+        return load()
+    if _background:
+        with _lock:
+            if key in _compiling:
+                return function
+            _compiling.add(key)
+
+        def work():
+            try:
+                if _compile_to(so, source, cc) and on_ready is not None:
+                    on_ready(load())
+            finally:
+                with _lock:
+                    _compiling.discard(key)
+
+        threading.Thread(target=work, name=f"compile-{name}", daemon=True).start()
+        return function
+    return load() if _compile_to(so, source, cc) else function
+
+
+class Buffered:
+    """Calls a CasADi function through preallocated numpy buffers. CasADi is column-major:
+    an output declared as M^T (b, a) reads here as the C-ordered numpy array M (a, b).
+
+    ``inputs`` / ``outputs`` may pass arrays to share (e.g. one function's outputs as the
+    next one's inputs); the arrays must stay alive as long as this object."""
+
+    def __init__(self, function: ca.Function, out_shapes=None, inputs=None, outputs=None):
+        self.function = function
+        n_in, n_out = function.n_in(), function.n_out()
+        self.inputs = list(inputs) if inputs is not None else [None] * n_in
+        for i in range(n_in):
+            if self.inputs[i] is None:
+                self.inputs[i] = np.zeros(function.nnz_in(i))
+        self.outputs = list(outputs) if outputs is not None else [None] * n_out
+        for i in range(n_out):
+            if self.outputs[i] is None:
+                shape = out_shapes[i] if out_shapes else (function.nnz_out(i),)
+                self.outputs[i] = np.zeros(shape)
+        for i, a in enumerate(self.inputs):
+            if a.size != function.nnz_in(i) or not a.flags.c_contiguous:
+                raise ValueError(f"{function.name()} input {i}: bad buffer")
+        for i, a in enumerate(self.outputs):
+            if a.size != function.nnz_out(i) or not a.flags.c_contiguous:
+                raise ValueError(f"{function.name()} output {i}: bad buffer")
+        self._buffer, self._trigger = function.buffer()
+        for i, a in enumerate(self.inputs):
+            self._buffer.set_arg(i, memoryview(a))
+        for i, a in enumerate(self.outputs):
+            self._buffer.set_res(i, memoryview(a))
+
+    def trigger(self) -> None:
+        """Evaluate on the current contents of the input buffers."""
+        self._trigger()
+
+    def __call__(self, *args) -> list[np.ndarray]:
+        for dst, src in zip(self.inputs, args, strict=True):
+            dst[...] = np.ravel(src)
+        self._trigger()
+        return self.outputs
