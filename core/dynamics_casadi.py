@@ -20,7 +20,7 @@ import casadi as ca
 import numpy as np
 
 from core.kinematics_casadi import _rot
-from core.native import _lock, cholesky_solve, compiled
+from core.native import cholesky_solve, compiled_cached
 from core.robot import RobotModel
 
 _AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
@@ -150,23 +150,8 @@ def plant_period_function(model: RobotModel, steps: int) -> ca.Function:
                        ["x", "u_ref", "params"], ["x_next", "hits"])
 
 
-_PLANT_CACHE: dict[tuple[int, int], list] = {}
-
-
 def plant_function(model: RobotModel, steps: int) -> ca.Function:
     """The plant period function for ``steps`` steps, compiled and cached (the virtual
     machine's while a background compile runs; later calls get the compiled one)."""
-    key = (id(model), int(steps))
-    with _lock:
-        entry = _PLANT_CACHE.get(key)
-    if entry is None:
-        entry = [None]
-
-        def on_ready(fn):
-            with _lock:
-                _PLANT_CACHE[key][0] = fn
-
-        entry[0] = compiled(plant_period_function(model, steps), on_ready)
-        with _lock:
-            entry = _PLANT_CACHE.setdefault(key, entry)
-    return entry[0]
+    return compiled_cached(("plant", id(model), int(steps)),
+                           lambda: plant_period_function(model, steps))

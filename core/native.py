@@ -188,3 +188,25 @@ class Buffered:
             dst[...] = np.ravel(src)
         self._trigger()
         return self.outputs
+
+
+_CACHED: dict[tuple, list] = {}
+
+
+def compiled_cached(key: tuple, build) -> ca.Function:
+    """The function ``build()`` makes, compiled (:func:`compiled`) once per process for
+    ``key``: later calls return the cached one. While a background compile runs the
+    virtual-machine function is returned; calls after it finishes get the compiled one."""
+    with _lock:
+        entry = _CACHED.get(key)
+    if entry is None:
+        entry = [None]
+
+        def on_ready(fn):
+            with _lock:
+                _CACHED[key][0] = fn
+
+        entry[0] = compiled(build(), on_ready)
+        with _lock:
+            entry = _CACHED.setdefault(key, entry)
+    return entry[0]

@@ -31,10 +31,9 @@ from core.kinematics_casadi import (
 )
 from core.native import (  # noqa: F401  (Buffered, cache_dir, set_background_compile: re-exported)
     Buffered,
-    _lock,
     cache_dir,
     cholesky_solve,
-    compiled,
+    compiled_cached,
     set_background_compile,
 )
 from core.robot import RobotModel
@@ -264,32 +263,16 @@ def build_post_function(p: int, m: int, orientation: str = "rpy") -> ca.Function
                        [ca.vertcat(Jy, Ju, Jdu, Jeps), pred, ca.vertcat(at_mv, at_rate)])
 
 
-_FUNCTION_CACHE: dict[tuple, list] = {}
-
-
 def qp_functions(model: RobotModel, kind: str, p: int, m: int, bounded: tuple[int, ...],
                  orientation: str = "rpy"):
     """(builder, post), compiled and cached per (kind, p, m, bounded channels, orientation).
     While a background compile runs, the virtual-machine functions are returned; controllers
     built after it finishes get the compiled ones."""
     key = (id(model), kind, p, m, bounded, orientation)
-    with _lock:
-        entry = _FUNCTION_CACHE.get(key)
-    if entry is None:
-        entry = [None, None]
-
-        def setter(i):
-            def on_ready(fn):
-                with _lock:
-                    _FUNCTION_CACHE[key][i] = fn
-            return on_ready
-
-        entry[0] = compiled(build_qp_function(model, kind, p, m, bounded, orientation),
-                            setter(0))
-        entry[1] = compiled(build_post_function(p, m, orientation), setter(1))
-        with _lock:
-            entry = _FUNCTION_CACHE.setdefault(key, entry)
-    return entry[0], entry[1]
+    builder = compiled_cached(
+        ("qp", *key), lambda: build_qp_function(model, kind, p, m, bounded, orientation))
+    post = compiled_cached(("post", *key), lambda: build_post_function(p, m, orientation))
+    return builder, post
 
 
 def prewarm(model: RobotModel, configs) -> None:
