@@ -140,8 +140,7 @@ class DynamicPlant(Plant):
         self._prm = np.zeros(N_PLANT_PARAMS)
         self._hits = np.zeros(1)
         self._periods: dict[int, tuple[object, Buffered]] = {}
-        P = PLANT_PARAM_SLICES
-        self._prm[P["tau_max"]] = robot.limits.effort
+        P = PLANT_PARAM_SLICES  # gains: set_gains; dt and tau_max: at every advance
         self._prm[P["lower"]] = robot.limits.lower
         self._prm[P["upper"]] = robot.limits.upper
         self.set_gains(gains or PIDGains())
@@ -158,10 +157,9 @@ class DynamicPlant(Plant):
         self._ki = np.asarray(gains.ki, float)
         self._kd = np.asarray(gains.kd, float)
         self._use_kd = bool(np.any(self._kd))
-        if hasattr(self, "_prm"):
-            P = PLANT_PARAM_SLICES
-            self._prm[P["kp"]], self._prm[P["ki"]] = self._kp, self._ki
-            self._prm[P["kd"]], self._prm[P["use_kd"]] = self._kd, float(self._use_kd)
+        P = PLANT_PARAM_SLICES
+        self._prm[P["kp"]], self._prm[P["ki"]] = self._kp, self._ki
+        self._prm[P["kd"]], self._prm[P["use_kd"]] = self._kd, float(self._use_kd)
 
     def reset(self, q0, qd0=None) -> None:
         super().reset(q0, qd0)
