@@ -36,7 +36,13 @@ from core.controllers import CONTROLLER_NAMES, MPCConfig
 from core.lessons import LESSONS, run_variant
 from core.metrics import run_metrics
 from core.race import Race
-from core.report import COST_TERMS, RunRecordError, load_run_record, table3_rows
+from core.report import (
+    COST_TERMS,
+    RunRecordError,
+    load_run_record,
+    move_start,
+    table3_rows,
+)
 from core.robot import Robot
 from core.simulation import STANDARD_START_DEG, STANDARD_TARGET, SimulationConfig
 
@@ -281,10 +287,8 @@ class ClassSession:
                 return None
             moves = {}
             for name, sim in self.race.lanes.items():
-                rec = sim.recorder
-                start = sim.target_changes[-1][1] if sim.target_changes else 0
-                start = min(start, max(len(rec) - 1, 0))
-                moves[name] = ({k: getattr(rec, k)[start:] for k in _METRIC_LISTS},
+                start = move_start(sim)
+                moves[name] = ({k: getattr(sim.recorder, k)[start:] for k in _METRIC_LISTS},
                                sim.config.mpc.sample_time_s)
         records = {}
         for name, (m, T) in moves.items():

@@ -44,6 +44,12 @@ def _clean(x):
     return x
 
 
+def move_start(sim) -> int:
+    """The recorded sample at which the current move began (the last set-point change)."""
+    start = sim.target_changes[-1][1] if sim.target_changes else 0
+    return min(start, max(len(sim.recorder) - 1, 0))
+
+
 def make_run_record(sim, start: int | None = None, extra: dict | None = None) -> dict:
     """The run record of a :class:`core.simulation.Simulation`'s recorded samples.
 
@@ -51,9 +57,7 @@ def make_run_record(sim, start: int | None = None, extra: dict | None = None) ->
     rec = sim.recorder
     a = rec.arrays()
     T = sim.config.mpc.sample_time_s
-    if start is None:
-        start = sim.target_changes[-1][1] if sim.target_changes else 0
-    start = min(start, max(len(rec) - 1, 0))
+    start = move_start(sim) if start is None else min(start, max(len(rec) - 1, 0))
     metrics = run_metrics(
         a["t"], a["y"], a["target"], a["solve_time_s"], T, ok=rec.ok, fallback=rec.fallback,
         slack=rec.slack, mv_at_bound=rec.mv_at_bound, rate_at_bound=rec.rate_at_bound,
