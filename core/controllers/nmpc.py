@@ -40,22 +40,26 @@ class NonlinearMPC(MPCController):
         super().__init__(robot, config)
         self._ipopt = None
 
+    def _fill_initial_guess(self, out: np.ndarray) -> np.ndarray:
+        """Write U_bar, flat (6 m,), into ``out``: the previous plan shifted by one sample,
+        its last move held (warm start); without a plan, the last command held."""
+        n_u = self.qp.n_u
+        if self._has_plan:
+            out[:-6] = self._z[6:n_u]
+            out[-6:] = self._z[n_u - 6:n_u]
+        else:
+            out[:] = np.tile(self._u_prev, self.qp.m)
+        return out
+
     def _initial_guess(self) -> np.ndarray:
-        """U_bar (m, 6): the previous plan shifted by one sample (warm start)."""
-        if self.plan is not None:
-            return np.vstack([self.plan[1:], self.plan[-1:]])
-        return np.tile(self._u_prev, (self.qp.m, 1))
+        """U_bar (m, 6): see :meth:`_fill_initial_guess`."""
+        return self._fill_initial_guess(np.empty(self.qp.n_u)).reshape(self.qp.m, 6)
 
     def _solve(self):
         if self.config.nmpc_method == "ipopt":
             return self._solve_ipopt()
         n_u = self.qp.n_u
-        lin = self._lin
-        if self._has_plan:  # the previous plan shifted by one sample, in place
-            lin[:-6] = self._z[6:n_u]
-            lin[-6:] = self._z[n_u - 6:n_u]
-        else:
-            lin[:] = np.tile(self._u_prev, self.qp.m)
+        self._fill_initial_guess(self._lin)
         if self.config.nmpc_method == "rti":  # one Gauss-Newton QP
             self._build.trigger()
             solution = self._solve_built()
