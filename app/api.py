@@ -22,12 +22,12 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from pydantic import AliasChoices, BaseModel, ConfigDict, Field
 
-from core.controllers import CONTROLLER_NAMES, MPCConfig
-from core.controllers.config import NMPC_METHODS, QP_SOLVERS, RATE_BOUND_READINGS
-from core.plant import PLANT_KINDS, PIDGains
-from core.report import COST_TERMS, html_report, to_csv, to_json
-from core.robot import CHANNELS
-from core.simulation import STANDARD_DURATION_S, SimulationConfig
+from mpclab.core.controllers import CONTROLLER_NAMES, MPCConfig
+from mpclab.core.controllers.config import NMPC_METHODS, QP_SOLVERS, RATE_BOUND_READINGS
+from mpclab.core.plant import PLANT_KINDS, PIDGains
+from mpclab.core.report import COST_TERMS, html_report, to_csv, to_json
+from mpclab.core.robot import CHANNELS
+from mpclab.core.simulation import STANDARD_DURATION_S, SimulationConfig
 
 from .session import SPEEDS, clean_json
 

@@ -32,23 +32,23 @@ from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import FileResponse, JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
-from core.controllers import CONTROLLER_NAMES, MPCConfig
-from core.lessons import LESSONS, run_variant
-from core.metrics import run_metrics
-from core.race import Race
-from core.report import (
+from mpclab.core.controllers import CONTROLLER_NAMES, MPCConfig
+from mpclab.core.lessons import lessons, run_variant
+from mpclab.core.metrics import run_metrics
+from mpclab.core.race import Race
+from mpclab.core.report import (
     COST_TERMS,
     RunRecordError,
     load_run_record,
     move_start,
     table3_rows,
 )
-from core.robot import Robot
-from core.simulation import STANDARD_START_DEG, STANDARD_TARGET, SimulationConfig
+from mpclab.core.robot import Robot
+from mpclab.core.simulation import STANDARD_START_DEG, STANDARD_TARGET, SimulationConfig
 
+from . import static_dir
 from .session import RESYNC_S, clean_json
 
-STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
 DEG = math.pi / 180.0
 MODES = ("race", *CONTROLLER_NAMES)
 STREAM_EVERY = 5  # one streamed sample per 5 control steps (20 Hz)
@@ -61,7 +61,7 @@ _RECORDER_LISTS = ("t", "q", "qd", "u", "y", "target", "solve_time_s", "status",
                    "fallback", "iterations", "cost", "slack", "mv_at_bound", "rate_at_bound")
 _METRIC_LISTS = ("t", "y", "target", "solve_time_s", "ok", "fallback", "slack", "mv_at_bound",
                  "rate_at_bound", "status")
-_LESSONS = {lesson.id: lesson for lesson in LESSONS}
+
 
 
 def _env_float(name: str, default: float) -> float:
@@ -497,7 +497,7 @@ def make_router(manager: ClassroomManager | None = None) -> APIRouter:
 
     @router.get("/classroom", include_in_schema=False)
     def classroom_page():
-        return FileResponse(STATIC_DIR / "classroom.html", headers={"Cache-Control": "no-cache"})
+        return FileResponse(static_dir() / "classroom.html", headers={"Cache-Control": "no-cache"})
 
     @router.get("/api/classroom")
     def info():
@@ -600,13 +600,13 @@ def make_router(manager: ClassroomManager | None = None) -> APIRouter:
         return {"id": run["id"], "label": run["label"], "samples": len(lane["t"])}
 
     @router.get("/api/classroom/lessons")
-    def lessons():
-        return [clean_json(lesson.to_dict()) for lesson in LESSONS]
+    def list_lessons():
+        return [clean_json(lesson.to_dict()) for lesson in lessons()]
 
     def _lesson(lesson_id: str):
-        lesson = _LESSONS.get(lesson_id)
+        lesson = {item.id: item for item in lessons()}.get(lesson_id)
         if lesson is None:
-            raise HTTPException(404, f"lesson: one of {', '.join(_LESSONS)}")
+            raise HTTPException(404, f"lesson: one of {', '.join(item.id for item in lessons())}")
         return lesson
 
     @router.post("/api/classroom/sessions/{key}/lessons/{lesson_id}/start")

@@ -14,8 +14,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from core.controllers import CONTROLLER_NAMES
-from core.simulation import Simulation, SimulationConfig
+from mpclab.core.controllers import CONTROLLER_NAMES
+from mpclab.core.simulation import Simulation, SimulationConfig
 
 log = logging.getLogger("mpclab.compare")
 
@@ -23,7 +23,7 @@ DECIMATE = 5  # samples of the overlay plot: every 5th (20 Hz)
 
 
 def _worker(config: SimulationConfig, start_q, target, duration_s: float, names, queue) -> None:
-    from core.report import make_run_record
+    from mpclab.core.report import make_run_record
 
     try:
         records = {}
@@ -117,7 +117,7 @@ class Comparison:
 
     def summary(self) -> dict:
         """JSON-safe status, and when done Table 3 and the overlaid responses."""
-        from core.report import table3_rows
+        from mpclab.core.report import table3_rows
 
         with self.lock:
             out = {"status": self.status, "progress": self.progress, "current": self.current,

@@ -49,7 +49,7 @@ def measure(duration_s: float, browser: bool, tall: bool, chromium: str,
     port, viser_port = _free_port(), _free_port()
     base = f"http://127.0.0.1:{port}"
     root = Path(__file__).resolve().parent.parent
-    server = subprocess.Popen([sys.executable, "-m", "app.server", "--port", str(port),
+    server = subprocess.Popen([sys.executable, "-m", "mpclab.app.server", "--port", str(port),
                                "--viser-port", str(viser_port)], cwd=root,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:

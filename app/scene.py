@@ -23,7 +23,7 @@ import pinocchio as pin
 import viser
 import viser.transforms as vtf
 
-from core.robot import URDF_PATH, default_model, wrap_angle
+from mpclab.core.robot import default_model, urdf_path, wrap_angle
 
 log = logging.getLogger("mpclab.scene")
 
@@ -60,9 +60,9 @@ def _same_pose(a, b, tol: float = 1e-6) -> bool:
     return bool(np.all(np.abs(d) < tol))
 
 
-def parse_visuals(urdf_path=URDF_PATH) -> dict[str, list[dict]]:
+def parse_visuals(urdf=None) -> dict[str, list[dict]]:
     """Link name -> its visual primitives: kind, size, origin (xyz, rpy), rgb (0-255)."""
-    root = ET.parse(urdf_path).getroot()
+    root = ET.parse(urdf if urdf is not None else urdf_path()).getroot()
     materials = {}
     for m in root.findall("material"):
         c = m.find("color")

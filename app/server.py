@@ -18,6 +18,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 
+from . import static_dir
 from .api import FieldError, field_error_handler, make_router, validation_error_handler
 from .classroom import make_router as make_classroom_router
 from .compare import Comparison
@@ -27,7 +28,6 @@ from .session import LiveSession
 
 log = logging.getLogger("mpclab.server")
 
-STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
 
 
 def plotly_js_path() -> Path:
@@ -144,7 +144,7 @@ def create_app(session: LiveSession | None = None, host: str = "127.0.0.1",
 
     @app.get("/", include_in_schema=False)
     def index():
-        return FileResponse(STATIC_DIR / "index.html", headers={"Cache-Control": "no-cache"})
+        return FileResponse(static_dir() / "index.html", headers={"Cache-Control": "no-cache"})
 
     @app.get("/vendor/plotly.min.js", include_in_schema=False)
     def plotly_js():
@@ -168,7 +168,7 @@ def create_app(session: LiveSession | None = None, host: str = "127.0.0.1",
                 swagger_css_url="/docs-assets/swagger-ui.css",
                 swagger_favicon_url="/docs-assets/favicon-32x32.png")
 
-    app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+    app.mount("/static", StaticFiles(directory=static_dir()), name="static")
     return app
 
 
@@ -200,12 +200,12 @@ def serve(host: str = "127.0.0.1", port: int = 8000, viser_port: int = 8081) -> 
         return 1
     # a new horizon or controller never waits for the C compiler: CasADi's virtual machine
     # runs it until its compiled library is ready; the defaults start compiling now
-    from core.controllers import codegen
-    from core.robot import default_model
+    from mpclab.core.controllers import codegen
+    from mpclab.core.robot import default_model
 
     codegen.set_background_compile(True)
     codegen.prewarm(default_model(), [(k, 5, 3, (0, 1, 2), "log") for k in codegen.KINDS])
-    from core.dynamics_casadi import plant_function
+    from mpclab.core.dynamics_casadi import plant_function
 
     plant_function(default_model(), 10)  # the dynamic plant's 10 ms period
     app = create_app(host=host, viser_port=viser_port)
@@ -221,10 +221,10 @@ def serve(host: str = "127.0.0.1", port: int = 8000, viser_port: int = 8081) -> 
     return 0
 
 
-if __name__ == "__main__":  # python -m app.server [--host H] [--port P] [--viser-port V]
+if __name__ == "__main__":  # python -m mpclab.app.server [--host H] [--port P] [--viser-port V]
     import argparse
 
-    p = argparse.ArgumentParser(prog="python -m app.server")
+    p = argparse.ArgumentParser(prog="python -m mpclab.app.server")
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--viser-port", type=int, default=8081)

@@ -29,12 +29,12 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from core.controllers import MPCConfig, make_controller
-from core.metrics import run_metrics
-from core.plant import PIDGains
-from core.report import COST_TERMS, make_run_record
-from core.robot import Robot
-from core.simulation import (
+from mpclab.core.controllers import MPCConfig, make_controller
+from mpclab.core.metrics import run_metrics
+from mpclab.core.plant import PIDGains
+from mpclab.core.report import COST_TERMS, make_run_record
+from mpclab.core.robot import Robot
+from mpclab.core.simulation import (
     STANDARD_START_DEG,
     STANDARD_TARGET,
     RunRecorder,

@@ -134,10 +134,10 @@ from pathlib import Path
 
 import numpy as np
 
-from core.controllers import MPCConfig
-from core.plant import PLANT_KINDS, IdealPlant
-from core.robot import Robot, default_model, pose_error
-from core.simulation import STANDARD_START_DEG, STANDARD_TARGET, Simulation, SimulationConfig
+from mpclab.core.controllers import MPCConfig
+from mpclab.core.plant import PLANT_KINDS, IdealPlant
+from mpclab.core.robot import Robot, default_model, pose_error
+from mpclab.core.simulation import STANDARD_START_DEG, STANDARD_TARGET, Simulation, SimulationConfig
 
 DEG = math.pi / 180.0
 ROOT = Path(__file__).resolve().parent.parent
@@ -502,7 +502,7 @@ def build_dompc(target, config: MPCConfig | None = None, robot: Robot | None = N
 
 def tool_pose(q_sx):
     """tool0 pose of a CasADi SX joint vector: the project's chain, unchanged."""
-    from core.kinematics_casadi import tool_pose_expression
+    from mpclab.core.kinematics_casadi import tool_pose_expression
 
     return tool_pose_expression(default_model(), q_sx)
 
@@ -623,7 +623,7 @@ def measure_memory(keys, steps: int, jobs: int = 2) -> dict[str, dict]:
     def one(key):
         with tempfile.TemporaryDirectory() as tmp:
             out = Path(tmp) / "mem.json"
-            cmd = [sys.executable, "-m", "core.bench", "--memory-worker", key,
+            cmd = [sys.executable, "-m", "mpclab.core.bench", "--memory-worker", key,
                    "--steps", str(steps), "--out", str(out)]
             try:
                 proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True,

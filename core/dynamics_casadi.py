@@ -19,9 +19,9 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from core.kinematics_casadi import _rot
-from core.native import cholesky_solve, compiled_cached
-from core.robot import RobotModel
+from mpclab.core.kinematics_casadi import _rot
+from mpclab.core.native import cholesky_solve, compiled_cached
+from mpclab.core.robot import RobotModel
 
 _AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from core.robot import RobotModel
+from mpclab.core.robot import RobotModel
 
 
 def _rot(axis: str, angle):

@@ -24,7 +24,7 @@ import math
 
 import numpy as np
 
-from core.robot import CHANNELS, wrap_angle
+from mpclab.core.robot import CHANNELS, wrap_angle
 
 MIN_STEP_M = 0.01
 MIN_STEP_RAD = math.radians(1.0)

@@ -20,15 +20,15 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from core.dynamics_casadi import (
+from mpclab.core.dynamics_casadi import (
     N_PLANT_PARAMS,
     N_STATE,
     PLANT_PARAM_SLICES,
     STATE_SLICES,
     plant_function,
 )
-from core.native import Buffered
-from core.robot import Robot
+from mpclab.core.native import Buffered
+from mpclab.core.robot import Robot
 
 PLANT_KINDS = ("dynamic", "ideal")
 MAX_STEPS_PER_CALL = 100  # plant steps per compiled call (longer holds are split)

@@ -11,10 +11,10 @@ from dataclasses import replace
 
 import numpy as np
 
-from core.controllers import CONTROLLER_NAMES
-from core.report import make_run_record, table3_rows
-from core.robot import Robot
-from core.simulation import Sample, Simulation, SimulationConfig
+from mpclab.core.controllers import CONTROLLER_NAMES
+from mpclab.core.report import make_run_record, table3_rows
+from mpclab.core.robot import Robot
+from mpclab.core.simulation import Sample, Simulation, SimulationConfig
 
 
 class Race:

@@ -19,8 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from core.metrics import PAPER_TABLE3, run_metrics
-from core.robot import CHANNELS
+from mpclab.core.metrics import PAPER_TABLE3, run_metrics
+from mpclab.core.robot import CHANNELS
 
 SCHEMA = "mpclab.run/1"
 COST_TERMS = ("J_y", "J_u", "J_du", "J_eps")

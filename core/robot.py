@@ -16,13 +16,19 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
 
-#: The project's URDF of the IRB120.
-URDF_PATH = Path(__file__).resolve().parent.parent / "urdf" / "irb120.urdf"
+URDF_NAME = "irb120.urdf"
+
+
+def urdf_path() -> Path:
+    """The project's URDF of the IRB120 (package data of ``mpclab.urdf``)."""
+    return Path(str(resources.files("mpclab.urdf") / URDF_NAME))
+
 
 TOOL_FRAME = "tool0"
 N_JOINTS = 6
@@ -93,8 +99,8 @@ class JointLimits:
 class RobotModel:
     """Immutable Pinocchio model of the arm, from the URDF."""
 
-    def __init__(self, urdf_path: Path | str = URDF_PATH, tool_frame: str = TOOL_FRAME):
-        self.urdf_path = Path(urdf_path)
+    def __init__(self, urdf: Path | str | None = None, tool_frame: str = TOOL_FRAME):
+        self.urdf_path = Path(urdf) if urdf is not None else urdf_path()
         self.model = pin.buildModelFromUrdf(str(self.urdf_path))
         if self.model.nq != N_JOINTS:
             raise ValueError(f"expected a {N_JOINTS}-joint arm, the URDF has {self.model.nq}")

@@ -12,9 +12,9 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from core.controllers import CONTROLLER_NAMES, MPCConfig, make_controller
-from core.plant import PLANT_KINDS, PIDGains, make_plant
-from core.robot import CHANNELS, Robot, wrap_angle
+from mpclab.core.controllers import CONTROLLER_NAMES, MPCConfig, make_controller
+from mpclab.core.plant import PLANT_KINDS, PIDGains, make_plant
+from mpclab.core.robot import CHANNELS, Robot, wrap_angle
 
 DEG = math.pi / 180.0
 

@@ -97,7 +97,7 @@ class Server:
         self.log_path = log_dir / "server.log"
         self._log = open(self.log_path, "w")  # closed in stop()
         exe = Path(sys.executable).with_name("mpclab")
-        cmd = ([str(exe)] if exe.exists() else [sys.executable, "-m", "core.cli"])
+        cmd = ([str(exe)] if exe.exists() else [sys.executable, "-m", "mpclab.app.cli"])
         self.proc = subprocess.Popen(
             [*cmd, "serve", "--host", "127.0.0.1", "--port", str(port),
              "--viser-port", str(viser_port)],

@@ -1,7 +1,7 @@
 """Shared fixtures of the dashboard tests: a real server on loopback, HTTP helpers and a
 real headless Chromium (imported by tests/test_api*.py, test_app*.py, test_browser*.py).
 
-The server is the real thing, ``python -m app.server`` (what ``mpclab serve`` runs) in a
+The server is the real thing, ``python -m mpclab.app.server`` (what ``mpclab serve`` runs) in a
 subprocess on free ports, shared by the tests of a session. Browser tests need Debian's
 Chromium and the playwright package: missing, they skip locally but FAIL when
 ``MPCLAB_REQUIRE_BROWSER=1`` (CI).
@@ -111,7 +111,7 @@ def _start_server(tmp_dir: Path) -> tuple[subprocess.Popen, LiveServer]:
     log = open(log_path, "w")  # closed with the process
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "app.server", "--host", "127.0.0.1", "--port", str(port),
+        [sys.executable, "-m", "mpclab.app.server", "--host", "127.0.0.1", "--port", str(port),
          "--viser-port", str(viser_port)],
         cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env,
     )

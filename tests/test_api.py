@@ -272,7 +272,7 @@ def test_page_and_plotly_are_served_locally(server):
     assert "/api/state" in server.get("/openapi.json").json()["paths"]
     docs = server.get("/docs")
     assert docs.status_code == 200 and "MPC Lab" in docs.text
-    from app.server import swagger_assets
+    from mpclab.app.server import swagger_assets
 
     if swagger_assets() is not None:  # swagger-ui-bundle installed: /docs works offline
         assert "/docs-assets/swagger-ui-bundle.js" in docs.text and "cdn" not in docs.text

@@ -8,12 +8,12 @@ import math
 import numpy as np
 import pytest
 
-from app import session as session_module
-from app.api import ConfigIn, FieldError, merged_config
-from app.server import is_loopback
-from app.session import LiveSession
-from core.controllers import MPCConfig
-from core.simulation import SimulationConfig
+from mpclab.app import session as session_module
+from mpclab.app.api import ConfigIn, FieldError, merged_config
+from mpclab.app.server import is_loopback
+from mpclab.app.session import LiveSession
+from mpclab.core.controllers import MPCConfig
+from mpclab.core.simulation import SimulationConfig
 
 
 @pytest.fixture

@@ -12,8 +12,8 @@ import json
 import numpy as np
 import pytest
 
-from core import bench
-from core.cli import main as cli_main
+from mpclab.core import bench
+from mpclab.app.cli import main as cli_main
 
 RESULT_KEYS = {"controller", "nmpc_method", "qp_solver", "step_time_s", "iterations",
                "real_time_factor", "failed_solves", "memory", "target_median_s", "verdict",
@@ -119,7 +119,7 @@ def test_dompc_solves_the_same_problem_as_our_nlp():
     """With do-mpc's problem shape (5 free moves, rpy errors) and the bounds do-mpc does not
     have relaxed (MV rate, soft outputs), our NLP through IPOPT and do-mpc agree."""
     pytest.importorskip("do_mpc")
-    from core.controllers import MPCConfig, make_controller
+    from mpclab.core.controllers import MPCConfig, make_controller
 
     robot = bench.Robot()
     q0 = np.radians(bench.STANDARD_START_DEG)

@@ -14,7 +14,7 @@ import pytest
 from conftest_app import *  # noqa: F403 - the fixtures
 from conftest_app import GIZMO_HOME, OUTPUT
 
-from app.scene import CAMERA_FOV_DEG, CAMERA_LOOK_AT, CAMERA_POSITION, GIZMO_SCALE
+from mpclab.app.scene import CAMERA_FOV_DEG, CAMERA_LOOK_AT, CAMERA_POSITION, GIZMO_SCALE
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(400)]
 

@@ -1,4 +1,4 @@
-"""The classroom API against a real server (``python -m app.server`` on loopback): sessions
+"""The classroom API against a real server (``python -m mpclab.app.server`` on loopback): sessions
 stay independent, the cap answers 503, followers read but cannot write, the race has three
 lanes on one target, every lesson's variants run, replay uploads are validated."""
 
@@ -12,9 +12,9 @@ from contextlib import contextmanager
 import pytest
 from conftest_app import _start_server
 
-from app.classroom import ClassroomManager
-from core.report import make_run_record, to_json
-from core.simulation import Simulation, SimulationConfig
+from mpclab.app.classroom import ClassroomManager
+from mpclab.core.report import make_run_record, to_json
+from mpclab.core.simulation import Simulation, SimulationConfig
 
 MAX_SESSIONS = 4
 
@@ -247,7 +247,7 @@ def test_the_live_table_equals_the_one_from_the_full_run_records():
     """The live Table 3 is computed from a copy of the current move taken under the
     session's lock (so the loop never waits for the metrics): it must equal Table 3 of the
     full run records of the same samples."""
-    from app.session import clean_json
+    from mpclab.app.session import clean_json
 
     mgr = ClassroomManager(max_sessions=1)
     try:

@@ -14,8 +14,8 @@ from contextlib import contextmanager
 import pytest
 from conftest_app import OUTPUT, PageWatch, _start_server, browser  # noqa: F401
 
-from core.report import make_run_record, to_json
-from core.simulation import Simulation, SimulationConfig
+from mpclab.core.report import make_run_record, to_json
+from mpclab.core.simulation import Simulation, SimulationConfig
 
 pytestmark = pytest.mark.browser
 DOCS = OUTPUT.parent / "docs"

@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-MPCLAB = [sys.executable, "-m", "core.cli"]
+MPCLAB = [sys.executable, "-m", "mpclab.app.cli"]
 
 
 def run(*args, timeout=120):

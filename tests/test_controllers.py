@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
-from core.controllers import REGISTRY, MPCConfig, make_controller
-from core.report import make_run_record
-from core.robot import Robot, pose_error, rotation_error, wrap_angle
-from core.simulation import STANDARD_TARGET, Simulation, SimulationConfig
+from mpclab.core.controllers import REGISTRY, MPCConfig, make_controller
+from mpclab.core.report import make_run_record
+from mpclab.core.robot import Robot, pose_error, rotation_error, wrap_angle
+from mpclab.core.simulation import STANDARD_TARGET, Simulation, SimulationConfig
 
 ROBOT = Robot()
 Q_TEST = np.radians([10.0, 15.0, -20.0, 30.0, 70.0, -40.0])

@@ -4,8 +4,8 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from core.kinematics_casadi import pose_functions, prediction_function
-from core.robot import Robot, pose_error
+from mpclab.core.kinematics_casadi import pose_functions, prediction_function
+from mpclab.core.robot import Robot, pose_error
 
 ROBOT = Robot()
 FK, JAC = pose_functions(ROBOT.model)

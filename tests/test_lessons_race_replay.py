@@ -6,23 +6,23 @@ import json
 import numpy as np
 import pytest
 
-from core.lessons import LESSONS, run_lesson
-from core.race import Race
-from core.report import RunRecordError, load_run_record, make_run_record, to_json
-from core.simulation import Simulation, SimulationConfig
+from mpclab.core.lessons import lessons, run_lesson
+from mpclab.core.race import Race
+from mpclab.core.report import RunRecordError, load_run_record, make_run_record, to_json
+from mpclab.core.simulation import Simulation, SimulationConfig
 
 
 def test_there_are_at_least_six_lessons_with_text_and_a_question():
-    assert len(LESSONS) >= 6
-    ids = [lesson.id for lesson in LESSONS]
+    assert len(lessons()) >= 6
+    ids = [lesson.id for lesson in lessons()]
     assert len(set(ids)) == len(ids)
-    for lesson in LESSONS:
+    for lesson in lessons():
         assert len(lesson.text) > 80 and lesson.question.endswith("?")
         assert len(lesson.variants) >= 2
         json.dumps(lesson.to_dict())
 
 
-@pytest.mark.parametrize("lesson", LESSONS, ids=lambda lesson: lesson.id)
+@pytest.mark.parametrize("lesson", lessons(), ids=lambda lesson: lesson.id)
 def test_every_lesson_shows_what_it_claims(lesson):
     records = run_lesson(lesson)
     for rec in records.values():

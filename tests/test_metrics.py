@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from core.metrics import channel_metrics, run_metrics, solve_time_summary
+from mpclab.core.metrics import channel_metrics, run_metrics, solve_time_summary
 
 T = np.arange(0, 15, 0.001)
 
@@ -100,7 +100,7 @@ def test_run_metrics_measures_from_the_given_start():
 
 
 def test_orientation_error_is_the_rotation_angle_whatever_the_rpy():
-    from core.metrics import orientation_metrics
+    from mpclab.core.metrics import orientation_metrics
 
     # the same rotation written two ways at pitch = 90 deg: no error
     same = orientation_metrics(np.radians([[30.0, 90.0, 30.0]]), np.radians([0.0, 90.0, 0.0]))

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from core.plant import DynamicPlant, IdealPlant, PIDGains
-from core.robot import Robot
+from mpclab.core.plant import DynamicPlant, IdealPlant, PIDGains
+from mpclab.core.robot import Robot
 
 ROBOT = Robot()
 Q0 = np.radians([0, 20, -10, 0, 60, 0])
@@ -68,7 +68,7 @@ def test_newton_euler_dynamics_equal_pinocchio_at_random_states():
     import casadi as ca
     import pinocchio as pin
 
-    from core.dynamics_casadi import (
+    from mpclab.core.dynamics_casadi import (
         forward_dynamics_expression,
         mass_matrix_expression,
         rnea_expression,

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from core.robot import Robot, pose_error, rpy_rate_matrix, wrap_angle
+from mpclab.core.robot import Robot, pose_error, rpy_rate_matrix, wrap_angle
 
 # The joint table of the facts file, typed here independently of the URDF:
 # (origin xyz in parent [m], axis), all origin rpy 0; tool0 = rpy (0, 90 deg, 0).
@@ -178,7 +178,7 @@ def test_pose_error_wraps_through_180_degrees():
 
 
 def test_inverse_kinematics_reaches_the_standard_target(robot):
-    from core.simulation import STANDARD_START_DEG, STANDARD_TARGET
+    from mpclab.core.simulation import STANDARD_START_DEG, STANDARD_TARGET
 
     q, ok = robot.inverse_kinematics(STANDARD_TARGET, np.radians(STANDARD_START_DEG))
     assert ok and robot.within_limits(q)

@@ -8,10 +8,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from core.controllers import REGISTRY, MPCConfig, make_controller
-from core.report import make_run_record
-from core.robot import Robot, pose_error
-from core.simulation import FaultInjection, Simulation, SimulationConfig
+from mpclab.core.controllers import REGISTRY, MPCConfig, make_controller
+from mpclab.core.report import make_run_record
+from mpclab.core.robot import Robot, pose_error
+from mpclab.core.simulation import FaultInjection, Simulation, SimulationConfig
 
 ROBOT = Robot()
 LIM = ROBOT.limits

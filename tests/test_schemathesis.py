@@ -1,5 +1,5 @@
 """Schemathesis over the server's own /openapi.json, against a real server on loopback
-(``python -m app.server``, this module's own): every operation, valid and invalid input
+(``python -m mpclab.app.server``, this module's own): every operation, valid and invalid input
 (positive and negative generation), and not one 5xx; every JSON answer is strict JSON.
 
 Bounded: MAX_EXAMPLES per operation (~20 s in all), no shrinking. Valid horizons are mapped to the

@@ -4,7 +4,7 @@ Origin checks; body caps (chunked too); rate limits on the expensive calls; one 
 a time; reports by opaque id only; slow and stalled stream clients. (The short soak is
 tests/test_soak.py.)
 
-The real server (``python -m app.server`` on loopback, free ports) is this module's own, so
+The real server (``python -m mpclab.app.server`` on loopback, free ports) is this module's own, so
 its rate limits and loads never reach the shared server of tests/test_api.py."""
 
 from __future__ import annotations
@@ -23,8 +23,8 @@ import pytest
 from conftest_app import _start_server, details
 from fastapi import FastAPI, WebSocket, WebSocketDisconnect
 
-from app import security
-from app.security import Guard, GuardStats, RateRule, Settings, TokenBuckets, same_origin
+from mpclab.app import security
+from mpclab.app.security import Guard, GuardStats, RateRule, Settings, TokenBuckets, same_origin
 
 # --------------------------------------------------------------------------- the server
 
@@ -274,12 +274,12 @@ def test_both_servers_bind_loopback_by_default_and_a_wide_bind_warns(monkeypatch
 
     import uvicorn
 
-    from app import server as server_module
-    from core.cli import build_parser
+    from mpclab.app import server as server_module
+    from mpclab.app.cli import build_parser
 
     assert inspect.signature(server_module.serve).parameters["host"].default == "127.0.0.1"
     assert build_parser().parse_args(["serve"]).host == "127.0.0.1"
-    from core.controllers import codegen
+    from mpclab.core.controllers import codegen
 
     calls = []
     monkeypatch.setattr(uvicorn, "run", lambda app, **kw: calls.append((app, kw)))

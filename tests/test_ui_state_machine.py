@@ -1,5 +1,5 @@
 """A Hypothesis state machine over what a student does in the page, driving the real API of
-a real server on loopback (``python -m app.server``, this module's own; one server for the
+a real server on loopback (``python -m mpclab.app.server``, this module's own; one server for the
 whole run, brought back to the standard scenario at the start of each example: a server
 per example would cost ~3 s each).
 

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-from core.controllers.ampc import AdaptiveMPC
-from core.controllers.base import MPCController, StepRecord
-from core.controllers.config import MPCConfig
-from core.controllers.lmpc import LinearMPC
-from core.controllers.nmpc import NonlinearMPC
-from core.robot import Robot
+from mpclab.core.controllers.ampc import AdaptiveMPC
+from mpclab.core.controllers.base import MPCController, StepRecord
+from mpclab.core.controllers.config import MPCConfig
+from mpclab.core.controllers.lmpc import LinearMPC
+from mpclab.core.controllers.nmpc import NonlinearMPC
+from mpclab.core.robot import Robot
 
 #: Every controller MPC Lab offers, in the paper's order. One line per controller.
 REGISTRY: dict[str, type[MPCController]] = {

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from core.controllers.base import LinearModelMPC
+from mpclab.core.controllers.base import LinearModelMPC
 
 
 class AdaptiveMPC(LinearModelMPC):

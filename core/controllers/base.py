@@ -8,10 +8,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from core.controllers.codegen import N_PARAMS, PARAM_SLICES, Buffered, lin_size, qp_functions
-from core.controllers.config import MPCConfig
-from core.controllers.qp import CondensedQP, QPSolution, make_backend
-from core.robot import Robot, pose_error, rotation_error
+from mpclab.core.controllers.codegen import N_PARAMS, PARAM_SLICES, Buffered, lin_size, qp_functions
+from mpclab.core.controllers.config import MPCConfig
+from mpclab.core.controllers.qp import CondensedQP, QPSolution, make_backend
+from mpclab.core.robot import Robot, pose_error, rotation_error
 
 FALLBACK_SHIFTED = "shifted"
 FALLBACK_DECELERATE = "decelerate"

@@ -22,21 +22,21 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from core.kinematics_casadi import (
+from mpclab.core.kinematics_casadi import (
     exp3_expression,
     kinematics_expression,
     log3_expression,
     rpy_expression,
     rpy_to_matrix_expression,
 )
-from core.native import (  # noqa: F401  (Buffered, cache_dir, set_background_compile: re-exported)
+from mpclab.core.native import (  # noqa: F401  (Buffered, cache_dir, set_background_compile: re-exported)
     Buffered,
     cache_dir,
     cholesky_solve,
     compiled_cached,
     set_background_compile,
 )
-from core.robot import RobotModel
+from mpclab.core.robot import RobotModel
 
 INF = 1e30
 KINDS = ("lmpc", "ampc", "nmpc")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from core.controllers.base import LinearModelMPC
+from mpclab.core.controllers.base import LinearModelMPC
 
 
 class LinearMPC(LinearModelMPC):

@@ -20,9 +20,9 @@ import math
 import casadi as ca
 import numpy as np
 
-from core.controllers.base import MPCController
-from core.controllers.qp import QPSolution
-from core.kinematics_casadi import (
+from mpclab.core.controllers.base import MPCController
+from mpclab.core.controllers.qp import QPSolution
+from mpclab.core.kinematics_casadi import (
     log3_expression,
     rpy_expression,
     rpy_to_matrix_expression,

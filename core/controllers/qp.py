@@ -29,7 +29,7 @@ from typing import ClassVar
 import numpy as np
 import scipy.sparse as sp
 
-from core.controllers.config import MPCConfig
+from mpclab.core.controllers.config import MPCConfig
 
 INF = 1e30  # DAQP treats |bound| >= 1e30 as infinite
 

@@ -13,15 +13,15 @@ from pathlib import Path
 
 import numpy as np
 
-from core.controllers import CONTROLLER_NAMES, MPCConfig
-from core.controllers.config import (
+from mpclab.core.controllers import CONTROLLER_NAMES, MPCConfig
+from mpclab.core.controllers.config import (
     NMPC_METHODS,
     ORIENTATION_ERRORS,
     QP_SOLVERS,
     RATE_BOUND_READINGS,
 )
-from core.plant import PLANT_KINDS
-from core.simulation import (
+from mpclab.core.plant import PLANT_KINDS
+from mpclab.core.simulation import (
     STANDARD_DURATION_S,
     STANDARD_START_DEG,
     STANDARD_TARGET,
@@ -148,7 +148,7 @@ def _move(args) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _check_move(sim_cfg: SimulationConfig, start: np.ndarray, target: np.ndarray) -> None:
-    from core.robot import Robot
+    from mpclab.core.robot import Robot
 
     robot = Robot()
     lim = robot.limits
@@ -185,7 +185,7 @@ def _sim_config(args, controller: str) -> SimulationConfig:
 
 
 def _simulate(cfg: SimulationConfig, start, target, duration, quiet=False) -> dict:
-    from core.report import make_run_record
+    from mpclab.core.report import make_run_record
 
     sim = Simulation(cfg, start_q=start, target=target)
     sim.run(duration)
@@ -241,7 +241,7 @@ def cmd_run(args) -> int:
     cfg = _sim_config(args, args.controller)
     start, target = _move(args)
     _check_move(cfg, start, target)
-    from core.report import html_report, to_csv, to_json
+    from mpclab.core.report import html_report, to_csv, to_json
 
     rec = _simulate(cfg, start, target, args.duration)
     print("\n".join(_summary_lines(rec)))
@@ -255,7 +255,7 @@ def cmd_run(args) -> int:
 
 def cmd_compare(args) -> int:
     start, target = _move(args)
-    from core.report import html_report, table3_text, to_json
+    from mpclab.core.report import html_report, table3_text, to_json
 
     records = {}
     for name in CONTROLLER_NAMES:
@@ -274,13 +274,13 @@ def cmd_compare(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from core.bench import main as bench_main
+    from mpclab.core.bench import main as bench_main
 
     return bench_main(json_path=args.json, quick=args.quick, dompc=not args.no_dompc)
 
 
 def cmd_serve(args) -> int:
-    from app.server import serve
+    from mpclab.app.server import serve
 
     return serve(host=args.host, port=args.port, viser_port=args.viser_port)
 

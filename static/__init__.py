@@ -1,0 +1,1 @@
+"""The page (package data of mpclab: HTML, JavaScript, CSS and vendored libraries)."""

@@ -1,0 +1,1 @@
+"""The IRB120 description (package data of mpclab, found through importlib.resources)."""
