@@ -16,13 +16,12 @@ run: $(STAMP)
 	@echo "MPC Lab dashboard: http://127.0.0.1:8000"
 	$(VENV)/bin/mpclab serve --host 127.0.0.1 --port 8000
 
-test: $(STAMP)
-	$(VENV)/bin/ruff check .
-	$(PY) -m pytest -q
-
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
+
+test: lint
+	$(PY) -m pytest -q
 
 bench: $(STAMP)
 	$(VENV)/bin/mpclab bench

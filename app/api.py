@@ -20,14 +20,13 @@ import numpy as np
 from fastapi import APIRouter, Query, Request, WebSocket, WebSocketDisconnect
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
-from pydantic import AliasChoices, BaseModel, ConfigDict, Field
-
 from mpclab.core.controllers import CONTROLLER_NAMES, MPCConfig
 from mpclab.core.controllers.config import NMPC_METHODS, QP_SOLVERS, RATE_BOUND_READINGS
 from mpclab.core.plant import PLANT_KINDS, PIDGains
 from mpclab.core.report import COST_TERMS, html_report, to_csv, to_json
 from mpclab.core.robot import CHANNELS
 from mpclab.core.simulation import STANDARD_DURATION_S, SimulationConfig
+from pydantic import AliasChoices, BaseModel, ConfigDict, Field
 
 from .session import SPEEDS, clean_json
 
@@ -58,12 +57,18 @@ class TargetIn(BaseModel):
     x: float = Field(description="x [m]", validation_alias=AliasChoices("x", "x_m"))
     y: float = Field(description="y [m]", validation_alias=AliasChoices("y", "y_m"))
     z: float = Field(description="z [m]", validation_alias=AliasChoices("z", "z_m"))
-    roll: float = Field(ge=-180, le=180, description="roll [deg]",
-                        validation_alias=AliasChoices("roll", "roll_deg"))
-    pitch: float = Field(ge=-180, le=180, description="pitch [deg]",
-                         validation_alias=AliasChoices("pitch", "pitch_deg"))
-    yaw: float = Field(ge=-180, le=180, description="yaw [deg]",
-                       validation_alias=AliasChoices("yaw", "yaw_deg"))
+    roll: float = Field(
+        ge=-180, le=180, description="roll [deg]", validation_alias=AliasChoices("roll", "roll_deg")
+    )
+    pitch: float = Field(
+        ge=-180,
+        le=180,
+        description="pitch [deg]",
+        validation_alias=AliasChoices("pitch", "pitch_deg"),
+    )
+    yaw: float = Field(
+        ge=-180, le=180, description="yaw [deg]", validation_alias=AliasChoices("yaw", "yaw_deg")
+    )
 
 
 class ControllerIn(BaseModel):
@@ -77,41 +82,50 @@ class MPCConfigIn(BaseModel):
     model_config = _EDGE
     sample_time_s: float | None = Field(None, description="s; fixed at 0.01 s live")
     prediction_horizon: int | None = Field(None, ge=1, le=100, description="samples")
-    control_horizon: int | None = Field(None, ge=1, le=100,
-                                        description="samples, <= prediction_horizon")
+    control_horizon: int | None = Field(
+        None, ge=1, le=100, description="samples, <= prediction_horizon"
+    )
     output_weights: _vec(6, ge=0, le=1e4) | None = Field(
-        None, description="x, y, z, roll, pitch, yaw [-] (cost (w e)^2)")
+        None, description="x, y, z, roll, pitch, yaw [-] (cost (w e)^2)"
+    )
     mv_weights: _vec(6, ge=0, le=1e4) | None = Field(None, description="per joint [-]")
     mv_rate_weights: _vec(6, ge=0, le=1e4) | None = Field(None, description="per joint [-]")
     ecr: float | None = Field(None, ge=0, le=1e6, description="slack weight [-]")
     mv_max_deg_s: _vec(6, gt=0, le=420) | None = Field(
-        None, description="joint speed limits [deg/s], each at most the URDF's")
+        None, description="joint speed limits [deg/s], each at most the URDF's"
+    )
     mv_rate_max_deg: _vec(6, gt=0, le=1e5) | None = Field(
-        None, description="MV-rate limits: deg/s per control interval (rate_bound_reading "
-                          "per_interval) or deg/s^2 (per_s2)")
+        None,
+        description="MV-rate limits: deg/s per control interval (rate_bound_reading "
+        "per_interval) or deg/s^2 (per_s2)",
+    )
     rate_bound_reading: Literal["per_interval", "per_s2"] | None = None
     position_min_m: _vec(3, ge=-2, le=2) | None = Field(None, description="soft bounds [m]")
     position_max_m: _vec(3, ge=-2, le=2) | None = Field(None, description="soft bounds [m]")
     angle_min_deg: _vec(3, ge=-180, le=180) | None = Field(None, description="[deg]")
     angle_max_deg: _vec(3, ge=-180, le=180) | None = Field(None, description="[deg]")
     linearization_q_deg: _vec(6, ge=-400, le=400) | None = Field(
-        None, description="LMPC linearisation joints [deg]; null = the start pose")
+        None, description="LMPC linearisation joints [deg]; null = the start pose"
+    )
     qp_solver: Literal["daqp", "osqp"] | None = None
     nmpc_method: Literal["rti", "sqp", "ipopt"] | None = None
     orientation_error: Literal["log", "rpy"] | None = Field(
-        None, description="log: rotation vector log(R_target R^T); rpy: the paper's roll, "
-                          "pitch, yaw outputs")
+        None,
+        description="log: rotation vector log(R_target R^T); rpy: the paper's roll, "
+        "pitch, yaw outputs",
+    )
     nmpc_max_iterations: int | None = Field(None, ge=1, le=100)
     solve_time_limit_s: float | None = Field(None, ge=0.001, le=0.1, description="s")
     max_consecutive_failures: int | None = Field(None, ge=1, le=1000)
 
 
-assert set(MPCConfigIn.model_fields["qp_solver"].annotation.__args__[0].__args__) == set(
-    QP_SOLVERS)
+assert set(MPCConfigIn.model_fields["qp_solver"].annotation.__args__[0].__args__) == set(QP_SOLVERS)
 assert set(MPCConfigIn.model_fields["nmpc_method"].annotation.__args__[0].__args__) == set(
-    NMPC_METHODS)
+    NMPC_METHODS
+)
 assert set(MPCConfigIn.model_fields["rate_bound_reading"].annotation.__args__[0].__args__) == (
-    set(RATE_BOUND_READINGS))
+    set(RATE_BOUND_READINGS)
+)
 
 
 class PIDIn(BaseModel):
@@ -141,13 +155,15 @@ class SpeedIn(BaseModel):
 class PresetIn(BaseModel):
     model_config = _EDGE
     name: Literal["paper", "standard"] = Field(
-        description="paper: Tables 1-2 defaults; standard: the standard scenario from t = 0")
+        description="paper: Tables 1-2 defaults; standard: the standard scenario from t = 0"
+    )
 
 
 class ResetIn(BaseModel):
     model_config = _EDGE
     start_deg: _vec(6, ge=-400, le=400) | None = Field(
-        None, description="start joints q1..q6 [deg]; default the current start")
+        None, description="start joints q1..q6 [deg]; default the current start"
+    )
 
 
 class CompareIn(BaseModel):
@@ -165,9 +181,14 @@ class SceneIn(BaseModel):
 assert set(SpeedIn.model_fields["mode"].annotation.__args__) == set(SPEEDS)
 
 BODY_MODELS: dict[str, type[BaseModel]] = {
-    "/api/target": TargetIn, "/api/controller": ControllerIn, "/api/config": ConfigIn,
-    "/api/speed": SpeedIn, "/api/preset": PresetIn, "/api/reset": ResetIn,
-    "/api/compare": CompareIn, "/api/scene": SceneIn,
+    "/api/target": TargetIn,
+    "/api/controller": ControllerIn,
+    "/api/config": ConfigIn,
+    "/api/speed": SpeedIn,
+    "/api/preset": PresetIn,
+    "/api/reset": ResetIn,
+    "/api/compare": CompareIn,
+    "/api/scene": SceneIn,
 }
 
 
@@ -275,27 +296,47 @@ async def validation_error_handler(request: Request, exc: RequestValidationError
             allowed = _allowed_text(_schema_node(schema, schema.get("$defs", {}), path))
         elif loc and loc[0] == "query":
             allowed = _QUERY_ALLOWED.get(name.replace("query.", ""))
-        details.append(_json_safe({
-            "field": name, "loc": loc, "msg": err.get("msg"), "type": err.get("type"),
-            "input": err.get("input"), "allowed": allowed,
-        }))
+        details.append(
+            _json_safe(
+                {
+                    "field": name,
+                    "loc": loc,
+                    "msg": err.get("msg"),
+                    "type": err.get("type"),
+                    "input": err.get("input"),
+                    "allowed": allowed,
+                }
+            )
+        )
     return JSONResponse(status_code=422, content={"detail": details})
 
 
 async def field_error_handler(request: Request, exc: FieldError):
-    return JSONResponse(status_code=422, content={"detail": [_json_safe(
-        {"field": exc.field, "msg": exc.msg, "allowed": exc.allowed})]})
+    return JSONResponse(
+        status_code=422,
+        content={
+            "detail": [_json_safe({"field": exc.field, "msg": exc.msg, "allowed": exc.allowed})]
+        },
+    )
 
 
 _QUERY_ALLOWED = {"format": "one of html, json, csv", "source": "one of run, compare"}
 
 #: core's field names (ValueError "name: ...") -> the API's
 _CORE_TO_API = {
-    "output_min": "mpc.position_min_m", "output_max": "mpc.position_max_m",
-    "mv_max": "mpc.mv_max_deg_s", "mv_rate_max": "mpc.mv_rate_max_deg",
-    "linearization_q": "mpc.linearization_q_deg", "pid.kp": "pid.kp", "pid.ki": "pid.ki",
-    "pid.kd": "pid.kd", "controller": "controller", "plant": "plant",
-    "plant_dt_s": "plant_dt_s", "start": "start_deg", "target": "target",
+    "output_min": "mpc.position_min_m",
+    "output_max": "mpc.position_max_m",
+    "mv_max": "mpc.mv_max_deg_s",
+    "mv_rate_max": "mpc.mv_rate_max_deg",
+    "linearization_q": "mpc.linearization_q_deg",
+    "pid.kp": "pid.kp",
+    "pid.ki": "pid.ki",
+    "pid.kd": "pid.kd",
+    "controller": "controller",
+    "plant": "plant",
+    "plant_dt_s": "plant_dt_s",
+    "start": "start_deg",
+    "target": "target",
 }
 
 
@@ -307,8 +348,12 @@ def core_error(exc: ValueError) -> FieldError:
     name = name.strip()
     if not msg:
         return FieldError("body", text)
-    api = _CORE_TO_API.get(name, f"mpc.{name}" if name in MPCConfigIn.model_fields
-                           or name in MPCConfig.__dataclass_fields__ else name)
+    api = _CORE_TO_API.get(
+        name,
+        f"mpc.{name}"
+        if name in MPCConfigIn.model_fields or name in MPCConfig.__dataclass_fields__
+        else name,
+    )
     allowed = _CROSS_FIELD_ALLOWED.get(api)
     if allowed is None:
         schema = ConfigIn.model_json_schema()
@@ -328,48 +373,55 @@ def config_out(cfg: SimulationConfig, robot) -> dict:
     m = cfg.mpc
     mv_max = m.mv_limit(robot.limits.velocity)
     per_interval = m.rate_bound_reading == "per_interval"
-    return clean_json({
-        "controller": cfg.controller,
-        "plant": cfg.plant,
-        "mpc": {
-            "sample_time_s": m.sample_time_s,
-            "prediction_horizon": m.prediction_horizon,
-            "control_horizon": m.control_horizon,
-            "output_weights": list(m.output_weights),
-            "mv_weights": list(m.mv_weights),
-            "mv_rate_weights": list(m.mv_rate_weights),
-            "ecr": m.ecr,
-            "mv_max_deg_s": np.degrees(mv_max),
-            "mv_rate_max_deg": np.degrees(m.mv_rate_max),
-            "rate_bound_reading": m.rate_bound_reading,
-            "position_min_m": list(m.output_min[:3]),
-            "position_max_m": list(m.output_max[:3]),
-            "angle_min_deg": np.degrees(m.output_min[3:]),
-            "angle_max_deg": np.degrees(m.output_max[3:]),
-            "linearization_q_deg": (None if m.linearization_q is None
-                                    else np.degrees(m.linearization_q)),
-            "qp_solver": m.qp_solver,
-            "nmpc_method": m.nmpc_method,
-            "orientation_error": getattr(m, "orientation_error", "rpy"),
-            "nmpc_max_iterations": m.nmpc_max_iterations,
-            "solve_time_limit_s": m.solve_time_limit_s,
-            "max_consecutive_failures": m.max_consecutive_failures,
-        },
-        "pid": {"kp": list(cfg.pid.kp), "ki": list(cfg.pid.ki), "kd": list(cfg.pid.kd)},
-        "units": {
-            "mv_rate_max_deg": "deg/s per control interval" if per_interval else "deg/s^2",
-            "mv_max_deg_s": "deg/s", "position": "m", "angle": "deg",
-            "pid": {"kp": "N m s/rad", "ki": "N m/rad", "kd": "N m s^2/rad"},
-        },
-        "rate_bound_active": ("|u(k) - u(k-1)| <= limit, in deg/s per control interval "
-                              "(MATLAB's reading)" if per_interval else
-                              "|u(k) - u(k-1)| / T <= limit, in deg/s^2"),
-        "limits": {
-            "joint_speed_deg_s": np.degrees(robot.limits.velocity),
-            "joint_lower_deg": np.degrees(robot.limits.lower),
-            "joint_upper_deg": np.degrees(robot.limits.upper),
-        },
-    })
+    return clean_json(
+        {
+            "controller": cfg.controller,
+            "plant": cfg.plant,
+            "mpc": {
+                "sample_time_s": m.sample_time_s,
+                "prediction_horizon": m.prediction_horizon,
+                "control_horizon": m.control_horizon,
+                "output_weights": list(m.output_weights),
+                "mv_weights": list(m.mv_weights),
+                "mv_rate_weights": list(m.mv_rate_weights),
+                "ecr": m.ecr,
+                "mv_max_deg_s": np.degrees(mv_max),
+                "mv_rate_max_deg": np.degrees(m.mv_rate_max),
+                "rate_bound_reading": m.rate_bound_reading,
+                "position_min_m": list(m.output_min[:3]),
+                "position_max_m": list(m.output_max[:3]),
+                "angle_min_deg": np.degrees(m.output_min[3:]),
+                "angle_max_deg": np.degrees(m.output_max[3:]),
+                "linearization_q_deg": (
+                    None if m.linearization_q is None else np.degrees(m.linearization_q)
+                ),
+                "qp_solver": m.qp_solver,
+                "nmpc_method": m.nmpc_method,
+                "orientation_error": getattr(m, "orientation_error", "rpy"),
+                "nmpc_max_iterations": m.nmpc_max_iterations,
+                "solve_time_limit_s": m.solve_time_limit_s,
+                "max_consecutive_failures": m.max_consecutive_failures,
+            },
+            "pid": {"kp": list(cfg.pid.kp), "ki": list(cfg.pid.ki), "kd": list(cfg.pid.kd)},
+            "units": {
+                "mv_rate_max_deg": "deg/s per control interval" if per_interval else "deg/s^2",
+                "mv_max_deg_s": "deg/s",
+                "position": "m",
+                "angle": "deg",
+                "pid": {"kp": "N m s/rad", "ki": "N m/rad", "kd": "N m s^2/rad"},
+            },
+            "rate_bound_active": (
+                "|u(k) - u(k-1)| <= limit, in deg/s per control interval (MATLAB's reading)"
+                if per_interval
+                else "|u(k) - u(k-1)| / T <= limit, in deg/s^2"
+            ),
+            "limits": {
+                "joint_speed_deg_s": np.degrees(robot.limits.velocity),
+                "joint_lower_deg": np.degrees(robot.limits.lower),
+                "joint_upper_deg": np.degrees(robot.limits.upper),
+            },
+        }
+    )
 
 
 def merged_config(current: SimulationConfig, change: ConfigIn, robot) -> SimulationConfig:
@@ -379,11 +431,21 @@ def merged_config(current: SimulationConfig, change: ConfigIn, robot) -> Simulat
     c = change.mpc
     if c is not None:
         if c.sample_time_s is not None and c.sample_time_s != m.sample_time_s:
-            raise FieldError("mpc.sample_time_s", "fixed in the live lab",
-                             f"exactly {m.sample_time_s:g}")
-        for name in ("prediction_horizon", "control_horizon", "ecr", "rate_bound_reading",
-                     "qp_solver", "nmpc_method", "orientation_error", "nmpc_max_iterations",
-                     "solve_time_limit_s", "max_consecutive_failures"):
+            raise FieldError(
+                "mpc.sample_time_s", "fixed in the live lab", f"exactly {m.sample_time_s:g}"
+            )
+        for name in (
+            "prediction_horizon",
+            "control_horizon",
+            "ecr",
+            "rate_bound_reading",
+            "qp_solver",
+            "nmpc_method",
+            "orientation_error",
+            "nmpc_max_iterations",
+            "solve_time_limit_s",
+            "max_consecutive_failures",
+        ):
             v = getattr(c, name)
             if v is not None and (name in MPCConfig.__dataclass_fields__):
                 kw[name] = v
@@ -395,9 +457,11 @@ def merged_config(current: SimulationConfig, change: ConfigIn, robot) -> Simulat
             limit = np.degrees(robot.limits.velocity)
             for i, v in enumerate(c.mv_max_deg_s):
                 if v > limit[i] + 1e-9:
-                    raise FieldError(f"mpc.mv_max_deg_s[{i}]",
-                                     f"{v:g} deg/s is above joint {i + 1}'s speed limit",
-                                     f"a finite number in (0, {limit[i]:.4g}]")
+                    raise FieldError(
+                        f"mpc.mv_max_deg_s[{i}]",
+                        f"{v:g} deg/s is above joint {i + 1}'s speed limit",
+                        f"a finite number in (0, {limit[i]:.4g}]",
+                    )
             kw["mv_max"] = tuple(np.radians(c.mv_max_deg_s))
         if c.mv_rate_max_deg is not None:
             kw["mv_rate_max"] = tuple(np.radians(c.mv_rate_max_deg))
@@ -412,26 +476,38 @@ def merged_config(current: SimulationConfig, change: ConfigIn, robot) -> Simulat
             hi[3:] = np.radians(c.angle_max_deg)
         for i in range(6):
             if lo[i] >= hi[i]:
-                name = ("mpc.position_min_m" if i < 3 else "mpc.angle_min_deg")
-                raise FieldError(f"{name}[{i % 3}]", f"must be below the max of {CHANNELS[i]}",
-                                 "min < max")
+                name = "mpc.position_min_m" if i < 3 else "mpc.angle_min_deg"
+                raise FieldError(
+                    f"{name}[{i % 3}]", f"must be below the max of {CHANNELS[i]}", "min < max"
+                )
         kw["output_min"], kw["output_max"] = tuple(lo), tuple(hi)
         if "linearization_q_deg" in c.model_fields_set:
-            kw["linearization_q"] = (None if c.linearization_q_deg is None
-                                     else tuple(np.radians(c.linearization_q_deg)))
+            kw["linearization_q"] = (
+                None if c.linearization_q_deg is None else tuple(np.radians(c.linearization_q_deg))
+            )
     pid = current.pid
     if change.pid is not None:
-        gains = {k: (tuple(getattr(change.pid, k)) if getattr(change.pid, k) is not None
-                     else getattr(pid, k)) for k in ("kp", "ki", "kd")}
+        gains = {
+            k: (
+                tuple(getattr(change.pid, k))
+                if getattr(change.pid, k) is not None
+                else getattr(pid, k)
+            )
+            for k in ("kp", "ki", "kd")
+        }
         try:
             pid = PIDGains(**gains)
         except ValueError as exc:
             raise core_error(exc) from None
     try:
         mpc = m.replace(**kw) if kw else m
-        return SimulationConfig(controller=change.controller or current.controller,
-                                plant=change.plant or current.plant, mpc=mpc, pid=pid,
-                                plant_dt_s=current.plant_dt_s)
+        return SimulationConfig(
+            controller=change.controller or current.controller,
+            plant=change.plant or current.plant,
+            mpc=mpc,
+            pid=pid,
+            plant_dt_s=current.plant_dt_s,
+        )
     except ValueError as exc:
         raise core_error(exc) from None
 
@@ -441,8 +517,11 @@ def target_from(body: TargetIn, mpc: MPCConfig) -> np.ndarray:
     for i, name in enumerate(("x", "y", "z")):
         lo, hi = mpc.output_min[i], mpc.output_max[i]
         if not lo <= pos[i] <= hi:
-            raise FieldError(name, f"{pos[i]:g} m is outside the soft output bounds",
-                             f"a finite number in [{lo:g}, {hi:g}] m")
+            raise FieldError(
+                name,
+                f"{pos[i]:g} m is outside the soft output bounds",
+                f"a finite number in [{lo:g}, {hi:g}] m",
+            )
     return np.array([*pos, *np.radians([body.roll, body.pitch, body.yaw])])
 
 
@@ -457,9 +536,16 @@ def make_router(ctx) -> APIRouter:
         s = session.snapshot()
         s["target_deg"] = s["target"][:3] + [math.degrees(v) for v in s["target"][3:]]
         s["y_deg"] = s["y"][:3] + [math.degrees(v) for v in s["y"][3:]]
-        s["units"] = {"t": "s", "q": "rad", "qd": "rad/s", "u": "rad/s",
-                      "y": "m, rad (URDF rpy)", "target": "m, rad",
-                      "target_deg": "m, deg", "y_deg": "m, deg"}
+        s["units"] = {
+            "t": "s",
+            "q": "rad",
+            "qd": "rad/s",
+            "u": "rad/s",
+            "y": "m, rad (URDF rpy)",
+            "target": "m, rad",
+            "target_deg": "m, deg",
+            "y_deg": "m, deg",
+        }
         s["viewers"] = ctx.viewers()
         s["compare"] = ctx.comparison.brief()
         return s
@@ -473,13 +559,17 @@ def make_router(ctx) -> APIRouter:
     @router.get("/info", summary="Ports, channels, joint limits, the standard scenario")
     def get_info() -> dict:
         robot = session.robot
-        return clean_json({
-            "viser_port": ctx.viser_port(), "channels": list(CHANNELS),
-            "controllers": list(CONTROLLER_NAMES), "plants": list(PLANT_KINDS),
-            "cost_terms": list(COST_TERMS),
-            "joint_speed_limit_deg_s": np.degrees(robot.limits.velocity),
-            "sample_time_s": session.sim.config.mpc.sample_time_s,
-        })
+        return clean_json(
+            {
+                "viser_port": ctx.viser_port(),
+                "channels": list(CHANNELS),
+                "controllers": list(CONTROLLER_NAMES),
+                "plants": list(PLANT_KINDS),
+                "cost_terms": list(COST_TERMS),
+                "joint_speed_limit_deg_s": np.degrees(robot.limits.velocity),
+                "sample_time_s": session.sim.config.mpc.sample_time_s,
+            }
+        )
 
     @router.post("/target", summary="Set the target: x, y, z [m], roll, pitch, yaw [deg]")
     def post_target(body: TargetIn) -> dict:
@@ -546,13 +636,17 @@ def make_router(ctx) -> APIRouter:
     @router.put("/scene", summary="Show or hide the soft bounds box, trail, predicted path")
     def put_scene(body: SceneIn) -> dict:
         if ctx.scene is not None:
-            ctx.scene.set_visibility(bounds=body.show_bounds, trail=body.show_trail,
-                                     prediction=body.show_prediction)
+            ctx.scene.set_visibility(
+                bounds=body.show_bounds, trail=body.show_trail, prediction=body.show_prediction
+            )
             return ctx.scene.visibility()
         return {}
 
-    @router.post("/compare", status_code=202,
-                 summary="Run LMPC, AMPC and NMPC on the current move in the background")
+    @router.post(
+        "/compare",
+        status_code=202,
+        summary="Run LMPC, AMPC and NMPC on the current move in the background",
+    )
     def post_compare(body: CompareIn | None = None) -> dict:
         duration = body.duration_s if body is not None else STANDARD_DURATION_S
         start_q, target, cfg = session.move_start()
@@ -567,14 +661,19 @@ def make_router(ctx) -> APIRouter:
         return ctx.comparison.summary()
 
     @router.get("/report", summary="Download the run (or comparison) as html, json or csv")
-    def get_report(format: Literal["html", "json", "csv"] = Query("html"),
-                   source: Literal["run", "compare"] = Query("run")) -> Response:
+    def get_report(
+        format: Literal["html", "json", "csv"] = Query("html"),
+        source: Literal["run", "compare"] = Query("run"),
+    ) -> Response:
         stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
         if source == "compare":
             records = ctx.comparison.records
             if not records:
-                raise FieldError("source", "no comparison has finished yet",
-                                 "run (or compare after POST /api/compare)")
+                raise FieldError(
+                    "source",
+                    "no comparison has finished yet",
+                    "run (or compare after POST /api/compare)",
+                )
             title = "MPC Lab comparison"
         else:
             rec = session.recorded_run()
@@ -594,8 +693,11 @@ def make_router(ctx) -> APIRouter:
                     lines = ["controller," + lines[0]] + [f"{ctrl},{ln}" for ln in lines[1:]]
                 parts.append("\n".join(lines) if not parts else "\n".join(lines[1:]))
             body, media = "\n".join(parts) + "\n", "text/csv"
-        return Response(content=body, media_type=media, headers={
-            "Content-Disposition": f'attachment; filename="{name}.{format}"'})
+        return Response(
+            content=body,
+            media_type=media,
+            headers={"Content-Disposition": f'attachment; filename="{name}.{format}"'},
+        )
 
     @router.websocket("/stream")
     async def stream(ws: WebSocket, decimate: int = 2):
@@ -619,16 +721,22 @@ def make_router(ctx) -> APIRouter:
                 # in chunks: a catch-up (or a slow client's backlog) encoded in one piece
                 # holds the GIL for >10 ms and makes the live loop late
                 for k in range(0, len(items), STREAM_CHUNK):
-                    part = items[k:k + STREAM_CHUNK]
-                    await ws.send_json(clean_json({
-                        "type": "samples", "epoch": ep, "seq": part[-1][0],
-                        "t": [it[1] for it in part],
-                        "y": [it[2] for it in part],
-                        "target": [it[3] for it in part],
-                        "u": [it[4] for it in part],
-                        "cost": [it[5] for it in part],
-                        "solve_time_s": [it[6] for it in part],
-                    }))
+                    part = items[k : k + STREAM_CHUNK]
+                    await ws.send_json(
+                        clean_json(
+                            {
+                                "type": "samples",
+                                "epoch": ep,
+                                "seq": part[-1][0],
+                                "t": [it[1] for it in part],
+                                "y": [it[2] for it in part],
+                                "target": [it[3] for it in part],
+                                "u": [it[4] for it in part],
+                                "cost": [it[5] for it in part],
+                                "solve_time_s": [it[6] for it in part],
+                            }
+                        )
+                    )
                     await asyncio.sleep(0)
                 now = loop.time()
                 if now - last_state >= STATE_PERIOD_S:
@@ -637,8 +745,9 @@ def make_router(ctx) -> APIRouter:
                     await ws.send_json({"type": "state", **st})
                     if st["config_version"] != config_version:
                         config_version = st["config_version"]
-                        await ws.send_json({"type": "config", **config_out(
-                            session.sim.config, session.robot)})
+                        await ws.send_json(
+                            {"type": "config", **config_out(session.sim.config, session.robot)}
+                        )
                 await asyncio.sleep(STREAM_PERIOD_S)
         except (WebSocketDisconnect, RuntimeError):
             return

@@ -24,14 +24,11 @@ import os
 import secrets
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
 from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import FileResponse, JSONResponse
-from pydantic import BaseModel, ConfigDict, Field
-
 from mpclab.core.controllers import CONTROLLER_NAMES, MPCConfig
 from mpclab.core.lessons import lessons, run_variant
 from mpclab.core.metrics import run_metrics
@@ -45,6 +42,7 @@ from mpclab.core.report import (
 )
 from mpclab.core.robot import Robot
 from mpclab.core.simulation import STANDARD_START_DEG, STANDARD_TARGET, SimulationConfig
+from pydantic import BaseModel, ConfigDict, Field
 
 from . import static_dir
 from .session import RESYNC_S, clean_json
@@ -57,11 +55,35 @@ MOVE_MAX_STEPS = 6000  # a move's recorder keeps at most 60 s (then its older ha
 RUNS_KEEP = 6  # finished runs kept per session
 REPLAY_EVERY = 4  # replay frames: one per 4 samples (25 Hz)
 TABLE_PERIOD_S = 1.0
-_RECORDER_LISTS = ("t", "q", "qd", "u", "y", "target", "solve_time_s", "status", "ok",
-                   "fallback", "iterations", "cost", "slack", "mv_at_bound", "rate_at_bound")
-_METRIC_LISTS = ("t", "y", "target", "solve_time_s", "ok", "fallback", "slack", "mv_at_bound",
-                 "rate_at_bound", "status")
-
+_RECORDER_LISTS = (
+    "t",
+    "q",
+    "qd",
+    "u",
+    "y",
+    "target",
+    "solve_time_s",
+    "status",
+    "ok",
+    "fallback",
+    "iterations",
+    "cost",
+    "slack",
+    "mv_at_bound",
+    "rate_at_bound",
+)
+_METRIC_LISTS = (
+    "t",
+    "y",
+    "target",
+    "solve_time_s",
+    "ok",
+    "fallback",
+    "slack",
+    "mv_at_bound",
+    "rate_at_bound",
+    "status",
+)
 
 
 def _env_float(name: str, default: float) -> float:
@@ -120,14 +142,16 @@ class ClassSession:
         self._resync = True
         self._stop = threading.Event()
         self._wake = threading.Event()
-        self._thread = threading.Thread(target=self._run, name=f"classroom-{sid[:6]}",
-                                        daemon=True)
+        self._thread = threading.Thread(target=self._run, name=f"classroom-{sid[:6]}", daemon=True)
 
     def _new_race(self, controllers, config=None, start_q=None, target=None) -> Race:
-        return Race(config, robot=Robot(self.manager.robot.model),
-                    start_q=np.radians(STANDARD_START_DEG) if start_q is None else start_q,
-                    target=STANDARD_TARGET if target is None else target,
-                    controllers=controllers)
+        return Race(
+            config,
+            robot=Robot(self.manager.robot.model),
+            start_q=np.radians(STANDARD_START_DEG) if start_q is None else start_q,
+            target=STANDARD_TARGET if target is None else target,
+            controllers=controllers,
+        )
 
     # ------------------------------------------------------------------ loop
     def start(self) -> None:
@@ -173,9 +197,19 @@ class ClassSession:
         if self.steps % STREAM_EVERY == 0:
             self.seq += 1
             first = next(iter(samples.values()))
-            self._stream.append((self.seq, round(first.t, 3), {
-                name: ([round(v, 5) for v in s.y[:3]],
-                       round(s.record.solve_time_s * 1e3, 3)) for name, s in samples.items()}))
+            self._stream.append(
+                (
+                    self.seq,
+                    round(first.t, 3),
+                    {
+                        name: (
+                            [round(v, 5) for v in s.y[:3]],
+                            round(s.record.solve_time_s * 1e3, 3),
+                        )
+                        for name, s in samples.items()
+                    },
+                )
+            )
         for sim in self.race.lanes.values():
             rec = sim.recorder
             if len(rec) > MOVE_MAX_STEPS:
@@ -207,14 +241,22 @@ class ClassSession:
             if len(rec) < 20:
                 return None
             i0 = 0 if start is None else start
-            lanes[name] = {"t": list(rec.t[i0:]), "q": [x.tolist() for x in rec.q[i0:]],
-                           "y": [x.tolist() for x in rec.y[i0:]],
-                           "target": rec.target[-1].tolist()}
+            lanes[name] = {
+                "t": list(rec.t[i0:]),
+                "q": [x.tolist() for x in rec.q[i0:]],
+                "y": [x.tolist() for x in rec.y[i0:]],
+                "target": rec.target[-1].tolist(),
+            }
         return self._add_run(label, lanes)
 
     def _add_run(self, label: str, lanes: dict, extra: dict | None = None) -> dict:
-        run = {"id": next(self._run_ids), "label": label, "lanes": lanes,
-               "time": time.time(), **(extra or {})}
+        run = {
+            "id": next(self._run_ids),
+            "label": label,
+            "lanes": lanes,
+            "time": time.time(),
+            **(extra or {}),
+        }
         self.runs.append(run)
         del self.runs[:-RUNS_KEEP]
         return run
@@ -240,8 +282,9 @@ class ClassSession:
         controllers = CONTROLLER_NAMES if mode == "race" else (mode,)
         with self.lock:
             first = next(iter(self.race.lanes.values()))
-            race = self._new_race(controllers, config=first.config, start_q=first.plant.q.copy(),
-                                  target=first.target)
+            race = self._new_race(
+                controllers, config=first.config, start_q=first.plant.q.copy(), target=first.target
+            )
             self.race, self.mode = race, mode
             self._after_reset_locked()
 
@@ -249,8 +292,9 @@ class ClassSession:
         with self.lock:
             first = next(iter(self.race.lanes.values()))
             cfg = config if config is not None else first.config
-            self.race = self._new_race(tuple(self.race.lanes), config=cfg, start_q=start_q,
-                                       target=target)
+            self.race = self._new_race(
+                tuple(self.race.lanes), config=cfg, start_q=start_q, target=target
+            )
             self._after_reset_locked()
 
     def _after_reset_locked(self) -> None:
@@ -272,8 +316,12 @@ class ClassSession:
         targets = lesson.targets_si()
         with self.lock:
             self.reset(config=cfg, start_q=lesson.start_q(), target=targets[0][1])
-            self.lesson = {"id": lesson.id, "schedule": list(targets[1:]),
-                           "end": lesson.duration_s, "saved": False}
+            self.lesson = {
+                "id": lesson.id,
+                "schedule": list(targets[1:]),
+                "end": lesson.duration_s,
+                "saved": False,
+            }
 
     # ------------------------------------------------------------------ reading
     def table(self) -> list[dict] | None:
@@ -288,14 +336,27 @@ class ClassSession:
             moves = {}
             for name, sim in self.race.lanes.items():
                 start = move_start(sim)
-                moves[name] = ({k: getattr(sim.recorder, k)[start:] for k in _METRIC_LISTS},
-                               sim.config.mpc.sample_time_s)
+                moves[name] = (
+                    {k: getattr(sim.recorder, k)[start:] for k in _METRIC_LISTS},
+                    sim.config.mpc.sample_time_s,
+                )
         records = {}
         for name, (m, T) in moves.items():
-            records[name] = {"metrics": run_metrics(
-                m["t"], m["y"], m["target"], m["solve_time_s"], T, ok=m["ok"],
-                fallback=m["fallback"], slack=m["slack"], mv_at_bound=m["mv_at_bound"],
-                rate_at_bound=m["rate_at_bound"], status=m["status"])}
+            records[name] = {
+                "metrics": run_metrics(
+                    m["t"],
+                    m["y"],
+                    m["target"],
+                    m["solve_time_s"],
+                    T,
+                    ok=m["ok"],
+                    fallback=m["fallback"],
+                    slack=m["slack"],
+                    mv_at_bound=m["mv_at_bound"],
+                    rate_at_bound=m["rate_at_bound"],
+                    status=m["status"],
+                )
+            }
         self._table, self._table_time = clean_json(table3_rows(records)), now
         return self._table
 
@@ -325,20 +386,43 @@ class ClassSession:
             mv_max = first.controller.mv_max
             du_max = first.controller.du_max
             out = {
-                "mode": self.mode, "lanes": list(self.race.lanes), "paused": self.paused,
-                "idle_paused": self.idle_paused, "epoch": self.epoch, "seq": self.seq,
-                "t": first.t, "target": first.target.copy(),
-                "lesson": ({"id": self.lesson["id"], "end_s": self.lesson["end"],
-                            "done": self.lesson["saved"]} if self.lesson else None),
-                "loop": {"steps": self.steps, "late_steps": self.late_steps,
-                         "max_lag_s": self.max_lag_s, "resyncs": self.resyncs},
-                "weights": {"output": list(mpc.output_weights), "mv": list(mpc.mv_weights),
-                            "mv_rate": list(mpc.mv_rate_weights), "ecr": mpc.ecr,
-                            "p": mpc.prediction_horizon, "m": mpc.control_horizon},
-                "bounds": {"mv_max_deg_s": (np.degrees(mv_max)).tolist(),
-                           "mv_rate_max_deg_s": (np.degrees(du_max)).tolist(),
-                           "output_min": list(mpc.output_min[:3]),
-                           "output_max": list(mpc.output_max[:3])},
+                "mode": self.mode,
+                "lanes": list(self.race.lanes),
+                "paused": self.paused,
+                "idle_paused": self.idle_paused,
+                "epoch": self.epoch,
+                "seq": self.seq,
+                "t": first.t,
+                "target": first.target.copy(),
+                "lesson": (
+                    {
+                        "id": self.lesson["id"],
+                        "end_s": self.lesson["end"],
+                        "done": self.lesson["saved"],
+                    }
+                    if self.lesson
+                    else None
+                ),
+                "loop": {
+                    "steps": self.steps,
+                    "late_steps": self.late_steps,
+                    "max_lag_s": self.max_lag_s,
+                    "resyncs": self.resyncs,
+                },
+                "weights": {
+                    "output": list(mpc.output_weights),
+                    "mv": list(mpc.mv_weights),
+                    "mv_rate": list(mpc.mv_rate_weights),
+                    "ecr": mpc.ecr,
+                    "p": mpc.prediction_horizon,
+                    "m": mpc.control_horizon,
+                },
+                "bounds": {
+                    "mv_max_deg_s": (np.degrees(mv_max)).tolist(),
+                    "mv_rate_max_deg_s": (np.degrees(du_max)).tolist(),
+                    "output_min": list(mpc.output_min[:3]),
+                    "output_max": list(mpc.output_max[:3]),
+                },
                 "runs": [{"id": r["id"], "label": r["label"]} for r in self.runs],
             }
         for lane in lanes.values():
@@ -349,9 +433,14 @@ class ClassSession:
         tgt = out["target"]
         out["target_m_deg"] = [*tgt[:3].tolist(), *np.degrees(tgt[3:]).tolist()]
         out["arms"] = lanes
-        out["samples"] = [{"seq": s[0], "t": s[1], "lanes": {n: {"xyz": v[0], "solve_ms": v[1]}
-                                                              for n, v in s[2].items()}}
-                          for s in items]
+        out["samples"] = [
+            {
+                "seq": s[0],
+                "t": s[1],
+                "lanes": {n: {"xyz": v[0], "solve_ms": v[1]} for n, v in s[2].items()},
+            }
+            for s in items
+        ]
         if with_table:
             out["table"] = self.table()
         return clean_json(out)
@@ -373,21 +462,35 @@ class ClassSession:
                 "points": [kin.points(lane["q"][i]) for i in idx],
                 "target": lane["target"],
             }
-        return clean_json({"id": run["id"], "label": run["label"], "lanes": lanes,
-                           "check": run.get("check"), "answer": run.get("answer")})
+        return clean_json(
+            {
+                "id": run["id"],
+                "label": run["label"],
+                "lanes": lanes,
+                "check": run.get("check"),
+                "answer": run.get("answer"),
+            }
+        )
 
 
 class ClassroomManager:
     """All classroom sessions of the process, their cap and their idle clean-up."""
 
-    def __init__(self, max_sessions: int | None = None, idle_pause_s: float | None = None,
-                 idle_reap_s: float | None = None):
-        self.max_sessions = int(max_sessions if max_sessions is not None
-                                else _env_float("MPCLAB_MAX_SESSIONS", 8))
-        self.idle_pause_s = (idle_pause_s if idle_pause_s is not None
-                             else _env_float("MPCLAB_IDLE_PAUSE_S", 60.0))
-        self.idle_reap_s = (idle_reap_s if idle_reap_s is not None
-                            else _env_float("MPCLAB_IDLE_REAP_S", 300.0))
+    def __init__(
+        self,
+        max_sessions: int | None = None,
+        idle_pause_s: float | None = None,
+        idle_reap_s: float | None = None,
+    ):
+        self.max_sessions = int(
+            max_sessions if max_sessions is not None else _env_float("MPCLAB_MAX_SESSIONS", 8)
+        )
+        self.idle_pause_s = (
+            idle_pause_s if idle_pause_s is not None else _env_float("MPCLAB_IDLE_PAUSE_S", 60.0)
+        )
+        self.idle_reap_s = (
+            idle_reap_s if idle_reap_s is not None else _env_float("MPCLAB_IDLE_REAP_S", 300.0)
+        )
         self.robot = Robot()
         self.kinematics = Kinematics(self.robot)
         self.sessions: dict[str, ClassSession] = {}
@@ -400,11 +503,14 @@ class ClassroomManager:
     def create(self) -> ClassSession:
         with self.lock:
             if len(self.sessions) >= self.max_sessions:
-                raise HTTPException(503, f"The classroom is full: {len(self.sessions)} of "
-                                         f"{self.max_sessions} sessions are in use. Try again "
-                                         "when a session ends (idle ones are closed after "
-                                         f"{self.idle_reap_s:g} s), or follow the teacher's "
-                                         "share link.")
+                raise HTTPException(
+                    503,
+                    f"The classroom is full: {len(self.sessions)} of "
+                    f"{self.max_sessions} sessions are in use. Try again "
+                    "when a session ends (idle ones are closed after "
+                    f"{self.idle_reap_s:g} s), or follow the teacher's "
+                    "share link.",
+                )
             sid = secrets.token_urlsafe(12)
             token = secrets.token_urlsafe(12)
             s = ClassSession(self, sid, token)
@@ -421,8 +527,11 @@ class ClassroomManager:
             if s is None and key in self.followers:
                 s, role = self.sessions.get(self.followers[key]), "follower"
         if s is None:
-            raise HTTPException(404, "no such classroom session (it may have been closed "
-                                     "after being idle): reload the page for a new one")
+            raise HTTPException(
+                404,
+                "no such classroom session (it may have been closed "
+                "after being idle): reload the page for a new one",
+            )
         s.touch()
         return s, role
 
@@ -438,8 +547,9 @@ class ClassroomManager:
         with self.lock:
             if self._reaper is not None:
                 return
-            self._reaper = threading.Thread(target=self._reap_loop, name="classroom-reaper",
-                                            daemon=True)
+            self._reaper = threading.Thread(
+                target=self._reap_loop, name="classroom-reaper", daemon=True
+            )
         self._reaper.start()
 
     def _reap_loop(self) -> None:
@@ -491,8 +601,9 @@ def make_router(manager: ClassroomManager | None = None) -> APIRouter:
     def writer(key: str) -> ClassSession:
         s, role = mgr.lookup(key)
         if role != "leader":
-            raise HTTPException(403, "this is a follow link: read-only (the session's owner "
-                                     "drives it)")
+            raise HTTPException(
+                403, "this is a follow link: read-only (the session's owner drives it)"
+            )
         return s
 
     @router.get("/classroom", include_in_schema=False)
@@ -501,9 +612,14 @@ def make_router(manager: ClassroomManager | None = None) -> APIRouter:
 
     @router.get("/api/classroom")
     def info():
-        return {"sessions": len(mgr.sessions), "max_sessions": mgr.max_sessions,
-                "idle_pause_s": mgr.idle_pause_s, "idle_reap_s": mgr.idle_reap_s,
-                "reaped": mgr.reaped, "modes": list(MODES)}
+        return {
+            "sessions": len(mgr.sessions),
+            "max_sessions": mgr.max_sessions,
+            "idle_pause_s": mgr.idle_pause_s,
+            "idle_reap_s": mgr.idle_reap_s,
+            "reaped": mgr.reaped,
+            "modes": list(MODES),
+        }
 
     @router.post("/api/classroom/sessions", status_code=201)
     def create_session():
@@ -534,8 +650,7 @@ def make_router(manager: ClassroomManager | None = None) -> APIRouter:
     @router.post("/api/classroom/sessions/{key}/target")
     def set_target(key: str, body: TargetBody):
         s = writer(key)
-        s.set_target([body.x, body.y, body.z, body.roll * DEG, body.pitch * DEG,
-                      body.yaw * DEG])
+        s.set_target([body.x, body.y, body.z, body.roll * DEG, body.pitch * DEG, body.yaw * DEG])
         return {"target_m_deg": [body.x, body.y, body.z, body.roll, body.pitch, body.yaw]}
 
     @router.post("/api/classroom/sessions/{key}/mode")
@@ -559,8 +674,11 @@ def make_router(manager: ClassroomManager | None = None) -> APIRouter:
         s = writer(key)
         with s.lock:
             s.lesson = None
-            s.reset(config=SimulationConfig(mpc=MPCConfig()),
-                    start_q=np.radians(STANDARD_START_DEG), target=STANDARD_TARGET)
+            s.reset(
+                config=SimulationConfig(mpc=MPCConfig()),
+                start_q=np.radians(STANDARD_START_DEG),
+                target=STANDARD_TARGET,
+            )
         return {"reset": True}
 
     @router.post("/api/classroom/sessions/{key}/runs")
@@ -577,8 +695,7 @@ def make_router(manager: ClassroomManager | None = None) -> APIRouter:
         s, _ = mgr.lookup(key)
         out = s.replay(run_id)
         if out is None:
-            raise HTTPException(404, f"run {run_id}: not in this session (kept: last "
-                                     f"{RUNS_KEEP})")
+            raise HTTPException(404, f"run {run_id}: not in this session (kept: last {RUNS_KEEP})")
         return out
 
     @router.post("/api/classroom/sessions/{key}/replay")
@@ -589,12 +706,17 @@ def make_router(manager: ClassroomManager | None = None) -> APIRouter:
             rec = load_run_record(text)
         except RunRecordError as exc:
             msg = str(exc)
-            field = msg.split(":", 1)[0] if ":" in msg and " " not in msg.split(":", 1)[0] \
-                else "record"
+            field = (
+                msg.split(":", 1)[0] if ":" in msg and " " not in msg.split(":", 1)[0] else "record"
+            )
             return _error(field, msg)
         name = str(rec.get("controller") or "run")
-        lane = {"t": list(rec["t"]), "q": [list(v) for v in rec["q"]],
-                "y": [list(v) for v in rec["y"]], "target": list(rec["target"])}
+        lane = {
+            "t": list(rec["t"]),
+            "q": [list(v) for v in rec["q"]],
+            "y": [list(v) for v in rec["y"]],
+            "target": list(rec["target"]),
+        }
         with s.lock:
             run = s._add_run(f"file: {name}", {name: lane})
         return {"id": run["id"], "label": run["label"], "samples": len(lane["t"])}
@@ -622,13 +744,21 @@ def make_router(manager: ClassroomManager | None = None) -> APIRouter:
         lesson = _lesson(lesson_id)
         records = {v.label: run_variant(lesson, v) for v in lesson.variants}
         ok, message = lesson.check(records)
-        lanes = {label: {"t": r["t"], "q": r["q"], "y": r["y"], "target": r["target"]}
-                 for label, r in records.items()}
+        lanes = {
+            label: {"t": r["t"], "q": r["q"], "y": r["y"], "target": r["target"]}
+            for label, r in records.items()
+        }
         with s.lock:
-            run = s._add_run(f"lesson {lesson.id}: variants", lanes,
-                             {"check": {"ok": bool(ok), "message": message},
-                              "answer": lesson.answer})
-        return {"run_id": run["id"], "check": {"ok": bool(ok), "message": message},
-                "answer": lesson.answer, "variants": list(records)}
+            run = s._add_run(
+                f"lesson {lesson.id}: variants",
+                lanes,
+                {"check": {"ok": bool(ok), "message": message}, "answer": lesson.answer},
+            )
+        return {
+            "run_id": run["id"],
+            "check": {"ok": bool(ok), "message": message},
+            "answer": lesson.answer,
+            "variants": list(records),
+        }
 
     return router

@@ -12,7 +12,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-
 from mpclab.core.controllers import CONTROLLER_NAMES, MPCConfig
 from mpclab.core.controllers.config import (
     NMPC_METHODS,
@@ -75,40 +74,90 @@ def _standard_target_text() -> str:
 
 
 def _add_move_args(p: argparse.ArgumentParser, duration_default: float) -> None:
-    p.add_argument("--start", nargs=6, type=_finite_float, metavar="Q_DEG",
-                   help="start joints q1..q6 [deg] (default: the ready pose "
-                        + " ".join(f"{v:g}" for v in STANDARD_START_DEG) + ")")
-    p.add_argument("--target", nargs=6, type=_finite_float, metavar="V",
-                   help="target X Y Z [m] ROLL PITCH YAW [deg] (URDF rpy; default: "
-                        + _standard_target_text() + ")")
-    p.add_argument("--duration", type=_positive_float, default=duration_default,
-                   help=f"simulated time [s] (default {duration_default:g})")
-    p.add_argument("--plant", choices=PLANT_KINDS, default="dynamic",
-                   help="dynamic: rigid-body dynamics + joint PID; ideal: joints follow the "
-                        "commands exactly (default dynamic)")
-    p.add_argument("--qp-solver", choices=QP_SOLVERS, default="daqp",
-                   help="QP back end (default daqp)")
-    p.add_argument("--nmpc-method", choices=NMPC_METHODS, default="rti",
-                   help="NMPC: rti (one QP per sample), sqp (converged), ipopt (default rti)")
-    p.add_argument("--orientation-error", choices=ORIENTATION_ERRORS, default="log",
-                   help="log: rotation-vector error, no singularity (default); rpy: the "
-                        "paper's roll/pitch/yaw outputs, singular at pitch = +-90 deg")
+    p.add_argument(
+        "--start",
+        nargs=6,
+        type=_finite_float,
+        metavar="Q_DEG",
+        help="start joints q1..q6 [deg] (default: the ready pose "
+        + " ".join(f"{v:g}" for v in STANDARD_START_DEG)
+        + ")",
+    )
+    p.add_argument(
+        "--target",
+        nargs=6,
+        type=_finite_float,
+        metavar="V",
+        help="target X Y Z [m] ROLL PITCH YAW [deg] (URDF rpy; default: "
+        + _standard_target_text()
+        + ")",
+    )
+    p.add_argument(
+        "--duration",
+        type=_positive_float,
+        default=duration_default,
+        help=f"simulated time [s] (default {duration_default:g})",
+    )
+    p.add_argument(
+        "--plant",
+        choices=PLANT_KINDS,
+        default="dynamic",
+        help="dynamic: rigid-body dynamics + joint PID; ideal: joints follow the "
+        "commands exactly (default dynamic)",
+    )
+    p.add_argument(
+        "--qp-solver", choices=QP_SOLVERS, default="daqp", help="QP back end (default daqp)"
+    )
+    p.add_argument(
+        "--nmpc-method",
+        choices=NMPC_METHODS,
+        default="rti",
+        help="NMPC: rti (one QP per sample), sqp (converged), ipopt (default rti)",
+    )
+    p.add_argument(
+        "--orientation-error",
+        choices=ORIENTATION_ERRORS,
+        default="log",
+        help="log: rotation-vector error, no singularity (default); rpy: the "
+        "paper's roll/pitch/yaw outputs, singular at pitch = +-90 deg",
+    )
     p.add_argument("--prediction-horizon", type=int, default=5, help="samples (default 5)")
     p.add_argument("--control-horizon", type=int, default=3, help="samples (default 3)")
-    p.add_argument("--rate-bound-reading", choices=RATE_BOUND_READINGS, default="per_interval",
-                   help="the MV-rate bound of 10: deg/s per control interval (MATLAB's "
-                        "meaning, default) or deg/s^2")
-    p.add_argument("--mv-rate-limit-deg", type=_positive_float, default=10.0,
-                   help="MV-rate bound, all joints [deg/s per interval, or deg/s^2] (default 10)")
-    p.add_argument("--inject-fail-every", type=_non_negative_int, default=0, metavar="N",
-                   help="fault injection: force a failed solve every Nth step (0: never)")
-    p.add_argument("--inject-nan-every", type=_non_negative_int, default=0, metavar="N",
-                   help="fault injection: a NaN joint measurement every Nth step (0: never)")
+    p.add_argument(
+        "--rate-bound-reading",
+        choices=RATE_BOUND_READINGS,
+        default="per_interval",
+        help="the MV-rate bound of 10: deg/s per control interval (MATLAB's "
+        "meaning, default) or deg/s^2",
+    )
+    p.add_argument(
+        "--mv-rate-limit-deg",
+        type=_positive_float,
+        default=10.0,
+        help="MV-rate bound, all joints [deg/s per interval, or deg/s^2] (default 10)",
+    )
+    p.add_argument(
+        "--inject-fail-every",
+        type=_non_negative_int,
+        default=0,
+        metavar="N",
+        help="fault injection: force a failed solve every Nth step (0: never)",
+    )
+    p.add_argument(
+        "--inject-nan-every",
+        type=_non_negative_int,
+        default=0,
+        metavar="N",
+        help="fault injection: a NaN joint measurement every Nth step (0: never)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="mpclab", description="MPC Lab: Linear, Adaptive and Nonlinear MPC "
-                     "of an ABB IRB120 arm over joint-speed PID loops.")
+    parser = _Parser(
+        prog="mpclab",
+        description="MPC Lab: Linear, Adaptive and Nonlinear MPC "
+        "of an ABB IRB120 arm over joint-speed PID loops.",
+    )
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     run = sub.add_parser("run", help="simulate one controller on one move")
@@ -120,8 +169,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     cmp_ = sub.add_parser("compare", help="the three controllers on the same move (Table 3)")
     _add_move_args(cmp_, STANDARD_DURATION_S)
-    cmp_.add_argument("--out-dir", type=Path, default=Path("runs"),
-                      help="where the three run records go (default runs/)")
+    cmp_.add_argument(
+        "--out-dir",
+        type=Path,
+        default=Path("runs"),
+        help="where the three run records go (default runs/)",
+    )
     cmp_.add_argument("--html", type=Path, help="write a self-contained HTML report here")
 
     bench = sub.add_parser("bench", help="measure the cost of every controller step")
@@ -130,8 +183,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--no-dompc", action="store_true", help="skip the do-mpc comparison")
 
     serve = sub.add_parser("serve", help="serve the dashboard")
-    serve.add_argument("--host", default="127.0.0.1",
-                       help="bind address (default 127.0.0.1: this machine only)")
+    serve.add_argument(
+        "--host", default="127.0.0.1", help="bind address (default 127.0.0.1: this machine only)"
+    )
     serve.add_argument("--port", type=int, default=8000)
     serve.add_argument("--viser-port", type=int, default=8081)
     return parser
@@ -171,16 +225,19 @@ def _check_move(sim_cfg: SimulationConfig, start: np.ndarray, target: np.ndarray
 def _sim_config(args, controller: str) -> SimulationConfig:
     try:
         mpc = MPCConfig(
-            qp_solver=args.qp_solver, nmpc_method=args.nmpc_method,
-            prediction_horizon=args.prediction_horizon, control_horizon=args.control_horizon,
+            qp_solver=args.qp_solver,
+            nmpc_method=args.nmpc_method,
+            prediction_horizon=args.prediction_horizon,
+            control_horizon=args.control_horizon,
             rate_bound_reading=args.rate_bound_reading,
             mv_rate_max=(math.radians(args.mv_rate_limit_deg),) * 6,
             orientation_error=args.orientation_error,
         )
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    faults = FaultInjection(fail_every=args.inject_fail_every,
-                            nan_state_every=args.inject_nan_every)
+    faults = FaultInjection(
+        fail_every=args.inject_fail_every, nan_state_every=args.inject_nan_every
+    )
     return SimulationConfig(controller=controller, plant=args.plant, mpc=mpc, faults=faults)
 
 
@@ -204,21 +261,27 @@ def _channel_line(name: str, m: dict) -> str:
         return "n/a" if v is None else f"{v:.{nd}f}"
 
     if "rmse_m" in m:
-        return (f"  {name:<5} rise {f(m['rise_time_s'])} s  overshoot {f(m['overshoot_pct'])} %  "
-                f"accuracy {f(m['accuracy_pct'], 2)} %  RMSE {f(m['rmse_m'], 4)} m  "
-                f"settling {f(m['settling_time_s'])} s  final error {f(m['final_error_mm'])} mm")
-    return (f"  {name:<5} rise {f(m['rise_time_s'])} s  overshoot {f(m['overshoot_pct'])} %  "
-            f"accuracy {f(m['accuracy_pct'], 2)} %  RMSE {f(m['rmse_rad'], 4)} rad  "
-            f"settling {f(m['settling_time_s'])} s  final error {f(m['final_error_deg'])} deg")
+        return (
+            f"  {name:<5} rise {f(m['rise_time_s'])} s  overshoot {f(m['overshoot_pct'])} %  "
+            f"accuracy {f(m['accuracy_pct'], 2)} %  RMSE {f(m['rmse_m'], 4)} m  "
+            f"settling {f(m['settling_time_s'])} s  final error {f(m['final_error_mm'])} mm"
+        )
+    return (
+        f"  {name:<5} rise {f(m['rise_time_s'])} s  overshoot {f(m['overshoot_pct'])} %  "
+        f"accuracy {f(m['accuracy_pct'], 2)} %  RMSE {f(m['rmse_rad'], 4)} rad  "
+        f"settling {f(m['settling_time_s'])} s  final error {f(m['final_error_deg'])} deg"
+    )
 
 
 def _summary_lines(rec: dict) -> list[str]:
     m = rec["metrics"]
     st = m["solve_time"]
     s = rec["summary"]
-    lines = [f"{rec['controller'].upper()} on the {rec['plant']} plant, "
-             f"{s['duration_s']:g} s simulated in {s['wall_time_s']:.2f} s "
-             f"(real-time factor {s.get('real_time_factor', 0):.1f})"]
+    lines = [
+        f"{rec['controller'].upper()} on the {rec['plant']} plant, "
+        f"{s['duration_s']:g} s simulated in {s['wall_time_s']:.2f} s "
+        f"(real-time factor {s.get('real_time_factor', 0):.1f})"
+    ]
     lines += [_channel_line(k, v) for k, v in m["channels"].items()]
     lines.append(
         f"  controller step: median {st['median_s'] * 1e6:.1f} us, p99 {st['p99_s'] * 1e6:.1f} us,"
@@ -228,8 +291,10 @@ def _summary_lines(rec: dict) -> list[str]:
     )
     counts = {k: v for k, v in m.get("status_counts", {}).items() if k != "solved"}
     if counts:
-        lines.append("  solver statuses other than solved: "
-                     + ", ".join(f"{k} x{v}" for k, v in sorted(counts.items())))
+        lines.append(
+            "  solver statuses other than solved: "
+            + ", ".join(f"{k} x{v}" for k, v in sorted(counts.items()))
+        )
     lines.append(
         f"  limits: MV bounds respected {s['mv_bounds_respected']}, MV-rate bounds respected "
         f"{s['rate_bounds_respected']}, joint ranges respected {s['joint_ranges_respected']}"
@@ -308,4 +373,3 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
-

@@ -13,7 +13,6 @@ import time
 from dataclasses import replace
 
 import numpy as np
-
 from mpclab.core.controllers import CONTROLLER_NAMES
 from mpclab.core.simulation import Simulation, SimulationConfig
 
@@ -60,26 +59,40 @@ class Comparison:
     def running(self) -> bool:
         return self.status == "running"
 
-    def start(self, config: SimulationConfig, start_q, target, duration_s: float,
-              names=CONTROLLER_NAMES) -> None:
+    def start(
+        self, config: SimulationConfig, start_q, target, duration_s: float, names=CONTROLLER_NAMES
+    ) -> None:
         with self.lock:
             if self.status == "running":
                 raise RuntimeError("a comparison is already running")
             self.status, self.progress, self.current, self.error = "running", 0.0, None, None
             self.records = None
             self.started_wall = time.time()
-            self.move = {"start_q": np.asarray(start_q, float).tolist(),
-                         "target": np.asarray(target, float).tolist(),
-                         "duration_s": duration_s, "controllers": list(names)}
+            self.move = {
+                "start_q": np.asarray(start_q, float).tolist(),
+                "target": np.asarray(target, float).tolist(),
+                "duration_s": duration_s,
+                "controllers": list(names),
+            }
         ctx = mp.get_context("spawn")
         queue = ctx.Queue()
-        proc = ctx.Process(target=_worker, args=(config, np.asarray(start_q, float),
-                                                 np.asarray(target, float), duration_s,
-                                                 tuple(names), queue), daemon=True)
+        proc = ctx.Process(
+            target=_worker,
+            args=(
+                config,
+                np.asarray(start_q, float),
+                np.asarray(target, float),
+                duration_s,
+                tuple(names),
+                queue,
+            ),
+            daemon=True,
+        )
         proc.start()
         self._process = proc
-        threading.Thread(target=self._collect, args=(proc, queue), daemon=True,
-                         name="mpclab-compare").start()
+        threading.Thread(
+            target=self._collect, args=(proc, queue), daemon=True, name="mpclab-compare"
+        ).start()
 
     def _collect(self, proc, queue) -> None:
         t0 = time.perf_counter()
@@ -112,22 +125,35 @@ class Comparison:
 
     def brief(self) -> dict:
         with self.lock:
-            return {"status": self.status, "progress": self.progress, "current": self.current,
-                    "error": self.error}
+            return {
+                "status": self.status,
+                "progress": self.progress,
+                "current": self.current,
+                "error": self.error,
+            }
 
     def summary(self) -> dict:
         """JSON-safe status, and when done Table 3 and the overlaid responses."""
         from mpclab.core.report import table3_rows
 
         with self.lock:
-            out = {"status": self.status, "progress": self.progress, "current": self.current,
-                   "error": self.error, "move": self.move, "wall_time_s": self.wall_time_s}
+            out = {
+                "status": self.status,
+                "progress": self.progress,
+                "current": self.current,
+                "error": self.error,
+                "move": self.move,
+                "wall_time_s": self.wall_time_s,
+            }
             records = self.records
         if records:
             out["table3"] = table3_rows(records)
             out["responses"] = {
-                name: {"t": rec["t"][::DECIMATE], "y": rec["y"][::DECIMATE],
-                       "metrics": rec["metrics"]}
+                name: {
+                    "t": rec["t"][::DECIMATE],
+                    "y": rec["y"][::DECIMATE],
+                    "metrics": rec["metrics"],
+                }
                 for name, rec in records.items()
             }
         return out

@@ -27,8 +27,13 @@ import urllib.request
 from pathlib import Path
 
 CHROMIUM_ARGS = [
-    "--no-sandbox", "--disable-background-networking", "--disable-component-update",
-    "--disable-sync", "--no-first-run", "--use-gl=angle", "--use-angle=swiftshader",
+    "--no-sandbox",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--use-gl=angle",
+    "--use-angle=swiftshader",
     "--enable-unsafe-swiftshader",
 ]
 
@@ -44,14 +49,24 @@ def _get(base: str, path: str) -> dict:
         return json.load(r)
 
 
-def measure(duration_s: float, browser: bool, tall: bool, chromium: str,
-            browsers: int = 1) -> dict:
+def measure(duration_s: float, browser: bool, tall: bool, chromium: str, browsers: int = 1) -> dict:
     port, viser_port = _free_port(), _free_port()
     base = f"http://127.0.0.1:{port}"
     root = Path(__file__).resolve().parent.parent
-    server = subprocess.Popen([sys.executable, "-m", "mpclab.app.server", "--port", str(port),
-                               "--viser-port", str(viser_port)], cwd=root,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    server = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "mpclab.app.server",
+            "--port",
+            str(port),
+            "--viser-port",
+            str(viser_port),
+        ],
+        cwd=root,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         for _ in range(1200):
             try:
@@ -68,15 +83,17 @@ def measure(duration_s: float, browser: bool, tall: bool, chromium: str,
             chrome = pw.chromium.launch(executable_path=chromium, args=CHROMIUM_ARGS)
             for _ in range(browsers):
                 context = chrome.new_context(
-                    viewport={"width": 1280, "height": 2600 if tall else 800})
+                    viewport={"width": 1280, "height": 2600 if tall else 800}
+                )
                 page = context.new_page()
                 page.goto(base + "/")
                 pages.append(page)
             pages[0].wait_for_timeout(10000)
 
         def stats():
-            return [pg.evaluate("() => JSON.parse(JSON.stringify(window.__mpclab))")
-                    for pg in pages]
+            return [
+                pg.evaluate("() => JSON.parse(JSON.stringify(window.__mpclab))") for pg in pages
+            ]
 
         p0 = stats()
         w0 = time.monotonic()
@@ -89,25 +106,32 @@ def measure(duration_s: float, browser: bool, tall: bool, chromium: str,
         w1 = time.monotonic()
         p1 = stats()
         out = {
-            "wall_s": w1 - w0, "simulated_s": s1["t"] - s0["t"],
+            "wall_s": w1 - w0,
+            "simulated_s": s1["t"] - s0["t"],
             "steps": s1["loop"]["steps"] - s0["loop"]["steps"],
             "late_steps": s1["loop"]["late_steps"] - s0["loop"]["late_steps"],
-            "max_lag_s": s1["loop"]["max_lag_s"], "resyncs": s1["loop"]["resyncs"],
+            "max_lag_s": s1["loop"]["max_lag_s"],
+            "resyncs": s1["loop"]["resyncs"],
             "browsers": len(pages),
         }
         if pages:
             per_page = []
             for a, b in zip(p0, p1, strict=True):
                 ticks = b["flushes"] - a["flushes"]
-                per_page.append({
-                    "plot_update_ticks_per_s": ticks / (w1 - w0),
-                    "plot_updates_per_s": {k: (b["plotUpdates"][k] - a["plotUpdates"][k])
-                                           / (w1 - w0) for k in b["plotUpdates"]},
-                    "ms_per_tick": (b["extendMs"] - a["extendMs"]) / max(ticks, 1),
-                })
+                per_page.append(
+                    {
+                        "plot_update_ticks_per_s": ticks / (w1 - w0),
+                        "plot_updates_per_s": {
+                            k: (b["plotUpdates"][k] - a["plotUpdates"][k]) / (w1 - w0)
+                            for k in b["plotUpdates"]
+                        },
+                        "ms_per_tick": (b["extendMs"] - a["extendMs"]) / max(ticks, 1),
+                    }
+                )
             out["pages"] = per_page
-            out["plot_update_ticks_per_s_mean"] = (
-                sum(pg["plot_update_ticks_per_s"] for pg in per_page) / len(per_page))
+            out["plot_update_ticks_per_s_mean"] = sum(
+                pg["plot_update_ticks_per_s"] for pg in per_page
+            ) / len(per_page)
         if chrome is not None:
             chrome.close()
             pw.stop()
@@ -118,19 +142,26 @@ def measure(duration_s: float, browser: bool, tall: bool, chromium: str,
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m app.loadcheck", description=__doc__.split(
-        "\n")[0])
+    p = argparse.ArgumentParser(prog="python -m app.loadcheck", description=__doc__.split("\n")[0])
     p.add_argument("--duration", type=float, default=300.0, help="measured window [s]")
     p.add_argument("--browser", action="store_true", help="open the page in headless Chromium")
-    p.add_argument("--browsers", type=int, default=1,
-                   help="with --browser: this many pages, each in its own context (1-20)")
+    p.add_argument(
+        "--browsers",
+        type=int,
+        default=1,
+        help="with --browser: this many pages, each in its own context (1-20)",
+    )
     p.add_argument("--tall", action="store_true", help="a viewport that shows every plot")
     p.add_argument("--chromium", default="/usr/bin/chromium")
     a = p.parse_args(argv)
     if not 1 <= a.browsers <= 20 or not a.duration > 0:
         p.error("--browsers must be 1 to 20 and --duration > 0")
-    print(json.dumps(measure(a.duration, a.browser or a.browsers > 1, a.tall, a.chromium,
-                             a.browsers), indent=1))
+    print(
+        json.dumps(
+            measure(a.duration, a.browser or a.browsers > 1, a.tall, a.chromium, a.browsers),
+            indent=1,
+        )
+    )
     return 0
 
 

@@ -22,7 +22,6 @@ import numpy as np
 import pinocchio as pin
 import viser
 import viser.transforms as vtf
-
 from mpclab.core.robot import default_model, urdf_path, wrap_angle
 
 log = logging.getLogger("mpclab.scene")
@@ -73,19 +72,30 @@ def parse_visuals(urdf=None) -> dict[str, list[dict]]:
         items = []
         for vis in link.findall("visual"):
             origin = vis.find("origin")
-            xyz = [float(v) for v in (origin.get("xyz", "0 0 0") if origin is not None
-                                      else "0 0 0").split()]
-            rpy = [float(v) for v in (origin.get("rpy", "0 0 0") if origin is not None
-                                      else "0 0 0").split()]
+            xyz = [
+                float(v)
+                for v in (origin.get("xyz", "0 0 0") if origin is not None else "0 0 0").split()
+            ]
+            rpy = [
+                float(v)
+                for v in (origin.get("rpy", "0 0 0") if origin is not None else "0 0 0").split()
+            ]
             geom = vis.find("geometry")[0]
             mat = vis.find("material")
             rgba = [0.8, 0.8, 0.8, 1.0]
             if mat is not None:
                 c = mat.find("color")
-                rgba = ([float(v) for v in c.get("rgba").split()] if c is not None
-                        else materials.get(mat.get("name"), rgba))
-            item = {"kind": geom.tag, "xyz": xyz, "rpy": rpy,
-                    "rgb": tuple(round(255 * v) for v in rgba[:3])}
+                rgba = (
+                    [float(v) for v in c.get("rgba").split()]
+                    if c is not None
+                    else materials.get(mat.get("name"), rgba)
+                )
+            item = {
+                "kind": geom.tag,
+                "xyz": xyz,
+                "rpy": rpy,
+                "rgb": tuple(round(255 * v) for v in rgba[:3]),
+            }
             if geom.tag == "box":
                 item["size"] = [float(v) for v in geom.get("size").split()]
             elif geom.tag == "cylinder":
@@ -140,8 +150,16 @@ class Scene:
         sc = s.scene
         sc.set_up_direction("+z")
         sc.configure_default_lights(enabled=True, cast_shadow=False)  # cheaper in software GL
-        sc.add_grid("/ground", width=1.6, height=1.6, cell_size=0.1, section_size=0.5,
-                    plane="xy", position=(0.2, 0.0, 0.0), shadow_opacity=0.0)
+        sc.add_grid(
+            "/ground",
+            width=1.6,
+            height=1.6,
+            cell_size=0.1,
+            section_size=0.5,
+            plane="xy",
+            position=(0.2, 0.0, 0.0),
+            shadow_opacity=0.0,
+        )
         for link, visuals in parse_visuals().items():
             if not self._pin.existFrame(link):
                 continue
@@ -152,36 +170,70 @@ class Scene:
                 name = f"/robot/{link}/visual_{i}"
                 wxyz = rpy_to_wxyz(v["rpy"])
                 if v["kind"] == "box":
-                    sc.add_box(name, color=v["rgb"], dimensions=tuple(v["size"]), wxyz=wxyz,
-                               position=tuple(v["xyz"]), flat_shading=False,
-                               cast_shadow=False, receive_shadow=False)
+                    sc.add_box(
+                        name,
+                        color=v["rgb"],
+                        dimensions=tuple(v["size"]),
+                        wxyz=wxyz,
+                        position=tuple(v["xyz"]),
+                        flat_shading=False,
+                        cast_shadow=False,
+                        receive_shadow=False,
+                    )
                 elif v["kind"] == "cylinder":
-                    sc.add_cylinder(name, radius=v["radius"], height=v["length"],
-                                    color=v["rgb"], wxyz=wxyz, position=tuple(v["xyz"]),
-                                    cast_shadow=False, receive_shadow=False)
+                    sc.add_cylinder(
+                        name,
+                        radius=v["radius"],
+                        height=v["length"],
+                        color=v["rgb"],
+                        wxyz=wxyz,
+                        position=tuple(v["xyz"]),
+                        cast_shadow=False,
+                        receive_shadow=False,
+                    )
                 else:
-                    sc.add_icosphere(name, radius=v["radius"], color=v["rgb"], wxyz=wxyz,
-                                     position=tuple(v["xyz"]), cast_shadow=False,
-                                     receive_shadow=False)
+                    sc.add_icosphere(
+                        name,
+                        radius=v["radius"],
+                        color=v["rgb"],
+                        wxyz=wxyz,
+                        position=tuple(v["xyz"]),
+                        cast_shadow=False,
+                        receive_shadow=False,
+                    )
         self.tool_frame = sc.add_frame("/tool0", axes_length=0.06, axes_radius=0.004)
         self.trail = sc.add_line_segments(
-            "/trail", points=np.zeros((1, 2, 3)), colors=(30, 110, 220), thickness=3.0,
-            thickness_units="screen")
+            "/trail",
+            points=np.zeros((1, 2, 3)),
+            colors=(30, 110, 220),
+            thickness=3.0,
+            thickness_units="screen",
+        )
         self.prediction = sc.add_line_segments(
-            "/prediction", points=np.zeros((1, 2, 3)), colors=(240, 120, 0), thickness=6.0,
-            thickness_units="screen")
-        self.bounds = sc.add_box("/soft_bounds", color=(120, 120, 120), dimensions=(1, 1, 1),
-                                 wireframe=True, opacity=0.6, cast_shadow=False,
-                                 receive_shadow=False)
+            "/prediction",
+            points=np.zeros((1, 2, 3)),
+            colors=(240, 120, 0),
+            thickness=6.0,
+            thickness_units="screen",
+        )
+        self.bounds = sc.add_box(
+            "/soft_bounds",
+            color=(120, 120, 120),
+            dimensions=(1, 1, 1),
+            wireframe=True,
+            opacity=0.6,
+            cast_shadow=False,
+            receive_shadow=False,
+        )
         self.gizmo = sc.add_transform_controls(
-            "/target", scale=GIZMO_SCALE, line_width=3.0, depth_test=False)
+            "/target", scale=GIZMO_SCALE, line_width=3.0, depth_test=False
+        )
         self.gizmo.on_update(self._gizmo_moved)
 
     # ------------------------------------------------------------------ gizmo
     def _gizmo_moved(self, event) -> None:
         handle = event.target if hasattr(event, "target") else event
-        pose = np.concatenate([np.asarray(handle.position, float),
-                               wxyz_to_rpy(handle.wxyz)])
+        pose = np.concatenate([np.asarray(handle.position, float), wxyz_to_rpy(handle.wxyz)])
         if self._target is not None and _same_pose(pose, self._target, tol=1e-5):
             return  # a re-sync, not a drag: no new set-point
         self.gizmo_updates += 1
@@ -200,8 +252,9 @@ class Scene:
         self.gizmo.wxyz = tuple(rpy_to_wxyz(target[3:]))
 
     # ------------------------------------------------------------------ frames
-    def set_visibility(self, bounds: bool | None = None, trail: bool | None = None,
-                       prediction: bool | None = None) -> None:
+    def set_visibility(
+        self, bounds: bool | None = None, trail: bool | None = None, prediction: bool | None = None
+    ) -> None:
         if bounds is not None:
             self.show_bounds = bool(bounds)
             self.bounds.visible = self.show_bounds
@@ -213,8 +266,11 @@ class Scene:
             self.prediction.visible = self.show_prediction
 
     def visibility(self) -> dict:
-        return {"bounds": self.show_bounds, "trail": self.show_trail,
-                "prediction": self.show_prediction}
+        return {
+            "bounds": self.show_bounds,
+            "trail": self.show_trail,
+            "prediction": self.show_prediction,
+        }
 
     def update(self, state: dict) -> None:
         """Draw one frame of a session scene_state()."""

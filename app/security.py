@@ -61,8 +61,14 @@ SEND_TIMEOUT_S = 5.0  # s a stream client may take no data before it is dropped
 DISCONNECT_GRACE_S = 0.05  # s a WebSocket route has to end by itself once its client left
 BUILD_PER_CLIENT = 2  # configuration changes in flight per client address
 BUILD_MAX = 8  # and server-wide (uvicorn's worker threads: 40)
-BUILD_ROUTES = frozenset({("PUT", "/api/config"), ("POST", "/api/controller"),
-                          ("POST", "/api/preset"), ("POST", "/api/reset")})
+BUILD_ROUTES = frozenset(
+    {
+        ("PUT", "/api/config"),
+        ("POST", "/api/controller"),
+        ("POST", "/api/preset"),
+        ("POST", "/api/reset"),
+    }
+)
 UNSAFE_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
 MAX_BUCKETS = 4096  # client addresses remembered by the rate limiter
 
@@ -87,8 +93,7 @@ _KEY = r"[^/]+"
 RATE_RULES: tuple[RateRule, ...] = (
     RateRule("POST", "/api/compare", burst=4, per_s=1 / 15),  # 4 at once, then 1 / 15 s
     RateRule("GET", "/api/report", burst=10, per_s=0.5),  # 10 at once, then 1 / 2 s
-    RateRule("POST", f"/api/classroom/sessions/{_KEY}/lessons/{_KEY}/variants",
-             burst=4, per_s=0.1),
+    RateRule("POST", f"/api/classroom/sessions/{_KEY}/lessons/{_KEY}/variants", burst=4, per_s=0.1),
     RateRule("POST", f"/api/classroom/sessions/{_KEY}/replay", burst=4, per_s=0.1),
 )
 #: Routes that take a bigger body than MAX_BODY_BYTES: (method, path regex, bytes).
@@ -244,8 +249,11 @@ def _headers(scope) -> dict[str, str]:
 
 async def _respond(send, status: int, detail: str, headers: dict | None = None) -> None:
     body = json.dumps({"detail": detail}).encode()
-    hdrs = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
-            *((k.lower().encode(), str(v).encode()) for k, v in (headers or {}).items())]
+    hdrs = [
+        (b"content-type", b"application/json"),
+        (b"content-length", str(len(body)).encode()),
+        *((k.lower().encode(), str(v).encode()) for k, v in (headers or {}).items()),
+    ]
     await send({"type": "http.response.start", "status": status, "headers": hdrs})
     await send({"type": "http.response.body", "body": body})
 
@@ -255,8 +263,13 @@ async def _refuse_handshake(scope, send, status: int, detail: str) -> None:
     a response body on a handshake)."""
     if "websocket.http.response" in scope.get("extensions", {}):
         body = json.dumps({"detail": detail}).encode()
-        await send({"type": "websocket.http.response.start", "status": status,
-                    "headers": [(b"content-type", b"application/json")]})
+        await send(
+            {
+                "type": "websocket.http.response.start",
+                "status": status,
+                "headers": [(b"content-type", b"application/json")],
+            }
+        )
         await send({"type": "websocket.http.response.body", "body": body})
     else:
         await send({"type": "websocket.close", "code": 1008, "reason": detail[:120]})
@@ -294,8 +307,10 @@ class Guard:
         if is_loopback_name(name):
             return None
         self.stats.refused_host += 1
-        return (f"Host {host!r} refused: this server listens on loopback only and answers "
-                "requests for 127.0.0.1, [::1] or localhost")
+        return (
+            f"Host {host!r} refused: this server listens on loopback only and answers "
+            "requests for 127.0.0.1, [::1] or localhost"
+        )
 
     def _origin_refused(self, headers: dict, scheme: str) -> str | None:
         origin = headers.get("origin")
@@ -333,10 +348,15 @@ class Guard:
                 self.stats.rate_limited += 1
                 retry = max(1, math.ceil(wait))
                 every = 1 / rule.per_s
-                return await _respond(send, 429, (
-                    f"too many {method} {path} from this client: at most {rule.burst} at once, "
-                    f"then one every {every:g} s; retry in {retry} s"),
-                    {"Retry-After": retry})
+                return await _respond(
+                    send,
+                    429,
+                    (
+                        f"too many {method} {path} from this client: at most {rule.burst} at once, "
+                        f"then one every {every:g} s; retry in {retry} s"
+                    ),
+                    {"Retry-After": retry},
+                )
         body = await self._read_body(receive, limit)
         if body is None:
             return await self._too_large(send, limit)
@@ -344,10 +364,15 @@ class Guard:
         build = (method, path) in BUILD_ROUTES
         if build and not self._enter_build(client):
             self.stats.busy += 1
-            return await _respond(send, 429, (
-                "a configuration change is still being applied (building a controller for new "
-                "horizons can take minutes the first time); retry when it is done"),
-                {"Retry-After": 2})
+            return await _respond(
+                send,
+                429,
+                (
+                    "a configuration change is still being applied (building a controller for new "
+                    "horizons can take minutes the first time); retry when it is done"
+                ),
+                {"Retry-After": 2},
+            )
         if rule is not None:
             send = self._charging(send, bucket, rule)
         try:
@@ -358,16 +383,19 @@ class Guard:
 
     def _charging(self, send, bucket: tuple, rule: RateRule):
         """send, paying the client's token when the response is a success (< 400)."""
+
         async def charging_send(message):
             if message["type"] == "http.response.start" and message["status"] < 400:
                 self.buckets.charge(bucket, rule)
             await send(message)
+
         return charging_send
 
     async def _too_large(self, send, limit: int):
         self.stats.too_large += 1
-        await _respond(send, 413, f"request body too large: at most {limit} bytes",
-                       {"Connection": "close"})
+        await _respond(
+            send, 413, f"request body too large: at most {limit} bytes", {"Connection": "close"}
+        )
 
     @staticmethod
     async def _read_body(receive, limit: int) -> bytes | None:
@@ -417,9 +445,15 @@ class Guard:
         stats = self.stats
         if stats.stream_clients >= self.settings.max_stream_clients:
             stats.refused_full += 1
-            return await _refuse_handshake(scope, send, 503, (
-                f"too many live clients (at most {self.settings.max_stream_clients}); close "
-                "a tab and reload"))
+            return await _refuse_handshake(
+                scope,
+                send,
+                503,
+                (
+                    f"too many live clients (at most {self.settings.max_stream_clients}); close "
+                    "a tab and reload"
+                ),
+            )
         timeout = self.settings.send_timeout_s
         accepted = False
 
@@ -530,10 +564,13 @@ def health_router(ctx, guard_stats: GuardStats, settings: Settings) -> APIRouter
                 "max_body_bytes": settings.max_body_bytes,
                 "max_stream_clients": settings.max_stream_clients,
                 "send_timeout_s": settings.send_timeout_s,
-                "build_per_client": settings.build_per_client, "build_max": settings.build_max,
+                "build_per_client": settings.build_per_client,
+                "build_max": settings.build_max,
                 "loopback_only": settings.loopback_only,
-                "rate": {f"{r.method} {r.path}": {"burst": r.burst, "every_s": 1 / r.per_s}
-                         for r in settings.rate_rules},
+                "rate": {
+                    f"{r.method} {r.path}": {"burst": r.burst, "every_s": 1 / r.per_s}
+                    for r in settings.rate_rules
+                },
             },
         }
 

@@ -29,7 +29,6 @@ from .session import LiveSession
 log = logging.getLogger("mpclab.server")
 
 
-
 def plotly_js_path() -> Path:
     """plotly.min.js as shipped inside the installed plotly package."""
     import plotly
@@ -81,14 +80,18 @@ class ServerContext:
         if self.requested_viser_port is not None:
             import viser
 
-            self.viser = viser.ViserServer(host=self.host, port=self.requested_viser_port,
-                                           label="MPC Lab", verbose=False)
+            self.viser = viser.ViserServer(
+                host=self.host, port=self.requested_viser_port, label="MPC Lab", verbose=False
+            )
             self.scene = Scene(self.viser, self._target_from_gizmo)
         self.session.start()
         self.updater = SceneUpdater(self.session, self.scene)
         self.updater.start()
-        log.info("MPC Lab: simulation running (%s), 3D view on port %s",
-                 self.session.sim.config.controller, self.viser_port())
+        log.info(
+            "MPC Lab: simulation running (%s), 3D view on port %s",
+            self.session.sim.config.controller,
+            self.viser_port(),
+        )
 
     def stop(self) -> None:
         if self.updater is not None:
@@ -108,8 +111,9 @@ class ServerContext:
         return True
 
 
-def create_app(session: LiveSession | None = None, host: str = "127.0.0.1",
-               viser_port: int | None = 8081) -> FastAPI:
+def create_app(
+    session: LiveSession | None = None, host: str = "127.0.0.1", viser_port: int | None = 8081
+) -> FastAPI:
     """The FastAPI app. ``viser_port=None``: no 3D view (API-only tests); 0: any free port.
     The session, the Viser server and the threads start with the app's lifespan."""
     session = session if session is not None else LiveSession()
@@ -129,9 +133,9 @@ def create_app(session: LiveSession | None = None, host: str = "127.0.0.1",
         redoc_url=None,
         title="MPC Lab",
         description="A live ABB IRB120 arm under Linear, Adaptive and Nonlinear MPC over "
-                    "joint-speed PID loops. SI units inside; degrees at the edges, as every "
-                    "field name says. Bad input is answered 422 with the field and the "
-                    "allowed range, and nothing is applied.",
+        "joint-speed PID loops. SI units inside; degrees at the edges, as every "
+        "field name says. Bad input is answered 422 with the field and the "
+        "allowed range, and nothing is applied.",
         version="0.1.0",
         lifespan=lifespan,
     )
@@ -148,8 +152,11 @@ def create_app(session: LiveSession | None = None, host: str = "127.0.0.1",
 
     @app.get("/vendor/plotly.min.js", include_in_schema=False)
     def plotly_js():
-        return FileResponse(plotly_js_path(), media_type="application/javascript",
-                            headers={"Cache-Control": "max-age=86400"})
+        return FileResponse(
+            plotly_js_path(),
+            media_type="application/javascript",
+            headers={"Cache-Control": "max-age=86400"},
+        )
 
     @app.get("/index.html", include_in_schema=False)
     def index_html():
@@ -163,10 +170,12 @@ def create_app(session: LiveSession | None = None, host: str = "127.0.0.1",
         @app.get("/docs", include_in_schema=False)
         def docs():
             return get_swagger_ui_html(
-                openapi_url=app.openapi_url, title="MPC Lab API",
+                openapi_url=app.openapi_url,
+                title="MPC Lab API",
                 swagger_js_url="/docs-assets/swagger-ui-bundle.js",
                 swagger_css_url="/docs-assets/swagger-ui.css",
-                swagger_favicon_url="/docs-assets/favicon-32x32.png")
+                swagger_favicon_url="/docs-assets/favicon-32x32.png",
+            )
 
     app.mount("/static", StaticFiles(directory=static_dir()), name="static")
     return app
@@ -193,8 +202,11 @@ def serve(host: str = "127.0.0.1", port: int = 8000, viser_port: int = 8081) -> 
             log.error("%s: %s is not a port (0-65535)", name, value)
             return 2
     if not is_loopback(host):
-        log.warning("serving on %s: the dashboard is reachable from other machines and has no "
-                    "authentication; use --host 127.0.0.1 to keep it on this machine", host)
+        log.warning(
+            "serving on %s: the dashboard is reachable from other machines and has no "
+            "authentication; use --host 127.0.0.1 to keep it on this machine",
+            host,
+        )
     if port and not _port_free(host, port):
         log.error("port %s on %s is already in use (try --port)", port, host)
         return 1
@@ -212,8 +224,14 @@ def serve(host: str = "127.0.0.1", port: int = 8000, viser_port: int = 8081) -> 
     shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
     log.info("MPC Lab dashboard: http://%s:%s  (API docs: /docs)", shown, port)
     try:
-        uvicorn.run(app, host=host, port=port, log_level="info",
-                    ws_max_size=MAX_WS_MESSAGE_BYTES, limit_concurrency=MAX_CONNECTIONS)
+        uvicorn.run(
+            app,
+            host=host,
+            port=port,
+            log_level="info",
+            ws_max_size=MAX_WS_MESSAGE_BYTES,
+            limit_concurrency=MAX_CONNECTIONS,
+        )
     except SystemExit as exc:  # uvicorn exits on a bind failure
         return int(exc.code or 0)
     except KeyboardInterrupt:

@@ -28,7 +28,6 @@ from dataclasses import dataclass
 from types import SimpleNamespace
 
 import numpy as np
-
 from mpclab.core.controllers import MPCConfig, make_controller
 from mpclab.core.metrics import run_metrics
 from mpclab.core.plant import PIDGains
@@ -57,8 +56,23 @@ LOOP_NICE = -10  # scheduling priority asked for the loop thread (Linux; needs p
 FALLBACK_CODES = {None: 0, "shifted": 1, "decelerate": 2}
 FALLBACK_NAMES = {0: None, 1: "shifted", 2: "decelerate"}
 
-_RECORDER_LISTS = ("t", "q", "qd", "u", "y", "target", "solve_time_s", "status", "ok",
-                   "fallback", "iterations", "cost", "slack", "mv_at_bound", "rate_at_bound")
+_RECORDER_LISTS = (
+    "t",
+    "q",
+    "qd",
+    "u",
+    "y",
+    "target",
+    "solve_time_s",
+    "status",
+    "ok",
+    "fallback",
+    "iterations",
+    "cost",
+    "slack",
+    "mv_at_bound",
+    "rate_at_bound",
+)
 
 
 class MoveBuffer:
@@ -81,8 +95,17 @@ class MoveBuffer:
         self.mv_at_bound = np.zeros(capacity, np.int16)
         self.rate_at_bound = np.zeros(capacity, np.int16)
 
-    _FIELDS = ("t", "y", "target", "solve_time_s", "ok", "fallback", "slack", "mv_at_bound",
-               "rate_at_bound")
+    _FIELDS = (
+        "t",
+        "y",
+        "target",
+        "solve_time_s",
+        "ok",
+        "fallback",
+        "slack",
+        "mv_at_bound",
+        "rate_at_bound",
+    )
 
     def clear(self) -> None:
         self.n = 0
@@ -132,9 +155,13 @@ class LoopStats:
     last_step_wall_s: float = 0.0  # wall time of the latest step (controller + plant)
 
     def to_dict(self) -> dict:
-        return {"steps": self.steps, "late_steps": self.late_steps,
-                "max_lag_s": self.max_lag_s, "resyncs": self.resyncs,
-                "last_step_wall_s": self.last_step_wall_s}
+        return {
+            "steps": self.steps,
+            "late_steps": self.late_steps,
+            "max_lag_s": self.max_lag_s,
+            "resyncs": self.resyncs,
+            "last_step_wall_s": self.last_step_wall_s,
+        }
 
 
 def _finite_or_none(v):
@@ -256,8 +283,17 @@ class LiveSession:
         self._latest = sample
         self._move.add(sample)
         r = sample.record
-        self._stream.append((self._seq, sample.t, sample.y, sample.target, sample.u,
-                             tuple(r.cost.get(k, 0.0) for k in COST_TERMS), r.solve_time_s))
+        self._stream.append(
+            (
+                self._seq,
+                sample.t,
+                sample.y,
+                sample.target,
+                sample.u,
+                tuple(r.cost.get(k, 0.0) for k in COST_TERMS),
+                r.solve_time_s,
+            )
+        )
         if sim.steps % 500 == 0:
             self._trim_recorder()
 
@@ -307,8 +343,15 @@ class LiveSession:
 
     def set_controller(self, name: str) -> None:
         cfg = self.sim.config
-        self.configure(SimulationConfig(controller=name, plant=cfg.plant, mpc=cfg.mpc,
-                                        pid=cfg.pid, plant_dt_s=cfg.plant_dt_s))
+        self.configure(
+            SimulationConfig(
+                controller=name,
+                plant=cfg.plant,
+                mpc=cfg.mpc,
+                pid=cfg.pid,
+                plant_dt_s=cfg.plant_dt_s,
+            )
+        )
 
     def configure(self, config: SimulationConfig, prebuilt: bool = False) -> None:
         """Apply a validated configuration; ValueError leaves everything as it was."""
@@ -316,8 +359,10 @@ class LiveSession:
             self.prebuild(config)
         with self.lock:
             if config.mpc.sample_time_s != self.sim.config.mpc.sample_time_s:
-                raise ValueError("sample_time_s: fixed at "
-                                 f"{self.sim.config.mpc.sample_time_s:g} s in the live lab")
+                raise ValueError(
+                    "sample_time_s: fixed at "
+                    f"{self.sim.config.mpc.sample_time_s:g} s in the live lab"
+                )
             self.sim.configure(config)
             self.config_version += 1
 
@@ -368,12 +413,21 @@ class LiveSession:
         paper defaults, AMPC on the dynamic plant), from t = 0."""
         cfg = self.sim.config
         if name == "paper":
-            self.configure(SimulationConfig(controller=cfg.controller, plant=cfg.plant,
-                                            mpc=MPCConfig(), pid=PIDGains(),
-                                            plant_dt_s=cfg.plant_dt_s))
+            self.configure(
+                SimulationConfig(
+                    controller=cfg.controller,
+                    plant=cfg.plant,
+                    mpc=MPCConfig(),
+                    pid=PIDGains(),
+                    plant_dt_s=cfg.plant_dt_s,
+                )
+            )
         elif name == "standard":
-            self.reset(start_q=np.radians(STANDARD_START_DEG), target=STANDARD_TARGET,
-                       config=SimulationConfig())
+            self.reset(
+                start_q=np.radians(STANDARD_START_DEG),
+                target=STANDARD_TARGET,
+                config=SimulationConfig(),
+            )
         else:
             raise ValueError("name: one of paper, standard")
 
@@ -419,8 +473,12 @@ class LiveSession:
                 r = latest.record
                 out["u"] = latest.u.copy()
                 out["last_step"] = {
-                    "status": r.status, "ok": r.ok, "fallback": r.fallback,
-                    "solve_time_s": r.solve_time_s, "cost": dict(r.cost), "slack": r.slack,
+                    "status": r.status,
+                    "ok": r.ok,
+                    "fallback": r.fallback,
+                    "solve_time_s": r.solve_time_s,
+                    "cost": dict(r.cost),
+                    "slack": r.slack,
                 }
             else:
                 out["u"] = np.zeros(6)
@@ -440,8 +498,9 @@ class LiveSession:
             return {
                 "q": self.sim.plant.q.copy(),
                 "target": self.sim.target.copy(),
-                "predicted": (latest.record.predicted_outputs.copy()
-                              if latest is not None else None),
+                "predicted": (
+                    latest.record.predicted_outputs.copy() if latest is not None else None
+                ),
                 "output_min": np.array(self.sim.config.mpc.output_min),
                 "output_max": np.array(self.sim.config.mpc.output_max),
                 "epoch": self.epoch,
@@ -480,12 +539,22 @@ class LiveSession:
                 return self._metrics
             data = self._move.copy()
             T = self.sim.config.mpc.sample_time_s
-        fallback = np.array([FALLBACK_NAMES.get(int(c), "shifted") for c in data["fallback"]],
-                            dtype=object)
-        m = run_metrics(data["t"], data["y"], data["target"], data["solve_time_s"], T,
-                        ok=data["ok"], fallback=fallback, slack=data["slack"],
-                        mv_at_bound=data["mv_at_bound"], rate_at_bound=data["rate_at_bound"],
-                        start=0)
+        fallback = np.array(
+            [FALLBACK_NAMES.get(int(c), "shifted") for c in data["fallback"]], dtype=object
+        )
+        m = run_metrics(
+            data["t"],
+            data["y"],
+            data["target"],
+            data["solve_time_s"],
+            T,
+            ok=data["ok"],
+            fallback=fallback,
+            slack=data["slack"],
+            mv_at_bound=data["mv_at_bound"],
+            rate_at_bound=data["rate_at_bound"],
+            start=0,
+        )
         m["samples"] = len(data["t"])
         self._metrics = clean_json(m)
         return self._metrics
@@ -507,11 +576,16 @@ class LiveSession:
             for name in _RECORDER_LISTS:
                 setattr(rec, name, list(getattr(sim.recorder, name)))
             view = SimpleNamespace(
-                recorder=rec, config=sim.config, target_changes=list(sim.target_changes),
+                recorder=rec,
+                config=sim.config,
+                target_changes=list(sim.target_changes),
                 robot=SimpleNamespace(limits=sim.robot.limits),
-                controller=SimpleNamespace(mv_max=sim.controller.mv_max.copy(),
-                                           du_max=sim.controller.du_max.copy()),
+                controller=SimpleNamespace(
+                    mv_max=sim.controller.mv_max.copy(), du_max=sim.controller.du_max.copy()
+                ),
                 plant=SimpleNamespace(limit_hits=getattr(sim.plant, "limit_hits", 0)),
-                start_q=sim.start_q.copy(), target=sim.target.copy(), wall_time_s=None,
+                start_q=sim.start_q.copy(),
+                target=sim.target.copy(),
+                wall_time_s=None,
             )
         return make_run_record(view)

@@ -1,1 +1,2 @@
-"""MPC Lab's engine: robot model, plant, controllers, simulation, metrics and reports (no web code)."""
+"""MPC Lab's engine: robot model, plant, controllers, simulation, metrics and reports
+(no web code)."""

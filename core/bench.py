@@ -133,7 +133,6 @@ from importlib import metadata
 from pathlib import Path
 
 import numpy as np
-
 from mpclab.core.controllers import MPCConfig
 from mpclab.core.plant import PLANT_KINDS, IdealPlant
 from mpclab.core.robot import Robot, default_model, pose_error
@@ -153,8 +152,13 @@ MEMORY_STEPS_QUICK = 30
 REGRESSION_FACTOR = 3.0
 
 #: The project's aims (median step time, s); p99 of every variant should stay under 1 ms.
-TARGET_MEDIAN_S = {"lmpc": 15e-6, "ampc": 40e-6, "nmpc-rti": 40e-6, "nmpc-sqp": 300e-6,
-                   "nmpc-ipopt": 300e-6}
+TARGET_MEDIAN_S = {
+    "lmpc": 15e-6,
+    "ampc": 40e-6,
+    "nmpc-rti": 40e-6,
+    "nmpc-sqp": 300e-6,
+    "nmpc-ipopt": 300e-6,
+}
 TARGET_P99_S = 1e-3
 TARGET_DOMPC_RATIO = 100.0
 
@@ -179,18 +183,35 @@ def _pose_at(q_deg) -> tuple[float, ...]:
 READY_DEG = STANDARD_START_DEG
 
 SCENARIOS: tuple[Scenario, ...] = (
-    Scenario("standard", "the standard scenario (README)", STANDARD_START_DEG,
-             tuple(STANDARD_TARGET)),
-    Scenario("base_rotation", "ready pose turned 120 deg about the base axis", READY_DEG,
-             _pose_at((120.0, 0.0, 0.0, 0.0, 90.0, 0.0)),
-             ik_seed_deg=(110.0, 5.0, 5.0, 5.0, 80.0, 5.0)),
-    Scenario("wrist_singularity", "to q5 = 5 deg, near the wrist singularity", READY_DEG,
-             _pose_at((25.0, 20.0, -10.0, 0.0, 5.0, 0.0))),
-    Scenario("orientation_change", "same position, rpy (180,0,180) -> (135,30,120) deg",
-             READY_DEG, (0.302, 0.0, 0.558, 135.0 * DEG, 30.0 * DEG, 120.0 * DEG)),
-    Scenario("low_reach", "extended and low: (0.45, -0.20, 0.12) m, tool down", READY_DEG,
-             (0.45, -0.20, 0.12, math.pi, 0.0, math.pi),
-             ik_seed_deg=(-20.0, 60.0, -10.0, 0.0, 40.0, -20.0)),
+    Scenario(
+        "standard", "the standard scenario (README)", STANDARD_START_DEG, tuple(STANDARD_TARGET)
+    ),
+    Scenario(
+        "base_rotation",
+        "ready pose turned 120 deg about the base axis",
+        READY_DEG,
+        _pose_at((120.0, 0.0, 0.0, 0.0, 90.0, 0.0)),
+        ik_seed_deg=(110.0, 5.0, 5.0, 5.0, 80.0, 5.0),
+    ),
+    Scenario(
+        "wrist_singularity",
+        "to q5 = 5 deg, near the wrist singularity",
+        READY_DEG,
+        _pose_at((25.0, 20.0, -10.0, 0.0, 5.0, 0.0)),
+    ),
+    Scenario(
+        "orientation_change",
+        "same position, rpy (180,0,180) -> (135,30,120) deg",
+        READY_DEG,
+        (0.302, 0.0, 0.558, 135.0 * DEG, 30.0 * DEG, 120.0 * DEG),
+    ),
+    Scenario(
+        "low_reach",
+        "extended and low: (0.45, -0.20, 0.12) m, tool down",
+        READY_DEG,
+        (0.45, -0.20, 0.12, math.pi, 0.0, math.pi),
+        ik_seed_deg=(-20.0, 60.0, -10.0, 0.0, 40.0, -20.0),
+    ),
 )
 SCENARIO_BY_NAME = {s.name: s for s in SCENARIOS}
 
@@ -207,8 +228,11 @@ def check_scenarios(robot: Robot | None = None) -> dict[str, dict]:
             q, ok = robot.inverse_kinematics(s.target, np.radians(s.ik_seed_deg), iterations=500)
             seed = "ik_seed"
         ok = bool(ok and robot.within_limits(q))
-        out[s.name] = {"reachable": ok, "ik_from": seed,
-                       "ik_q_deg": [round(float(v), 3) for v in np.degrees(q)]}
+        out[s.name] = {
+            "reachable": ok,
+            "ik_from": seed,
+            "ik_q_deg": [round(float(v), 3) for v in np.degrees(q)],
+        }
     return out
 
 
@@ -225,17 +249,22 @@ class Variant:
 
     def description(self) -> dict:
         cfg = self.config()
-        return {"controller": self.controller, "nmpc_method": cfg.nmpc_method
-                if self.controller == "nmpc" else None,
-                "qp_solver": None if self.family == "nmpc-ipopt" else cfg.qp_solver,
-                "overrides": dict(self.overrides)}
+        return {
+            "controller": self.controller,
+            "nmpc_method": cfg.nmpc_method if self.controller == "nmpc" else None,
+            "qp_solver": None if self.family == "nmpc-ipopt" else cfg.qp_solver,
+            "overrides": dict(self.overrides),
+        }
 
 
 def _variants() -> tuple[Variant, ...]:
     out = []
-    for family, controller, method in (("lmpc", "lmpc", None), ("ampc", "ampc", None),
-                                       ("nmpc-rti", "nmpc", "rti"),
-                                       ("nmpc-sqp", "nmpc", "sqp")):
+    for family, controller, method in (
+        ("lmpc", "lmpc", None),
+        ("ampc", "ampc", None),
+        ("nmpc-rti", "nmpc", "rti"),
+        ("nmpc-sqp", "nmpc", "sqp"),
+    ):
         for solver in ("daqp", "osqp"):
             kw = {"qp_solver": solver}
             if method:
@@ -263,8 +292,12 @@ def dompc_shaped_overrides() -> dict:
 
 
 #: Our RTI in do-mpc's problem shape (comparison only, see the module docstring).
-RTI_M5 = Variant("nmpc-rti-m5/daqp", "nmpc", "nmpc-rti",
-                 {"qp_solver": "daqp", "nmpc_method": "rti", **dompc_shaped_overrides()})
+RTI_M5 = Variant(
+    "nmpc-rti-m5/daqp",
+    "nmpc",
+    "nmpc-rti",
+    {"qp_solver": "daqp", "nmpc_method": "rti", **dompc_shaped_overrides()},
+)
 
 
 # ---------------------------------------------------------------------------- utilities
@@ -304,8 +337,12 @@ def _stats(x) -> dict:
     x = np.asarray(x, float)
     if len(x) == 0:
         return {"n": 0, "median": None, "p99": None, "max": None}
-    return {"n": len(x), "median": float(np.median(x)), "p99": float(np.percentile(x, 99)),
-            "max": float(np.max(x))}
+    return {
+        "n": len(x),
+        "median": float(np.median(x)),
+        "p99": float(np.percentile(x, 99)),
+        "max": float(np.max(x)),
+    }
 
 
 def _verdict(value, limit) -> str | None:
@@ -331,20 +368,43 @@ def machine_info() -> dict:
     commit = None
     if (ROOT / ".git").exists():  # not a parent directory's repository
         with contextlib.suppress(Exception):
-            commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
-                                    capture_output=True, text=True, timeout=5
-                                    ).stdout.strip() or None
+            commit = (
+                subprocess.run(
+                    ["git", "rev-parse", "--short", "HEAD"],
+                    cwd=ROOT,
+                    capture_output=True,
+                    text=True,
+                    timeout=5,
+                ).stdout.strip()
+                or None
+            )
         with contextlib.suppress(Exception):
-            dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no",
-                                    "--", "core", "urdf"],  # the measured code only
-                                   cwd=ROOT, capture_output=True, text=True, timeout=5).stdout
+            dirty = subprocess.run(
+                [
+                    "git",
+                    "status",
+                    "--porcelain",
+                    "--untracked-files=no",
+                    "--",
+                    "core",
+                    "urdf",
+                ],  # the measured code only
+                cwd=ROOT,
+                capture_output=True,
+                text=True,
+                timeout=5,
+            ).stdout
             if commit and dirty.strip():
                 commit += "+dirty"
     return {
-        "cpu": cpu, "cpus": os.cpu_count(), "platform": platform.platform(),
-        "python": platform.python_version(), "git_commit": commit,
-        "packages": {d: _version(d) for d in ("numpy", "scipy", "casadi", "daqp", "osqp", "pin",
-                                              "do-mpc")},
+        "cpu": cpu,
+        "cpus": os.cpu_count(),
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "git_commit": commit,
+        "packages": {
+            d: _version(d) for d in ("numpy", "scipy", "casadi", "daqp", "osqp", "pin", "do-mpc")
+        },
     }
 
 
@@ -382,8 +442,13 @@ def _run_scenario(sim: Simulation, scenario: Scenario, steps: int, warmup: int) 
     }
 
 
-def run_variant(variant: Variant, scenarios=SCENARIOS, plants=PLANT_KINDS,
-                steps: int = STEPS_FULL, warmup: int = WARMUP_STEPS) -> dict:
+def run_variant(
+    variant: Variant,
+    scenarios=SCENARIOS,
+    plants=PLANT_KINDS,
+    steps: int = STEPS_FULL,
+    warmup: int = WARMUP_STEPS,
+) -> dict:
     """Time one variant on the given scenarios and plants; return its result row."""
     if steps <= warmup:
         raise ValueError("steps must exceed the warm-up")
@@ -393,9 +458,11 @@ def run_variant(variant: Variant, scenarios=SCENARIOS, plants=PLANT_KINDS,
     with quiet_output():
         for plant in plants:
             t0 = time.perf_counter()
-            sim = Simulation(SimulationConfig(controller=variant.controller, plant=plant,
-                                              mpc=variant.config()),
-                             start_q=scenarios[0].start_q(), target=scenarios[0].target)
+            sim = Simulation(
+                SimulationConfig(controller=variant.controller, plant=plant, mpc=variant.config()),
+                start_q=scenarios[0].start_q(),
+                target=scenarios[0].target,
+            )
             build_s[plant] = time.perf_counter() - t0
             for sc in scenarios:
                 runs[(sc.name, plant)] = _run_scenario(sim, sc, steps, warmup)
@@ -414,12 +481,17 @@ def run_variant(variant: Variant, scenarios=SCENARIOS, plants=PLANT_KINDS,
     for sc in scenarios:
         both = cat("solve", lambda key, n=sc.name: key[0] == n)
         per_scenario[sc.name] = {
-            "median_s": float(np.median(both)), "p99_s": float(np.percentile(both, 99)),
-            "plants": {p: {"median_s": float(np.median(runs[(sc.name, p)]["solve"])),
-                           "final_pos_err_mm": runs[(sc.name, p)]["final_pos_err_mm"],
-                           "final_ang_err_deg": runs[(sc.name, p)]["final_ang_err_deg"],
-                           "failed_solves": int(np.sum(~runs[(sc.name, p)]["ok"]))}
-                       for p in plants},
+            "median_s": float(np.median(both)),
+            "p99_s": float(np.percentile(both, 99)),
+            "plants": {
+                p: {
+                    "median_s": float(np.median(runs[(sc.name, p)]["solve"])),
+                    "final_pos_err_mm": runs[(sc.name, p)]["final_pos_err_mm"],
+                    "final_ang_err_deg": runs[(sc.name, p)]["final_ang_err_deg"],
+                    "failed_solves": int(np.sum(~runs[(sc.name, p)]["ok"])),
+                }
+                for p in plants
+            },
         }
     target = TARGET_MEDIAN_S.get(variant.family)
     gn = cat("gn")
@@ -437,8 +509,10 @@ def run_variant(variant: Variant, scenarios=SCENARIOS, plants=PLANT_KINDS,
         "build_s": build_s,
         "target_median_s": target,
         "target_p99_s": TARGET_P99_S,
-        "verdict": {"median": _verdict(step["median"], target),
-                    "p99": _verdict(step["p99"], TARGET_P99_S)},
+        "verdict": {
+            "median": _verdict(step["median"], target),
+            "p99": _verdict(step["p99"], TARGET_P99_S),
+        },
         "per_scenario": per_scenario,
         "memory": None,
     }
@@ -451,8 +525,11 @@ def dompc_available() -> tuple[bool, str]:
             warnings.simplefilter("ignore")
             import do_mpc  # noqa: F401
     except Exception as exc:  # ImportError, or a broken install
-        return False, f"do-mpc is not installed ({type(exc).__name__}: {exc}); " \
-                      "pip install 'mpclab[bench]' (or do-mpc) to compare"
+        return (
+            False,
+            f"do-mpc is not installed ({type(exc).__name__}: {exc}); "
+            "pip install 'mpclab[bench]' (or do-mpc) to compare",
+        )
     return True, _version("do-mpc") or "unknown"
 
 
@@ -507,8 +584,9 @@ def tool_pose(q_sx):
     return tool_pose_expression(default_model(), q_sx)
 
 
-def run_dompc(steps: int = STEPS_FULL, warmup: int = WARMUP_STEPS,
-              scenario: Scenario = SCENARIOS[0]) -> dict:
+def run_dompc(
+    steps: int = STEPS_FULL, warmup: int = WARMUP_STEPS, scenario: Scenario = SCENARIOS[0]
+) -> dict:
     """Closed loop of the do-mpc NMPC on the ideal plant; ``make_step`` timed per step."""
     robot = Robot()
     cfg = MPCConfig()
@@ -547,8 +625,10 @@ def run_dompc(steps: int = STEPS_FULL, warmup: int = WARMUP_STEPS,
         "steps": steps,
         "setup_s": setup_s,
         "step_time_s": _stats(times[warmup:]),
-        "iterations": {"median": float(np.median(iters[warmup:])),
-                       "max": int(np.max(iters[warmup:]))},
+        "iterations": {
+            "median": float(np.median(iters[warmup:])),
+            "max": int(np.max(iters[warmup:])),
+        },
         "nlpsol_wall_median_s": float(np.median(inside[warmup:])),
         "failed_solves": int(np.sum(~ok[warmup:])),
         "final_pos_err_mm": float(np.linalg.norm(err[:3]) * 1e3),
@@ -594,9 +674,13 @@ def _memory_worker(key: str, steps: int, out: Path) -> None:
         variant = VARIANT_BY_KEY[key] if key in VARIANT_BY_KEY else RTI_M5
         sc = SCENARIOS[0]
         with quiet_output():
-            sim = Simulation(SimulationConfig(controller=variant.controller, plant="ideal",
-                                              mpc=variant.config()),
-                             start_q=sc.start_q(), target=sc.target)
+            sim = Simulation(
+                SimulationConfig(
+                    controller=variant.controller, plant="ideal", mpc=variant.config()
+                ),
+                start_q=sc.start_q(),
+                target=sc.target,
+            )
             for _ in range(steps):
                 sim.step()
     hwm = _proc_status_kb("VmHWM") if reset else None
@@ -604,30 +688,50 @@ def _memory_worker(key: str, steps: int, out: Path) -> None:
     # worker started by a large bench process ru_maxrss reports the parent's peak.
     maxrss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     peak = hwm if hwm is not None else maxrss
-    out.write_text(json.dumps({
-        "peak_rss_mb": peak / 1024.0,
-        "growth_mb": None if (before is None or hwm is None) else max(hwm - before, 0) / 1024.0,
-        "steps": steps,
-        "method": ("VmHWM after resetting it (/proc/self/clear_refs) just before the build; "
-                   "growth = that peak - VmRSS before the build" if hwm is not None else
-                   "ru_maxrss of the worker process (peak-RSS reset unavailable)"),
-    }))
+    out.write_text(
+        json.dumps(
+            {
+                "peak_rss_mb": peak / 1024.0,
+                "growth_mb": None
+                if (before is None or hwm is None)
+                else max(hwm - before, 0) / 1024.0,
+                "steps": steps,
+                "method": (
+                    "VmHWM after resetting it (/proc/self/clear_refs) just before the build; "
+                    "growth = that peak - VmRSS before the build"
+                    if hwm is not None
+                    else "ru_maxrss of the worker process (peak-RSS reset unavailable)"
+                ),
+            }
+        )
+    )
 
 
 def measure_memory(keys, steps: int, jobs: int = 2) -> dict[str, dict]:
     """Peak RSS of each key (a variant key or "dompc") in its own worker process."""
     env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"]
-                                     if env.get("PYTHONPATH") else "")
+    env["PYTHONPATH"] = str(ROOT) + (
+        os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else ""
+    )
 
     def one(key):
         with tempfile.TemporaryDirectory() as tmp:
             out = Path(tmp) / "mem.json"
-            cmd = [sys.executable, "-m", "mpclab.core.bench", "--memory-worker", key,
-                   "--steps", str(steps), "--out", str(out)]
+            cmd = [
+                sys.executable,
+                "-m",
+                "mpclab.core.bench",
+                "--memory-worker",
+                key,
+                "--steps",
+                str(steps),
+                "--out",
+                str(out),
+            ]
             try:
-                proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True,
-                                      timeout=300)
+                proc = subprocess.run(
+                    cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300
+                )
             except subprocess.TimeoutExpired:
                 return key, {"error": "timeout"}
             if proc.returncode != 0 or not out.exists():
@@ -651,16 +755,17 @@ def protocol(quick: bool) -> dict:
         "sample_time_s": MPCConfig().sample_time_s,
         "memory_steps": MEMORY_STEPS_QUICK if quick else MEMORY_STEPS_FULL,
         "step_time": "StepRecord.solve_time_s (perf_counter over controller.step: "
-                     "linearisation + QP/NLP build + solve), pooled over runs",
+        "linearisation + QP/NLP build + solve), pooled over runs",
         "real_time_factor": "simulated s / wall s of Simulation.step over the kept steps",
         "memory": "peak RSS (VmHWM, reset just before the build) of a fresh worker process "
-                  "that builds and runs the variant (standard scenario, ideal plant); "
-                  "growth = peak - VmRSS before the build",
+        "that builds and runs the variant (standard scenario, ideal plant); "
+        "growth = peak - VmRSS before the build",
     }
 
 
-def run_bench(quick: bool = False, dompc: bool = True, memory: bool = True, keys=None,
-              log=None) -> dict:
+def run_bench(
+    quick: bool = False, dompc: bool = True, memory: bool = True, keys=None, log=None
+) -> dict:
     """Run the bench and return its JSON-able result (see the module docstring)."""
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     wall0 = time.perf_counter()
@@ -678,18 +783,23 @@ def run_bench(quick: bool = False, dompc: bool = True, memory: bool = True, keys
         "results": {},
         "errors": {},
         "dompc": None,
-        "targets": {"median_s": TARGET_MEDIAN_S, "p99_s": TARGET_P99_S,
-                    "dompc_ratio_min": TARGET_DOMPC_RATIO},
+        "targets": {
+            "median_s": TARGET_MEDIAN_S,
+            "p99_s": TARGET_P99_S,
+            "dompc_ratio_min": TARGET_DOMPC_RATIO,
+        },
     }
     reach = check_scenarios()
     for sc in SCENARIOS:
         out["scenarios"][sc.name] = {
-            "description": sc.description, "start_deg": list(sc.start_deg),
-            "target": [float(v) for v in sc.target], "used": sc in scenarios, **reach[sc.name],
+            "description": sc.description,
+            "start_deg": list(sc.start_deg),
+            "target": [float(v) for v in sc.target],
+            "used": sc in scenarios,
+            **reach[sc.name],
         }
     for v in variants:
-        steps = proto["steps_per_run_ipopt"] if v.family == "nmpc-ipopt" else \
-            proto["steps_per_run"]
+        steps = proto["steps_per_run_ipopt"] if v.family == "nmpc-ipopt" else proto["steps_per_run"]
         t0 = time.perf_counter()
         try:
             out["results"][v.key] = run_variant(v, scenarios, PLANT_KINDS, steps, WARMUP_STEPS)
@@ -753,8 +863,9 @@ def _dompc_section(out: dict, proto: dict, log) -> dict:
     main_ratio = d["ratio"].get("nmpc-rti/daqp")
     d["ratio_vs_rti"] = main_ratio
     d["target_ratio_min"] = TARGET_DOMPC_RATIO
-    d["verdict"] = None if main_ratio is None else (
-        "PASS" if main_ratio >= TARGET_DOMPC_RATIO else "MISS")
+    d["verdict"] = (
+        None if main_ratio is None else ("PASS" if main_ratio >= TARGET_DOMPC_RATIO else "MISS")
+    )
     d["problem"] = (
         "state q (6), input u = joint speeds (6), q+ = q + T u (discrete), T 0.01 s, "
         "horizon 5 (all 5 moves free), y = tool_pose_expression(default_model(), q), "
@@ -808,21 +919,34 @@ def format_table(res: dict) -> str:
         f"{p['steps_per_run']} steps per run (IPOPT {p['steps_per_run_ipopt']}), "
         f"T = {p['sample_time_s'] * 1e3:g} ms"
     )
-    lines.append(f"warm-up excluded: the first {p['warmup_steps_dropped']} steps of every run "
-                 "are dropped from every figure below")
-    lines.append("step = StepRecord.solve_time_s (linearisation + QP/NLP build + solve), "
-                 "pooled over all runs of the variant")
+    lines.append(
+        f"warm-up excluded: the first {p['warmup_steps_dropped']} steps of every run "
+        "are dropped from every figure below"
+    )
+    lines.append(
+        "step = StepRecord.solve_time_s (linearisation + QP/NLP build + solve), "
+        "pooled over all runs of the variant"
+    )
     m = res["machine"]
-    lines.append(f"machine: {m['cpu']} x{m['cpus']}, Python {m['python']}, commit "
-                 f"{m['git_commit']}; load average before {res.get('loadavg_before')} after "
-                 f"{res.get('loadavg_after')}")
-    lines.append("scenarios: " + "; ".join(
-        f"{n} ({'reachable' if s['reachable'] else 'NOT REACHABLE'})"
-        for n, s in res["scenarios"].items() if s["used"]))
+    lines.append(
+        f"machine: {m['cpu']} x{m['cpus']}, Python {m['python']}, commit "
+        f"{m['git_commit']}; load average before {res.get('loadavg_before')} after "
+        f"{res.get('loadavg_after')}"
+    )
+    lines.append(
+        "scenarios: "
+        + "; ".join(
+            f"{n} ({'reachable' if s['reachable'] else 'NOT REACHABLE'})"
+            for n, s in res["scenarios"].items()
+            if s["used"]
+        )
+    )
     lines.append("")
-    head = (f"{'variant':<16}{'median':>10}{'p99':>10}{'max':>10}  {'median target':<15}"
-            f"{'p99<1ms':<8}{'iter med/max':>13}{'RTF dyn':>9}{'RTF ideal':>10}{'fail':>6}"
-            f"  peak RSS MB (+ctrl)")
+    head = (
+        f"{'variant':<16}{'median':>10}{'p99':>10}{'max':>10}  {'median target':<15}"
+        f"{'p99<1ms':<8}{'iter med/max':>13}{'RTF dyn':>9}{'RTF ideal':>10}{'fail':>6}"
+        f"  peak RSS MB (+ctrl)"
+    )
     lines.append(head)
     lines.append("-" * len(head))
     for key, r in res["results"].items():
@@ -839,11 +963,15 @@ def format_table(res: dict) -> str:
         )
     for key, e in res.get("errors", {}).items():
         lines.append(f"{key:<16} ERROR: {e}")
-    lines.append("iter: QP iterations per step (nmpc-sqp: summed over its Gauss-Newton QPs; "
-                 "nmpc-ipopt: IPOPT iterations)")
-    lines.append("RTF: simulated s / wall s of the whole closed loop (controller + plant); "
-                 "peak RSS: of a fresh worker process (VmHWM), (+ctrl) = growth from building and "
-                 "running the variant")
+    lines.append(
+        "iter: QP iterations per step (nmpc-sqp: summed over its Gauss-Newton QPs; "
+        "nmpc-ipopt: IPOPT iterations)"
+    )
+    lines.append(
+        "RTF: simulated s / wall s of the whole closed loop (controller + plant); "
+        "peak RSS: of a fresh worker process (VmHWM), (+ctrl) = growth from building and "
+        "running the variant"
+    )
     if len(p["scenarios"]) > 1 and res["results"]:
         lines.append("")
         names = p["scenarios"]
@@ -851,8 +979,10 @@ def format_table(res: dict) -> str:
         lines.append("median step per scenario (both plants):")
         lines.append(f"{'variant':<16}" + "".join(f"{n:>{w}}" for n in names))
         for key, r in res["results"].items():
-            lines.append(f"{key:<16}" + "".join(
-                f"{_t(r['per_scenario'][n]['median_s']):>{w}}" for n in names))
+            lines.append(
+                f"{key:<16}"
+                + "".join(f"{_t(r['per_scenario'][n]['median_s']):>{w}}" for n in names)
+            )
     lines.append("")
     lines.extend(_dompc_lines(res.get("dompc")))
     lines.append(f"bench wall time {res.get('wall_time_s', 0):.1f} s")
@@ -888,15 +1018,21 @@ def _dompc_lines(d) -> list[str]:
             tail = f"   target >= {TARGET_DOMPC_RATIO:g}x {d['verdict']}"
         elif key == RTI_M5.key:
             tail = "   (ours in do-mpc's shape: 5 free moves" + (
-                ", rpy errors)" if "orientation_error" in RTI_M5.overrides else ")")
+                ", rpy errors)" if "orientation_error" in RTI_M5.overrides else ")"
+            )
         elif key == "nmpc-ipopt":
             tail = "   (ours through IPOPT; our NLP also has rate and output bounds)"
-        out.append(f"  ratio do-mpc / {key:<16} = {ratio:8.1f}x  (ours {_t(med)} on the same "
-                   f"loop){tail}")
-    out.append("  differences: do-mpc's 5 moves are all free (ours: m = 3, blocked); its NLP "
-               "has MV bounds only (ours adds")
-    out.append("  MV-rate bounds and soft output bounds); its angle errors are wrapped rpy; "
-               "IPOPT at do-mpc's defaults (core/bench.py docstring)")
+        out.append(
+            f"  ratio do-mpc / {key:<16} = {ratio:8.1f}x  (ours {_t(med)} on the same loop){tail}"
+        )
+    out.append(
+        "  differences: do-mpc's 5 moves are all free (ours: m = 3, blocked); its NLP "
+        "has MV bounds only (ours adds"
+    )
+    out.append(
+        "  MV-rate bounds and soft output bounds); its angle errors are wrapped rpy; "
+        "IPOPT at do-mpc's defaults (core/bench.py docstring)"
+    )
     return out
 
 
@@ -912,9 +1048,9 @@ def record_baseline(path: Path = BASELINE_PATH, repeats: int = 3) -> dict:
     medians = {k: float(np.median([r[k] for r in rounds if k in r])) for k in rounds[0]}
     data = {
         "note": "Machine-specific: median step times [s] of `mpclab bench --quick` on the "
-                "machine below. tests/test_bench.py fails when a variant's median exceeds "
-                f"{REGRESSION_FACTOR:g}x its value here. Re-record after a deliberate change or "
-                "on another machine.",
+        "machine below. tests/test_bench.py fails when a variant's median exceeds "
+        f"{REGRESSION_FACTOR:g}x its value here. Re-record after a deliberate change or "
+        "on another machine.",
         "how_to_re_record": ".venv/bin/python -m core.bench --record-baseline",
         "recorded_at": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "machine": machine_info(),
@@ -933,8 +1069,9 @@ def load_baseline(path: Path = BASELINE_PATH) -> dict:
     return json.loads(Path(path).read_text())
 
 
-def regressions(medians: dict[str, float], baseline: dict,
-                factor: float = REGRESSION_FACTOR) -> dict[str, tuple[float, float]]:
+def regressions(
+    medians: dict[str, float], baseline: dict, factor: float = REGRESSION_FACTOR
+) -> dict[str, tuple[float, float]]:
     """Variants whose median exceeds ``factor`` x baseline: key -> (measured, baseline)."""
     out = {}
     for key, base in baseline["median_step_s"].items():
@@ -970,8 +1107,14 @@ def _cli(argv=None) -> int:
     ap.add_argument("--json", type=Path, help="write the results as JSON here")
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--no-dompc", action="store_true")
-    ap.add_argument("--record-baseline", nargs="?", const=BASELINE_PATH, type=Path,
-                    metavar="FILE", help=f"record the quick medians (default {BASELINE_PATH})")
+    ap.add_argument(
+        "--record-baseline",
+        nargs="?",
+        const=BASELINE_PATH,
+        type=Path,
+        metavar="FILE",
+        help=f"record the quick medians (default {BASELINE_PATH})",
+    )
     ap.add_argument("--memory-worker", metavar="KEY", help=argparse.SUPPRESS)
     ap.add_argument("--steps", type=int, default=MEMORY_STEPS_QUICK, help=argparse.SUPPRESS)
     ap.add_argument("--out", type=Path, help=argparse.SUPPRESS)

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import casadi as ca
 import numpy as np
-
 from mpclab.core.kinematics_casadi import _rot
 from mpclab.core.native import cholesky_solve, compiled_cached
 from mpclab.core.robot import RobotModel
@@ -26,13 +25,25 @@ from mpclab.core.robot import RobotModel
 _AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
 
 # state layout of the plant period: q, qd, integral, tau (of the last step), prev_error
-STATE_SLICES = {"q": slice(0, 6), "qd": slice(6, 12), "integral": slice(12, 18),
-                "tau": slice(18, 24), "prev_error": slice(24, 30)}
+STATE_SLICES = {
+    "q": slice(0, 6),
+    "qd": slice(6, 12),
+    "integral": slice(12, 18),
+    "tau": slice(18, 24),
+    "prev_error": slice(24, 30),
+}
 N_STATE = 30
 # params: kp, ki, kd, tau_max, lower, upper (6 each), use_kd, dt
-PLANT_PARAM_SLICES = {"kp": slice(0, 6), "ki": slice(6, 12), "kd": slice(12, 18),
-                      "tau_max": slice(18, 24), "lower": slice(24, 30), "upper": slice(30, 36),
-                      "use_kd": slice(36, 37), "dt": slice(37, 38)}
+PLANT_PARAM_SLICES = {
+    "kp": slice(0, 6),
+    "ki": slice(6, 12),
+    "kd": slice(12, 18),
+    "tau_max": slice(18, 24),
+    "lower": slice(24, 30),
+    "upper": slice(30, 36),
+    "use_kd": slice(36, 37),
+    "dt": slice(37, 38),
+}
 N_PLANT_PARAMS = 38
 
 
@@ -43,8 +54,16 @@ def _links(model: RobotModel):
     out = []
     for j, (rotation, translation, axis) in enumerate(model.chain[:-1], start=1):
         inertia = pin_model.inertias[j]
-        out.append((np.asarray(rotation), np.asarray(translation), axis, float(inertia.mass),
-                    np.asarray(inertia.lever), np.asarray(inertia.inertia)))
+        out.append(
+            (
+                np.asarray(rotation),
+                np.asarray(translation),
+                axis,
+                float(inertia.mass),
+                np.asarray(inertia.lever),
+                np.asarray(inertia.inertia),
+            )
+        )
     return out
 
 
@@ -90,8 +109,9 @@ def mass_matrix_expression(model: RobotModel, q):
     """Joint-space mass matrix M(q) (6, 6) [kg m^2], column j = RNEA(q, 0, e_j) without
     gravity."""
     zero = ca.SX.zeros(6)
-    cols = [rnea_expression(model, q, zero, ca.DM(np.eye(6)[:, j]), gravity=False)
-            for j in range(6)]
+    cols = [
+        rnea_expression(model, q, zero, ca.DM(np.eye(6)[:, j]), gravity=False) for j in range(6)
+    ]
     M = ca.horzcat(*cols)
     return (M + M.T) / 2
 
@@ -117,7 +137,8 @@ def plant_step_expression(model: RobotModel, x, u_ref, prm):
     saturated = ca.fabs(tau_raw) > tau_max
     hold = ca.logic_or(
         ca.logic_and(saturated, ca.sign(error) == ca.sign(tau_raw)),
-        ca.logic_or(ca.logic_and(q <= lo, error < 0), ca.logic_and(q >= hi, error > 0)))
+        ca.logic_or(ca.logic_and(q <= lo, error < 0), ca.logic_and(q >= hi, error > 0)),
+    )
     integral_new = ca.if_else(hold, integral, integral + error * dt)
     qdd = forward_dynamics_expression(model, q, qd, tau)
     qd_new = qd + dt * qdd
@@ -146,12 +167,18 @@ def plant_period_function(model: RobotModel, steps: int) -> ca.Function:
     for _ in range(steps):
         state, h = step(state, u_ref, prm)
         hits = hits + h
-    return ca.Function(f"mpclab_plant_{steps}", [x, u_ref, prm], [state, hits],
-                       ["x", "u_ref", "params"], ["x_next", "hits"])
+    return ca.Function(
+        f"mpclab_plant_{steps}",
+        [x, u_ref, prm],
+        [state, hits],
+        ["x", "u_ref", "params"],
+        ["x_next", "hits"],
+    )
 
 
 def plant_function(model: RobotModel, steps: int) -> ca.Function:
     """The plant period function for ``steps`` steps, compiled and cached (the virtual
     machine's while a background compile runs; later calls get the compiled one)."""
-    return compiled_cached(("plant", id(model), int(steps)),
-                           lambda: plant_period_function(model, steps))
+    return compiled_cached(
+        ("plant", id(model), int(steps)), lambda: plant_period_function(model, steps)
+    )

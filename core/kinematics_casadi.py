@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import casadi as ca
 import numpy as np
-
 from mpclab.core.robot import RobotModel
 
 
@@ -67,13 +66,10 @@ def kinematics_expression(model: RobotModel, q: ca.SX, damping: float | ca.SX = 
     Jw = ca.horzcat(*cols)
     pitch, yaw = rpy[1], rpy[2]
     cp, sp, cy, sy = ca.cos(pitch), ca.sin(pitch), ca.cos(yaw), ca.sin(yaw)
-    E = ca.vertcat(
-        ca.horzcat(cy * cp, -sy, 0), ca.horzcat(sy * cp, cy, 0), ca.horzcat(-sp, 0, 1)
-    )
+    E = ca.vertcat(ca.horzcat(cy * cp, -sy, 0), ca.horzcat(sy * cp, cy, 0), ca.horzcat(-sp, 0, 1))
     lam2 = damping**2 * ca.fmax(0, 1 - ca.fabs(cp) / 1e-2) + 1e-12
     E_pinv = ca.inv(E.T @ E + lam2 * ca.SX.eye(3)) @ E.T
-    return {"p": p, "R": R, "rpy": rpy, "Jg": ca.vertcat(Jp, Jw),
-            "Ja": ca.vertcat(Jp, E_pinv @ Jw)}
+    return {"p": p, "R": R, "rpy": rpy, "Jg": ca.vertcat(Jp, Jw), "Ja": ca.vertcat(Jp, E_pinv @ Jw)}
 
 
 def analytic_jacobian_expression(model: RobotModel, q: ca.SX, damping: float | ca.SX = 1e-3):
@@ -112,8 +108,9 @@ def log3_expression(R) -> ca.SX:
     theta_w = ca.acos(ca.fmax(c_safe, -1 + 1e-12))
     M = ((R + R.T) / 2 - c_safe * ca.SX.eye(3)) / (1 - c_safe)
     d0, d1, d2 = M[0, 0], M[1, 1], M[2, 2]
-    col = ca.if_else(ca.logic_and(d0 >= d1, d0 >= d2), M[:, 0],
-                     ca.if_else(d1 >= d2, M[:, 1], M[:, 2]))
+    col = ca.if_else(
+        ca.logic_and(d0 >= d1, d0 >= d2), M[:, 0], ca.if_else(d1 >= d2, M[:, 1], M[:, 2])
+    )
     axis = col / ca.sqrt(ca.fmax(ca.sumsqr(col), 1e-24))
     axis = ca.if_else(ca.dot(axis, w) < 0, -axis, axis)
     return ca.if_else(wide, theta_w * axis, ca.if_else(tiny, small_branch, regular))
@@ -123,8 +120,9 @@ def exp3_expression(w) -> ca.SX:
     """Rodrigues: the rotation matrix of the rotation vector w (3,)."""
     theta2 = ca.sumsqr(w)
     theta = ca.sqrt(theta2 + 1e-30)
-    K = ca.vertcat(ca.horzcat(0, -w[2], w[1]), ca.horzcat(w[2], 0, -w[0]),
-                   ca.horzcat(-w[1], w[0], 0))
+    K = ca.vertcat(
+        ca.horzcat(0, -w[2], w[1]), ca.horzcat(w[2], 0, -w[0]), ca.horzcat(-w[1], w[0], 0)
+    )
     small = theta2 < 1e-10
     a = ca.if_else(small, 1 - theta2 / 6, ca.sin(theta) / theta)
     b = ca.if_else(small, 0.5 - theta2 / 24, (1 - ca.cos(theta)) / theta2)
@@ -160,13 +158,13 @@ def prediction_function(
         ys.append(tool_pose_expression(model, q))
     Y = ca.horzcat(*ys)
     S = ca.jacobian(ca.vec(Y), ca.vec(U))
-    return ca.Function(
-        "prediction", [q0, U], [Y, S, ca.horzcat(*qs)], ["q0", "U"], ["Y", "S", "Q"]
-    )
+    return ca.Function("prediction", [q0, U], [Y, S, ca.horzcat(*qs)], ["q0", "U"], ["Y", "S", "Q"])
 
 
 def evaluate(function: ca.Function, *args) -> list[np.ndarray]:
     """Call a CasADi function on numpy inputs and return numpy outputs."""
-    return [np.asarray(out) for out in function(*args)] if function.n_out() > 1 else [
-        np.asarray(function(*args))
-    ]
+    return (
+        [np.asarray(out) for out in function(*args)]
+        if function.n_out() > 1
+        else [np.asarray(function(*args))]
+    )

@@ -17,7 +17,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-
 from mpclab.core.controllers import MPCConfig
 from mpclab.core.report import make_run_record
 from mpclab.core.robot import Robot
@@ -75,14 +74,26 @@ class Lesson:
 
     def to_dict(self) -> dict:
         return {
-            "id": self.id, "title": self.title, "text": self.text, "question": self.question,
-            "answer": self.answer, "controller": self.controller, "plant": self.plant,
-            "mpc": self.mpc, "start_deg": list(self.start_deg),
+            "id": self.id,
+            "title": self.title,
+            "text": self.text,
+            "question": self.question,
+            "answer": self.answer,
+            "controller": self.controller,
+            "plant": self.plant,
+            "mpc": self.mpc,
+            "start_deg": list(self.start_deg),
             "targets": [{"t_s": t, "pose_m_deg": list(p)} for t, p in self.targets],
             "duration_s": self.duration_s,
-            "variants": [{"label": v.label, "controller": v.controller, "mpc": v.mpc,
-                          "start_deg": list(v.start_deg) if v.start_deg else None}
-                         for v in self.variants],
+            "variants": [
+                {
+                    "label": v.label,
+                    "controller": v.controller,
+                    "mpc": v.mpc,
+                    "start_deg": list(v.start_deg) if v.start_deg else None,
+                }
+                for v in self.variants
+            ],
         }
 
 
@@ -122,9 +133,14 @@ def _path_length(rec):
 
 def _ready_pose_plus(dx, dy, dz, droll=0.0, dpitch=0.0, dyaw=0.0):
     y0 = Robot().pose(np.radians(STANDARD_START_DEG))
-    return (round(y0[0] + dx, 4), round(y0[1] + dy, 4), round(y0[2] + dz, 4),
-            round(math.degrees(y0[3]) + droll, 3), round(math.degrees(y0[4]) + dpitch, 3),
-            round(math.degrees(y0[5]) + dyaw, 3))
+    return (
+        round(y0[0] + dx, 4),
+        round(y0[1] + dy, 4),
+        round(y0[2] + dz, 4),
+        round(math.degrees(y0[3]) + droll, 3),
+        round(math.degrees(y0[4]) + dpitch, 3),
+        round(math.degrees(y0[5]) + dyaw, 3),
+    )
 
 
 def _pose_at(q_deg):
@@ -142,9 +158,11 @@ def _check_horizon(r):
 def _check_linearisation(r):
     lmpc, ampc = r["LMPC"], r["AMPC"]
     ok = _final_mm(lmpc) > 10 * max(_final_mm(ampc), 1.0) and _final_mm(ampc) < 1.0
-    return ok, (f"final position error: LMPC {_final_mm(lmpc):.1f} mm, AMPC "
-                f"{_final_mm(ampc):.3f} mm; path length LMPC {_path_length(lmpc):.2f} m, "
-                f"AMPC {_path_length(ampc):.2f} m")
+    return ok, (
+        f"final position error: LMPC {_final_mm(lmpc):.1f} mm, AMPC "
+        f"{_final_mm(ampc):.3f} mm; path length LMPC {_path_length(lmpc):.2f} m, "
+        f"AMPC {_path_length(ampc):.2f} m"
+    )
 
 
 def _total_variation(rec):
@@ -159,10 +177,12 @@ def _check_move_suppression(r):
         and _total_variation(hi) < 0.9 * _total_variation(lo)
         and _overshoot(hi, "y") > _overshoot(lo, "y") + 5.0
     )
-    return ok, (f"samples at the rate bound {lo['metrics']['rate_at_bound_steps']} -> "
-                f"{hi['metrics']['rate_at_bound_steps']}; total command change "
-                f"{_total_variation(lo):.0f} -> {_total_variation(hi):.0f} deg/s; overshoot in y "
-                f"{_overshoot(lo, 'y'):.1f} -> {_overshoot(hi, 'y'):.1f} %")
+    return ok, (
+        f"samples at the rate bound {lo['metrics']['rate_at_bound_steps']} -> "
+        f"{hi['metrics']['rate_at_bound_steps']}; total command change "
+        f"{_total_variation(lo):.0f} -> {_total_variation(hi):.0f} deg/s; overshoot in y "
+        f"{_overshoot(lo, 'y'):.1f} -> {_overshoot(hi, 'y'):.1f} %"
+    )
 
 
 def _check_soft_bound(r):
@@ -171,8 +191,11 @@ def _check_soft_bound(r):
 
     paper, strict = violation(r["ECR = 500"]), violation(r["ECR = 1e5"])
     ok = paper > 0.05 and strict < 0.5 * paper
-    return ok, f"y beyond its 0.10 m bound by {paper * 1000:.0f} mm (ECR 500), " \
-               f"{strict * 1000:.0f} mm (ECR 1e5)"
+    return (
+        ok,
+        f"y beyond its 0.10 m bound by {paper * 1000:.0f} mm (ECR 500), "
+        f"{strict * 1000:.0f} mm (ECR 1e5)",
+    )
 
 
 def _check_singular_wrist(r):
@@ -191,8 +214,10 @@ def _check_nonlinearity(r):
     ok = _final_mm(ampc) < 1.0 and _final_mm(nmpc) < 1.0 and rmse(nmpc) <= rmse(ampc) * 1.05
     st_a = ampc["metrics"]["solve_time"]["median_s"] * 1e6
     st_n = nmpc["metrics"]["solve_time"]["median_s"] * 1e6
-    return ok, (f"position RMSE AMPC {rmse(ampc) * 1000:.1f} mm, NMPC {rmse(nmpc) * 1000:.1f} mm;"
-                f" median step AMPC {st_a:.0f} us, NMPC {st_n:.0f} us")
+    return ok, (
+        f"position RMSE AMPC {rmse(ampc) * 1000:.1f} mm, NMPC {rmse(nmpc) * 1000:.1f} mm;"
+        f" median step AMPC {st_a:.0f} us, NMPC {st_n:.0f} us"
+    )
 
 
 @functools.cache
@@ -202,111 +227,145 @@ def lessons() -> tuple[Lesson, ...]:
         Lesson(
             id="horizon",
             title="What the horizon sees",
-            text=("The MPC plans only p samples ahead. Here the joints may change speed by at "
-                  "most 2 deg/s per sample, so braking takes many samples. With p = 5 (50 ms) the "
-                  "controller does not see that it must start braking before it arrives. Move the "
-                  "target 0.2 m sideways and watch y; then set the prediction horizon to 30."),
+            text=(
+                "The MPC plans only p samples ahead. Here the joints may change speed by at "
+                "most 2 deg/s per sample, so braking takes many samples. With p = 5 (50 ms) the "
+                "controller does not see that it must start braking before it arrives. Move the "
+                "target 0.2 m sideways and watch y; then set the prediction horizon to 30."
+            ),
             question="Why does the short horizon overshoot, and what does the longer one cost?",
-            controller="ampc", plant="ideal",
+            controller="ampc",
+            plant="ideal",
             mpc={"mv_rate_max": (2.0 * DEG,) * 6},
             start_deg=STANDARD_START_DEG,
             targets=((0.0, _ready_pose_plus(0.0, 0.2, 0.0)),),
             duration_s=4.0,
             variants=(Variant("p = 5"), Variant("p = 30", mpc={"prediction_horizon": 30})),
-            answer=("With p = 5 the plan ends before the arm arrives, so braking starts too late "
-                    "for the rate bound: y overshoots. With p = 30 the plan sees the arrival and "
-                    "brakes in time; each step solves a bigger prediction, so it costs more time."),
+            answer=(
+                "With p = 5 the plan ends before the arm arrives, so braking starts too late "
+                "for the rate bound: y overshoots. With p = 30 the plan sees the arrival and "
+                "brakes in time; each step solves a bigger prediction, so it costs more time."
+            ),
             _check=_check_horizon,
         ),
         Lesson(
             id="linearisation",
             title="Linearisation error",
-            text=("The Linear MPC keeps the Jacobian of its start pose. Turn the base by 90 deg: "
-                  "the directions the model believes in are now wrong by 90 deg. Run it with LMPC, "
-                  "then with AMPC, which re-linearises at every sample."),
+            text=(
+                "The Linear MPC keeps the Jacobian of its start pose. Turn the base by 90 deg: "
+                "the directions the model believes in are now wrong by 90 deg. Run it with LMPC, "
+                "then with AMPC, which re-linearises at every sample."
+            ),
             question="Where does the LMPC's model stop being true, and what does the arm do then?",
-            controller="lmpc", plant="dynamic", mpc={},
+            controller="lmpc",
+            plant="dynamic",
+            mpc={},
             start_deg=STANDARD_START_DEG,
             targets=((0.0, _pose_at((90, 0, 0, 0, 90, 0))),),
             duration_s=6.0,
             variants=(Variant("LMPC", controller="lmpc"), Variant("AMPC", controller="ampc")),
-            answer=("Near its start the LMPC is as good as the AMPC; as the base turns, its fixed "
-                    "model pushes in the wrong directions, the path bends away and the arm ends far "
-                    "from the target. The AMPC's model is right at every sample."),
+            answer=(
+                "Near its start the LMPC is as good as the AMPC; as the base turns, its fixed "
+                "model pushes in the wrong directions, the path bends away and the arm ends far "
+                "from the target. The AMPC's model is right at every sample."
+            ),
             _check=_check_linearisation,
         ),
         Lesson(
             id="move-suppression",
             title="Move suppression",
-            text=("The MV-rate weight w_du penalises changes of the joint-speed command. Raise it "
-                  "from the paper's 0.044 to 20 and watch the joint-speed plot and y."),
+            text=(
+                "The MV-rate weight w_du penalises changes of the joint-speed command. Raise it "
+                "from the paper's 0.044 to 20 and watch the joint-speed plot and y."
+            ),
             question="What do you gain and what do you lose with a large MV-rate weight?",
-            controller="ampc", plant="dynamic", mpc={},
+            controller="ampc",
+            plant="dynamic",
+            mpc={},
             start_deg=STANDARD_START_DEG,
             targets=((0.0, _ready_pose_plus(0.0, 0.2, 0.0)),),
             duration_s=4.0,
-            variants=(Variant("w_du = 0.044"),
-                      Variant("w_du = 20", mpc={"mv_rate_weights": (20.0,) * 6})),
-            answer=("The commands change more gently: they no longer run into the rate bound and "
-                    "change less in total, kinder to the motors and to a person nearby. But the "
-                    "controller now hesitates to change its command, also when it should brake: the "
-                    "arm overshoots and takes longer to settle."),
+            variants=(
+                Variant("w_du = 0.044"),
+                Variant("w_du = 20", mpc={"mv_rate_weights": (20.0,) * 6}),
+            ),
+            answer=(
+                "The commands change more gently: they no longer run into the rate bound and "
+                "change less in total, kinder to the motors and to a person nearby. But the "
+                "controller now hesitates to change its command, also when it should brake: the "
+                "arm overshoots and takes longer to settle."
+            ),
             _check=_check_move_suppression,
         ),
         Lesson(
             id="soft-constraints",
             title="Soft constraints and the ECR",
-            text=("Here y must stay below 0.10 m, but the target asks for 0.20 m. The bound is "
-                  "soft: it may be violated at a price, the slack weight (ECR). Compare the paper's "
-                  "ECR of 500 with 1e5."),
+            text=(
+                "Here y must stay below 0.10 m, but the target asks for 0.20 m. The bound is "
+                "soft: it may be violated at a price, the slack weight (ECR). Compare the paper's "
+                "ECR of 500 with 1e5."
+            ),
             question="Why does the paper's ECR hardly hold the bound?",
-            controller="ampc", plant="dynamic",
+            controller="ampc",
+            plant="dynamic",
             mpc={"output_max": (0.58, 0.10, 0.85, math.pi, math.pi, math.pi)},
             start_deg=STANDARD_START_DEG,
             targets=((0.0, (0.40, 0.20, 0.40, 180.0, 0.0, 150.0)),),
             duration_s=6.0,
             variants=(Variant("ECR = 500"), Variant("ECR = 1e5", mpc={"ecr": 1e5})),
-            answer=("Tracking costs (90 x error)^2 per output and sample, so 0.1 m of error weighs "
-                    "81 per sample, while 0.1 m of slack costs only 500 x 0.01 = 5: the controller "
-                    "buys the violation. A large ECR makes the slack expensive and the bound holds "
-                    "better; a hard bound would be ECR = infinity."),
+            answer=(
+                "Tracking costs (90 x error)^2 per output and sample, so 0.1 m of error weighs "
+                "81 per sample, while 0.1 m of slack costs only 500 x 0.01 = 5: the controller "
+                "buys the violation. A large ECR makes the slack expensive and the bound holds "
+                "better; a hard bound would be ECR = infinity."
+            ),
             _check=_check_soft_bound,
         ),
         Lesson(
             id="singular-wrist",
             title="A singular wrist",
-            text=("The arm starts with joint 5 at 0.5 deg: axes 4 and 6 almost line up and the "
-                  "Jacobian loses a direction (watch its condition number). Move the target "
-                  "sideways with LMPC, whose model stays the singular one, then with AMPC."),
+            text=(
+                "The arm starts with joint 5 at 0.5 deg: axes 4 and 6 almost line up and the "
+                "Jacobian loses a direction (watch its condition number). Move the target "
+                "sideways with LMPC, whose model stays the singular one, then with AMPC."
+            ),
             question="Why can the LMPC not reach this target, while the AMPC can?",
-            controller="lmpc", plant="dynamic", mpc={},
+            controller="lmpc",
+            plant="dynamic",
+            mpc={},
             start_deg=(0.0, 10.0, 20.0, 0.0, 0.5, 0.0),
             targets=((0.0, _pose_at((10, 20, 10, 10, 40, -10))),),
             duration_s=5.0,
             variants=(Variant("LMPC", controller="lmpc"), Variant("AMPC", controller="ampc")),
-            answer=("At the singular start one direction of motion is missing from the Jacobian; "
-                    "the LMPC keeps that model and never finds the missing direction. The AMPC's "
-                    "model changes as the wrist leaves the singularity."),
+            answer=(
+                "At the singular start one direction of motion is missing from the Jacobian; "
+                "the LMPC keeps that model and never finds the missing direction. The AMPC's "
+                "model changes as the wrist leaves the singularity."
+            ),
             _check=_check_singular_wrist,
         ),
         Lesson(
             id="nonlinearity",
             title="The price of nonlinearity",
-            text=("The Nonlinear MPC predicts through the forward kinematics itself; the Adaptive "
-                  "MPC through a Jacobian frozen over the horizon. Make a large move with both and "
-                  "read the RMSE and the controller time per step."),
+            text=(
+                "The Nonlinear MPC predicts through the forward kinematics itself; the Adaptive "
+                "MPC through a Jacobian frozen over the horizon. Make a large move with both and "
+                "read the RMSE and the controller time per step."
+            ),
             question="Is the NMPC's better model worth its price on this move?",
-            controller="ampc", plant="dynamic", mpc={},
+            controller="ampc",
+            plant="dynamic",
+            mpc={},
             start_deg=STANDARD_START_DEG,
             targets=((0.0, _pose_at((120, 30, 0, 0, 90, 0))),),
             duration_s=6.0,
             variants=(Variant("AMPC", controller="ampc"), Variant("NMPC", controller="nmpc")),
-            answer=("Over a 50 ms horizon the Jacobian hardly changes, so the AMPC's prediction is "
-                    "nearly as good as the NMPC's: the two track almost alike, and the NMPC pays "
-                    "for a Jacobian at every stage of the horizon. The paper's NMPC paid 100 times "
-                    "the AMPC's time; a real-time iteration pays much less."),
+            answer=(
+                "Over a 50 ms horizon the Jacobian hardly changes, so the AMPC's prediction is "
+                "nearly as good as the NMPC's: the two track almost alike, and the NMPC pays "
+                "for a Jacobian at every stage of the horizon. The paper's NMPC paid 100 times "
+                "the AMPC's time; a real-time iteration pays much less."
+            ),
             _check=_check_nonlinearity,
         ),
     )
-
-

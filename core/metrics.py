@@ -23,7 +23,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
 from mpclab.core.robot import CHANNELS, wrap_angle
 
 MIN_STEP_M = 0.01
@@ -36,24 +35,20 @@ PAPER_TABLE3 = {
     "lmpc": {
         "total_solve_time_s": 5.13,
         "x": {"overshoot_pct": 7.72, "rise_time_s": 1.762, "accuracy_pct": 96.06, "rmse": 0.033},
-        "y": {"overshoot_pct": 0.508, "rise_time_s": 3.558, "accuracy_pct": 98.02,
-              "rmse": 0.0162},
+        "y": {"overshoot_pct": 0.508, "rise_time_s": 3.558, "accuracy_pct": 98.02, "rmse": 0.0162},
         "z": {"overshoot_pct": 0.06, "rise_time_s": 2.308, "accuracy_pct": 98.41, "rmse": 0.0233},
     },
     "nmpc": {
         "total_solve_time_s": 975.0,
-        "x": {"overshoot_pct": 0.336, "rise_time_s": 2.145, "accuracy_pct": 99.97,
-              "rmse": 0.0222},
+        "x": {"overshoot_pct": 0.336, "rise_time_s": 2.145, "accuracy_pct": 99.97, "rmse": 0.0222},
         "y": {"overshoot_pct": 0.134, "rise_time_s": 1.053, "accuracy_pct": 99.85, "rmse": 0.013},
-        "z": {"overshoot_pct": 0.508, "rise_time_s": 1.273, "accuracy_pct": 99.97,
-              "rmse": 0.0175},
+        "z": {"overshoot_pct": 0.508, "rise_time_s": 1.273, "accuracy_pct": 99.97, "rmse": 0.0175},
     },
     "ampc": {
         "total_solve_time_s": 9.48,
         "x": {"overshoot_pct": 0.312, "rise_time_s": 2.343, "accuracy_pct": 99.85, "rmse": 0.023},
         "y": {"overshoot_pct": 0.505, "rise_time_s": 1.039, "accuracy_pct": 99.82, "rmse": 0.012},
-        "z": {"overshoot_pct": 1.998, "rise_time_s": 0.977, "accuracy_pct": 99.67,
-              "rmse": 0.0179},
+        "z": {"overshoot_pct": 1.998, "rise_time_s": 0.977, "accuracy_pct": 99.67, "rmse": 0.0179},
     },
 }
 
@@ -115,11 +110,14 @@ def _rpy_matrices(rpy: np.ndarray) -> np.ndarray:
     """(N, 3, 3) R = Rz(yaw) Ry(pitch) Rx(roll) of (N, 3) URDF roll, pitch, yaw."""
     r, p, y = rpy[:, 0], rpy[:, 1], rpy[:, 2]
     cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    return np.stack([
-        np.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], axis=-1),
-        np.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], axis=-1),
-        np.stack([-sp, cp * sr, cp * cr], axis=-1),
-    ], axis=-2)
+    return np.stack(
+        [
+            np.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], axis=-1),
+            np.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], axis=-1),
+            np.stack([-sp, cp * sr, cp * cr], axis=-1),
+        ],
+        axis=-2,
+    )
 
 
 def orientation_metrics(rpy, target_rpy) -> dict:
@@ -132,15 +130,24 @@ def orientation_metrics(rpy, target_rpy) -> dict:
     rel = np.einsum("nji,njk->nik", _rpy_matrices(target), _rpy_matrices(rpy))
     cos_angle = np.clip((np.trace(rel, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
     angle = np.degrees(np.arccos(cos_angle))
-    return {"final_error_deg": float(angle[-1]), "rmse_deg": float(np.sqrt(np.mean(angle**2))),
-            "initial_error_deg": float(angle[0])}
+    return {
+        "final_error_deg": float(angle[-1]),
+        "rmse_deg": float(np.sqrt(np.mean(angle**2))),
+        "initial_error_deg": float(angle[0]),
+    }
 
 
 def solve_time_summary(solve_time_s, sample_time_s: float) -> dict:
     st = np.asarray(solve_time_s, float)
     if len(st) == 0:
-        return {"steps": 0, "total_s": 0.0, "median_s": None, "p99_s": None, "max_s": None,
-                "deadline_misses": 0}
+        return {
+            "steps": 0,
+            "total_s": 0.0,
+            "median_s": None,
+            "p99_s": None,
+            "max_s": None,
+            "deadline_misses": 0,
+        }
     return {
         "steps": len(st),
         "total_s": float(st.sum()),
@@ -151,9 +158,21 @@ def solve_time_summary(solve_time_s, sample_time_s: float) -> dict:
     }
 
 
-def run_metrics(t, y, target, solve_time_s, sample_time_s: float, *, ok=None, fallback=None,
-                slack=None, mv_at_bound=None, rate_at_bound=None, status=None,
-                start: int = 0) -> dict:
+def run_metrics(
+    t,
+    y,
+    target,
+    solve_time_s,
+    sample_time_s: float,
+    *,
+    ok=None,
+    fallback=None,
+    slack=None,
+    mv_at_bound=None,
+    rate_at_bound=None,
+    status=None,
+    start: int = 0,
+) -> dict:
     """Metrics of the move that starts at sample ``start`` (the last set-point change).
 
     ``t`` (N,), ``y`` (N, 6), ``target`` (N, 6) or (6,), ``solve_time_s`` (N,).

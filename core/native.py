@@ -90,8 +90,12 @@ def _compile_to(so: Path, source: bytes, cc: str) -> bool:
             c_file = Path(tmp, so.stem + ".c")
             c_file.write_bytes(source)
             out = Path(tmp, so.name)
-            subprocess.run([cc, *CFLAGS, str(c_file), "-o", str(out), "-lm"],
-                           check=True, capture_output=True, timeout=300)
+            subprocess.run(
+                [cc, *CFLAGS, str(c_file), "-o", str(out), "-lm"],
+                check=True,
+                capture_output=True,
+                timeout=300,
+            )
             os.replace(out, so)  # atomic: concurrent builders never see half a file
         return True
     except (OSError, subprocess.SubprocessError):
@@ -114,8 +118,9 @@ def compiled(function: ca.Function, on_ready=None) -> ca.Function:
         cg.add(function)
         cg.generate(tmp + os.sep)
         source = Path(tmp, f"{name}.c").read_bytes()
-    key = hashlib.sha256(source + ca.__version__.encode() + " ".join(CFLAGS).encode()
-                         ).hexdigest()[:16]
+    key = hashlib.sha256(source + ca.__version__.encode() + " ".join(CFLAGS).encode()).hexdigest()[
+        :16
+    ]
     so = cache_dir() / f"{name}_{key}.so"
 
     def load() -> ca.Function:

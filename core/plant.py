@@ -19,7 +19,6 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import numpy as np
-
 from mpclab.core.dynamics_casadi import (
     N_PLANT_PARAMS,
     N_STATE,
@@ -130,8 +129,13 @@ class DynamicPlant(Plant):
 
     kind = "dynamic"
 
-    def __init__(self, robot: Robot, gains: PIDGains | None = None, dt_s: float = 0.001,
-                 compiled: bool = True):
+    def __init__(
+        self,
+        robot: Robot,
+        gains: PIDGains | None = None,
+        dt_s: float = 0.001,
+        compiled: bool = True,
+    ):
         super().__init__(robot, dt_s)
         self.compiled = bool(compiled)
         self._x = np.zeros(N_STATE)
@@ -180,8 +184,12 @@ class DynamicPlant(Plant):
         fn = plant_function(self.robot.model, n)
         entry = self._periods.get(n)
         if entry is None or entry[0] is not fn:  # first use, or the compiled one is ready
-            entry = (fn, Buffered(fn, inputs=[self._x, self._u, self._prm],
-                                  outputs=[self._x_next, self._hits]))
+            entry = (
+                fn,
+                Buffered(
+                    fn, inputs=[self._x, self._u, self._prm], outputs=[self._x_next, self._hits]
+                ),
+            )
             self._periods[n] = entry
         x, S = self._x, STATE_SLICES
         x[S["q"]], x[S["qd"]], x[S["integral"]] = self.q, self.qd, self.integral

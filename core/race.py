@@ -10,7 +10,6 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
-
 from mpclab.core.controllers import CONTROLLER_NAMES
 from mpclab.core.report import make_run_record, table3_rows
 from mpclab.core.robot import Robot
@@ -18,13 +17,23 @@ from mpclab.core.simulation import Sample, Simulation, SimulationConfig
 
 
 class Race:
-    def __init__(self, config: SimulationConfig | None = None, robot: Robot | None = None,
-                 start_q=None, target=None, controllers=CONTROLLER_NAMES):
+    def __init__(
+        self,
+        config: SimulationConfig | None = None,
+        robot: Robot | None = None,
+        start_q=None,
+        target=None,
+        controllers=CONTROLLER_NAMES,
+    ):
         base = config or SimulationConfig()
         robot = robot or Robot()
         self.lanes: dict[str, Simulation] = {
-            name: Simulation(replace(base, controller=name), robot=Robot(robot.model),
-                             start_q=start_q, target=target)
+            name: Simulation(
+                replace(base, controller=name),
+                robot=Robot(robot.model),
+                start_q=start_q,
+                target=target,
+            )
             for name in controllers
         }
 

@@ -18,7 +18,6 @@ import math
 from typing import Any
 
 import numpy as np
-
 from mpclab.core.metrics import PAPER_TABLE3, run_metrics
 from mpclab.core.robot import CHANNELS
 
@@ -58,11 +57,24 @@ def make_run_record(sim, start: int | None = None, extra: dict | None = None) ->
     a = rec.arrays()
     T = sim.config.mpc.sample_time_s
     start = move_start(sim) if start is None else min(start, max(len(rec) - 1, 0))
-    metrics = run_metrics(
-        a["t"], a["y"], a["target"], a["solve_time_s"], T, ok=rec.ok, fallback=rec.fallback,
-        slack=rec.slack, mv_at_bound=rec.mv_at_bound, rate_at_bound=rec.rate_at_bound,
-        status=rec.status, start=start,
-    ) if len(rec) else None
+    metrics = (
+        run_metrics(
+            a["t"],
+            a["y"],
+            a["target"],
+            a["solve_time_s"],
+            T,
+            ok=rec.ok,
+            fallback=rec.fallback,
+            slack=rec.slack,
+            mv_at_bound=rec.mv_at_bound,
+            rate_at_bound=rec.rate_at_bound,
+            status=rec.status,
+            start=start,
+        )
+        if len(rec)
+        else None
+    )
     lim = sim.robot.limits
     u = a["u"]
     q = a["q"]
@@ -79,16 +91,23 @@ def make_run_record(sim, start: int | None = None, extra: dict | None = None) ->
         "rate_bounds_respected": bool(np.all(du <= du_max + 1e-9)) if len(du) else True,
         "joint_ranges_respected": bool(
             np.all(q >= lim.lower - 1e-9) and np.all(q <= lim.upper + 1e-9)
-        ) if len(q) else True,
+        )
+        if len(q)
+        else True,
         "plant_limit_hits": int(getattr(sim.plant, "limit_hits", 0)),
     }
     if summary["wall_time_s"]:
         summary["real_time_factor"] = summary["duration_s"] / summary["wall_time_s"]
     record: dict[str, Any] = {
         "schema": SCHEMA,
-        "units": {"t": "s", "q": "rad", "qd": "rad/s", "u": "rad/s",
-                  "y": "m (x, y, z), rad (roll, pitch, yaw; URDF rpy)",
-                  "solve_time_s": "s"},
+        "units": {
+            "t": "s",
+            "q": "rad",
+            "qd": "rad/s",
+            "u": "rad/s",
+            "y": "m (x, y, z), rad (roll, pitch, yaw; URDF rpy)",
+            "solve_time_s": "s",
+        },
         "channels": list(CHANNELS),
         "controller": sim.config.controller,
         "plant": sim.config.plant,
@@ -100,8 +119,11 @@ def make_run_record(sim, start: int | None = None, extra: dict | None = None) ->
         "y": a["y"],
         "target": sim.target,
         "target_history": [
-            {"t": t, "sample": i, "target": a["target"][i].tolist() if i < len(rec) else
-             sim.target.tolist()}
+            {
+                "t": t,
+                "sample": i,
+                "target": a["target"][i].tolist() if i < len(rec) else sim.target.tolist(),
+            }
             for t, i in sim.target_changes
         ],
         "solve_time_s": a["solve_time_s"],
@@ -127,11 +149,14 @@ def to_csv(record: dict) -> str:
     buf = io.StringIO()
     w = csv.writer(buf)
     header = (
-        ["t_s"] + [f"q{i}_rad" for i in range(1, 7)] + [f"qd{i}_rad_s" for i in range(1, 7)]
+        ["t_s"]
+        + [f"q{i}_rad" for i in range(1, 7)]
+        + [f"qd{i}_rad_s" for i in range(1, 7)]
         + [f"u{i}_rad_s" for i in range(1, 7)]
         + [f"{c}_{'m' if j < 3 else 'rad'}" for j, c in enumerate(CHANNELS)]
         + [f"target_{c}_{'m' if j < 3 else 'rad'}" for j, c in enumerate(CHANNELS)]
-        + ["solve_time_s", "status", "fallback"] + list(COST_TERMS)
+        + ["solve_time_s", "status", "fallback"]
+        + list(COST_TERMS)
     )
     w.writerow(header)
     hist = record.get("target_history") or []
@@ -140,7 +165,12 @@ def to_csv(record: dict) -> str:
         k = max((n for n, s in enumerate(starts) if s <= i), default=None)
         tgt = hist[k]["target"] if k is not None else record["target"]
         w.writerow(
-            [t] + record["q"][i] + record["qd"][i] + record["u"][i] + record["y"][i] + tgt
+            [t]
+            + record["q"][i]
+            + record["qd"][i]
+            + record["u"][i]
+            + record["y"][i]
+            + tgt
             + [record["solve_time_s"][i], record["status"][i], record["fallback"][i] or ""]
             + [record["cost"][k2][i] for k2 in COST_TERMS]
         )
@@ -159,22 +189,36 @@ def table3_rows(records: dict[str, dict]) -> list[dict]:
 
     ``records`` maps controller name -> run record."""
     rows = []
-    rows.append({
-        "parameter": "Solution total time [s]",
-        **{name: rec["metrics"]["solve_time"]["total_s"] for name, rec in records.items()},
-        **{f"paper_{name}": PAPER_TABLE3[name]["total_solve_time_s"] for name in records
-           if name in PAPER_TABLE3},
-    })
+    rows.append(
+        {
+            "parameter": "Solution total time [s]",
+            **{name: rec["metrics"]["solve_time"]["total_s"] for name, rec in records.items()},
+            **{
+                f"paper_{name}": PAPER_TABLE3[name]["total_solve_time_s"]
+                for name in records
+                if name in PAPER_TABLE3
+            },
+        }
+    )
     for ch in ("x", "y", "z"):
-        for key, label in (("overshoot_pct", "Overshoot [%]"), ("rise_time_s", "Rise time [s]"),
-                           ("accuracy_pct", "Accuracy [%]"), ("rmse", "RMSE [m]")):
+        for key, label in (
+            ("overshoot_pct", "Overshoot [%]"),
+            ("rise_time_s", "Rise time [s]"),
+            ("accuracy_pct", "Accuracy [%]"),
+            ("rmse", "RMSE [m]"),
+        ):
             mkey = "rmse_m" if key == "rmse" else key
-            rows.append({
-                "parameter": f"{label} {ch}",
-                **{name: rec["metrics"]["channels"][ch][mkey] for name, rec in records.items()},
-                **{f"paper_{name}": PAPER_TABLE3[name][ch][key] for name in records
-                   if name in PAPER_TABLE3},
-            })
+            rows.append(
+                {
+                    "parameter": f"{label} {ch}",
+                    **{name: rec["metrics"]["channels"][ch][mkey] for name, rec in records.items()},
+                    **{
+                        f"paper_{name}": PAPER_TABLE3[name][ch][key]
+                        for name in records
+                        if name in PAPER_TABLE3
+                    },
+                }
+            )
     return rows
 
 
@@ -204,17 +248,28 @@ def html_report(records: dict[str, dict], title: str = "MPC Lab report") -> str:
 
     colors = {"lmpc": "#d62728", "ampc": "#1f77b4", "nmpc": "#2ca02c"}
     figs = []
-    pose = make_subplots(rows=2, cols=3, subplot_titles=[
-        "x [m]", "y [m]", "z [m]", "roll [deg]", "pitch [deg]", "yaw [deg]"])
+    pose = make_subplots(
+        rows=2,
+        cols=3,
+        subplot_titles=["x [m]", "y [m]", "z [m]", "roll [deg]", "pitch [deg]", "yaw [deg]"],
+    )
     for name, rec in records.items():
         t = rec["t"]
         y = np.asarray(rec["y"], float)
         for j in range(6):
             vals = y[:, j] if j < 3 else np.degrees(y[:, j])
-            pose.add_trace(go.Scatter(x=t, y=vals, name=name, legendgroup=name,
-                                      showlegend=j == 0,
-                                      line={"color": colors.get(name)}),
-                           row=j // 3 + 1, col=j % 3 + 1)
+            pose.add_trace(
+                go.Scatter(
+                    x=t,
+                    y=vals,
+                    name=name,
+                    legendgroup=name,
+                    showlegend=j == 0,
+                    line={"color": colors.get(name)},
+                ),
+                row=j // 3 + 1,
+                col=j % 3 + 1,
+            )
     first = next(iter(records.values()))
     tg = first["target"]
     for j in range(6):
@@ -223,33 +278,63 @@ def html_report(records: dict[str, dict], title: str = "MPC Lab report") -> str:
     pose.update_layout(title="tool0 pose against the target (dashed)", height=600)
     figs.append(pose)
 
-    speeds = make_subplots(rows=2, cols=3, subplot_titles=[f"joint {i} speed [deg/s]"
-                                                           for i in range(1, 7)])
+    speeds = make_subplots(
+        rows=2, cols=3, subplot_titles=[f"joint {i} speed [deg/s]" for i in range(1, 7)]
+    )
     for name, rec in records.items():
         u = np.degrees(np.asarray(rec["u"], float))
         for j in range(6):
-            speeds.add_trace(go.Scatter(x=rec["t"], y=u[:, j], name=name, legendgroup=name,
-                                        showlegend=j == 0, line={"color": colors.get(name)}),
-                             row=j // 3 + 1, col=j % 3 + 1)
+            speeds.add_trace(
+                go.Scatter(
+                    x=rec["t"],
+                    y=u[:, j],
+                    name=name,
+                    legendgroup=name,
+                    showlegend=j == 0,
+                    line={"color": colors.get(name)},
+                ),
+                row=j // 3 + 1,
+                col=j % 3 + 1,
+            )
     speeds.update_layout(title="MPC joint-speed commands", height=500)
     figs.append(speeds)
 
     cost = make_subplots(rows=1, cols=4, subplot_titles=list(COST_TERMS))
     for name, rec in records.items():
         for k, term in enumerate(COST_TERMS):
-            cost.add_trace(go.Scatter(x=rec["t"], y=rec["cost"][term], name=name,
-                                      legendgroup=name, showlegend=k == 0,
-                                      line={"color": colors.get(name)}), row=1, col=k + 1)
+            cost.add_trace(
+                go.Scatter(
+                    x=rec["t"],
+                    y=rec["cost"][term],
+                    name=name,
+                    legendgroup=name,
+                    showlegend=k == 0,
+                    line={"color": colors.get(name)},
+                ),
+                row=1,
+                col=k + 1,
+            )
     cost.update_yaxes(type="log")
     cost.update_layout(title="Cost terms (eq. 10)", height=350)
     figs.append(cost)
 
     hist = go.Figure()
     for name, rec in records.items():
-        hist.add_trace(go.Histogram(x=np.asarray(rec["solve_time_s"], float) * 1e6, name=name,
-                                    opacity=0.6, marker_color=colors.get(name)))
-    hist.update_layout(barmode="overlay", title="Controller time per step [us]",
-                       xaxis_title="us", yaxis_title="steps", height=350)
+        hist.add_trace(
+            go.Histogram(
+                x=np.asarray(rec["solve_time_s"], float) * 1e6,
+                name=name,
+                opacity=0.6,
+                marker_color=colors.get(name),
+            )
+        )
+    hist.update_layout(
+        barmode="overlay",
+        title="Controller time per step [us]",
+        xaxis_title="us",
+        yaxis_title="steps",
+        height=350,
+    )
     figs.append(hist)
 
     parts = []
@@ -272,7 +357,8 @@ def html_report(records: dict[str, dict], title: str = "MPC Lab report") -> str:
         return (
             "<table><tr><th>channel</th><th>rise time [s]</th><th>overshoot [%]</th>"
             "<th>accuracy [%]</th><th>RMSE</th><th>settling 2% [s]</th><th>final error</th></tr>"
-            + "".join(rows) + "</table>"
+            + "".join(rows)
+            + "</table>"
             + f"<p>Controller time per step: median {_fmt((st['median_s'] or 0) * 1e6, 1)} us, "
             f"p99 {_fmt((st['p99_s'] or 0) * 1e6, 1)} us, max {_fmt((st['max_s'] or 0) * 1e6, 1)}"
             f" us, total {_fmt(st['total_s'], 3)} s; deadline misses {st['deadline_misses']}; "
@@ -289,8 +375,11 @@ def html_report(records: dict[str, dict], title: str = "MPC Lab report") -> str:
         )
     t3 = ""
     if len(records) > 1:
-        t3 = "<h2>Table 3: ours beside the paper's</h2><pre>" + html.escape(
-            table3_text(records)) + "</pre>"
+        t3 = (
+            "<h2>Table 3: ours beside the paper's</h2><pre>"
+            + html.escape(table3_text(records))
+            + "</pre>"
+        )
     style = (
         "body{font-family:system-ui,sans-serif;margin:2em;max-width:1300px}"
         "table{border-collapse:collapse;margin:0.5em 0}td,th{border:1px solid #ccc;"
@@ -303,7 +392,10 @@ def html_report(records: dict[str, dict], title: str = "MPC Lab report") -> str:
         f"<h1>{html.escape(title)}</h1>"
         "<p>Units: positions m, angles deg in plots (rad in the data), joint speeds deg/s in "
         "plots (rad/s in the data).</p>"
-        + t3 + "".join(sections) + "".join(parts) + "</body></html>"
+        + t3
+        + "".join(sections)
+        + "".join(parts)
+        + "</body></html>"
     )
 
 

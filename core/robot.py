@@ -115,8 +115,7 @@ class RobotModel:
             velocity=np.array(self.model.velocityLimit, dtype=float),
             effort=np.array(self.model.effortLimit, dtype=float),
         )
-        for arr in (self.limits.lower, self.limits.upper, self.limits.velocity,
-                    self.limits.effort):
+        for arr in (self.limits.lower, self.limits.upper, self.limits.velocity, self.limits.effort):
             arr.setflags(write=False)
 
     @cached_property
@@ -131,8 +130,7 @@ class RobotModel:
             kind = self.model.joints[j].shortname()
             if kind not in ("JointModelRX", "JointModelRY", "JointModelRZ"):
                 raise ValueError(f"joint {self.model.names[j]}: unsupported type {kind}")
-            out.append((placement.rotation.copy(), placement.translation.copy(),
-                        kind[-1].lower()))
+            out.append((placement.rotation.copy(), placement.translation.copy(), kind[-1].lower()))
         frame = self.model.frames[self.tool_frame_id]
         out.append((frame.placement.rotation.copy(), frame.placement.translation.copy(), ""))
         return out
@@ -217,8 +215,9 @@ class Robot:
         q = np.asarray(q, dtype=float)
         return bool(np.all(q >= self.limits.lower - tol) and np.all(q <= self.limits.upper + tol))
 
-    def inverse_kinematics(self, target_pose, q_init, iterations: int = 200,
-                           tol: float = 1e-7) -> tuple[np.ndarray, bool]:
+    def inverse_kinematics(
+        self, target_pose, q_init, iterations: int = 200, tol: float = 1e-7
+    ) -> tuple[np.ndarray, bool]:
         """Damped least-squares IK to a pose (6,); returns (q, converged). For scenario
         checks and tests, not used by the controllers."""
         q = np.array(q_init, dtype=float)
@@ -230,7 +229,6 @@ class Robot:
             dq = J.T @ np.linalg.solve(J @ J.T + 1e-6 * np.eye(6), err)
             q = np.clip(q + dq, self.limits.lower, self.limits.upper)
         return q, bool(np.linalg.norm(pose_error(target_pose, self.pose(q))) < tol)
-
 
     # -- reach and singularity -------------------------------------------------------
     def reach(self, target_pose, q_seed, iterations: int = 100) -> dict:
@@ -269,8 +267,11 @@ class Robot:
         """Jacobian condition number at q and whether the arm is near a singularity
         (condition > NEAR_SINGULAR_CONDITION), with the wrist angle q5 [rad]."""
         cond = self.jacobian_condition(q)
-        return {"condition_number": cond, "near_singular": bool(cond > NEAR_SINGULAR_CONDITION),
-                "q5_rad": float(np.asarray(q, float)[4])}
+        return {
+            "condition_number": cond,
+            "near_singular": bool(cond > NEAR_SINGULAR_CONDITION),
+            "q5_rad": float(np.asarray(q, float)[4]),
+        }
 
 
 #: Shoulder (joint 2 axis) in base_link, the wrist-centre offset behind tool0, and the reach

@@ -11,7 +11,6 @@ import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-
 from mpclab.core.controllers import CONTROLLER_NAMES, MPCConfig, make_controller
 from mpclab.core.plant import PLANT_KINDS, PIDGains, make_plant
 from mpclab.core.robot import CHANNELS, Robot, wrap_angle
@@ -67,8 +66,10 @@ class SimulationConfig:
             "mpc": self.mpc.to_dict(),
             "pid": self.pid.to_dict(),
             "plant_dt_s": self.plant_dt_s,
-            "faults": {"fail_every": self.faults.fail_every,
-                       "nan_state_every": self.faults.nan_state_every},
+            "faults": {
+                "fail_every": self.faults.fail_every,
+                "nan_state_every": self.faults.nan_state_every,
+            },
         }
 
 
@@ -144,8 +145,13 @@ class RunRecorder:
 class Simulation:
     """A closed loop of one controller and one plant, stepped at the MPC sample time."""
 
-    def __init__(self, config: SimulationConfig | None = None, robot: Robot | None = None,
-                 start_q=None, target=None):
+    def __init__(
+        self,
+        config: SimulationConfig | None = None,
+        robot: Robot | None = None,
+        start_q=None,
+        target=None,
+    ):
         self.robot = robot if robot is not None else Robot()
         self.config = config or SimulationConfig()
         self.start_q = np.array(
@@ -211,8 +217,10 @@ class Simulation:
         elif config.pid != old.pid and hasattr(plant, "set_gains"):
             plant.set_gains(config.pid)
         u_prev = np.clip(u_prev, -controller.mv_max, controller.mv_max)
-        if config.controller == "lmpc" and config.mpc.linearization_q is None and (
-            old.controller == "lmpc"
+        if (
+            config.controller == "lmpc"
+            and config.mpc.linearization_q is None
+            and (old.controller == "lmpc")
         ):
             lin = getattr(self.controller, "q_lin", self.plant.q)
             controller.reset(lin, u_prev)

@@ -57,8 +57,9 @@ async def _session(client: httpx.AsyncClient, mode: str) -> str:
     r = await client.post("/api/classroom/sessions")
     r.raise_for_status()
     sid = r.json()["id"]
-    (await client.post(f"/api/classroom/sessions/{sid}/mode", json={"mode": mode})
-     ).raise_for_status()
+    (
+        await client.post(f"/api/classroom/sessions/{sid}/mode", json={"mode": mode})
+    ).raise_for_status()
     return sid
 
 
@@ -72,8 +73,10 @@ async def _drive(client, sid: str, stop: asyncio.Event, move_every: float, offse
         with_table = now - last_table > TABLE_EVERY_S
         if with_table:
             last_table = now
-        r = await client.get(f"/api/classroom/sessions/{sid}/state",
-                             params={"since": since, "table": str(with_table).lower()})
+        r = await client.get(
+            f"/api/classroom/sessions/{sid}/state",
+            params={"since": since, "table": str(with_table).lower()},
+        )
         if r.status_code == 200:
             since = r.json().get("seq", since)
         if time.monotonic() >= next_move:
@@ -92,16 +95,19 @@ async def _loops(client, sids) -> dict[str, dict]:
     return out
 
 
-async def measure(base: str, mode: str, n: int, warmup: float, window: float,
-                  move_every: float) -> dict:
+async def measure(
+    base: str, mode: str, n: int, warmup: float, window: float, move_every: float
+) -> dict:
     limits = httpx.Limits(max_connections=n + 4)
-    async with httpx.AsyncClient(base_url=base, timeout=30.0, limits=limits,
-                                 trust_env=False) as client:
+    async with httpx.AsyncClient(
+        base_url=base, timeout=30.0, limits=limits, trust_env=False
+    ) as client:
         sids = [await _session(client, mode) for _ in range(n)]
         stop = asyncio.Event()
-        tasks = [asyncio.create_task(_drive(client, sid, stop, move_every,
-                                            move_every * i / max(n, 1)))
-                 for i, sid in enumerate(sids)]
+        tasks = [
+            asyncio.create_task(_drive(client, sid, stop, move_every, move_every * i / max(n, 1)))
+            for i, sid in enumerate(sids)
+        ]
         try:
             await asyncio.sleep(warmup)
             a = await _loops(client, sids)
@@ -117,12 +123,20 @@ async def measure(base: str, mode: str, n: int, warmup: float, window: float,
     steps = sum(b[s]["steps"] - a[s]["steps"] for s in sids)
     late = sum(b[s]["late_steps"] - a[s]["late_steps"] for s in sids)
     resyncs = sum(b[s]["resyncs"] - a[s]["resyncs"] for s in sids)
-    return {"mode": mode, "sessions": n, "window_s": wall, "steps": steps,
-            "steps_expected": round(n * wall / 0.01), "late_steps": late,
-            "late_fraction": late / steps if steps else None, "resyncs": resyncs,
-            "worst_session_late_fraction": max(
-                (b[s]["late_steps"] - a[s]["late_steps"]) / max(b[s]["steps"] - a[s]["steps"], 1)
-                for s in sids)}
+    return {
+        "mode": mode,
+        "sessions": n,
+        "window_s": wall,
+        "steps": steps,
+        "steps_expected": round(n * wall / 0.01),
+        "late_steps": late,
+        "late_fraction": late / steps if steps else None,
+        "resyncs": resyncs,
+        "worst_session_late_fraction": max(
+            (b[s]["late_steps"] - a[s]["late_steps"]) / max(b[s]["steps"] - a[s]["steps"], 1)
+            for s in sids
+        ),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -145,24 +159,31 @@ def main(argv: list[str] | None = None) -> int:
         server.wait_ready()
         for n in a.sessions:
             r = asyncio.run(measure(server.base, a.mode, n, a.warmup, a.window, a.move_every))
-            r["real_time"] = bool(r["resyncs"] == 0 and r["late_fraction"] is not None
-                                  and r["late_fraction"] <= a.max_late_fraction)
+            r["real_time"] = bool(
+                r["resyncs"] == 0
+                and r["late_fraction"] is not None
+                and r["late_fraction"] <= a.max_late_fraction
+            )
             results.append(r)
             if not a.json:
-                print(f"{a.mode:5s} {n:3d} sessions: {r['steps']:7d} steps "
-                      f"({r['steps_expected']} expected), late {r['late_steps']:6d} "
-                      f"({100 * (r['late_fraction'] or 0):5.2f} %, worst session "
-                      f"{100 * r['worst_session_late_fraction']:5.2f} %), resyncs "
-                      f"{r['resyncs']}: {'real time' if r['real_time'] else 'NOT real time'}",
-                      flush=True)
+                print(
+                    f"{a.mode:5s} {n:3d} sessions: {r['steps']:7d} steps "
+                    f"({r['steps_expected']} expected), late {r['late_steps']:6d} "
+                    f"({100 * (r['late_fraction'] or 0):5.2f} %, worst session "
+                    f"{100 * r['worst_session_late_fraction']:5.2f} %), resyncs "
+                    f"{r['resyncs']}: {'real time' if r['real_time'] else 'NOT real time'}",
+                    flush=True,
+                )
     finally:
         server.stop()
     held = [r["sessions"] for r in results if r["real_time"]]
     if a.json:
         print(json.dumps({"results": results, "held": max(held) if held else 0}, indent=1))
     else:
-        print(f"held in real time (late <= {100 * a.max_late_fraction:g} %, no resync): "
-              f"{max(held) if held else 0} sessions of {a.mode}")
+        print(
+            f"held in real time (late <= {100 * a.max_late_fraction:g} %, no resync): "
+            f"{max(held) if held else 0} sessions of {a.mode}"
+        )
     return 0
 
 

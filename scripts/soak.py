@@ -97,20 +97,33 @@ class Server:
         self.log_path = log_dir / "server.log"
         self._log = open(self.log_path, "w")  # closed in stop()
         exe = Path(sys.executable).with_name("mpclab")
-        cmd = ([str(exe)] if exe.exists() else [sys.executable, "-m", "mpclab.app.cli"])
+        cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "mpclab.app.cli"]
         self.proc = subprocess.Popen(
-            [*cmd, "serve", "--host", "127.0.0.1", "--port", str(port),
-             "--viser-port", str(viser_port)],
-            cwd=ROOT, stdout=self._log, stderr=subprocess.STDOUT,
-            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+            [
+                *cmd,
+                "serve",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(port),
+                "--viser-port",
+                str(viser_port),
+            ],
+            cwd=ROOT,
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+            env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        )
 
     def wait_ready(self, timeout_s: float = 300.0) -> None:
         deadline = time.monotonic() + timeout_s  # a fresh cache compiles the controller first
         with httpx.Client(base_url=self.base, timeout=5.0, trust_env=False) as c:
             while True:
                 if self.proc is not None and self.proc.poll() is not None:
-                    raise RuntimeError(f"server exited ({self.proc.returncode}): "
-                                       f"{self.log_path.read_text()[-2000:]}")
+                    raise RuntimeError(
+                        f"server exited ({self.proc.returncode}): "
+                        f"{self.log_path.read_text()[-2000:]}"
+                    )
                 with contextlib.suppress(httpx.HTTPError):
                     if c.get("/api/state").status_code == 200:
                         return
@@ -156,8 +169,9 @@ async def _slow_socket(base: str) -> socket.socket:
     return s
 
 
-async def stream_client(base: str, stop_at: float, stats: ClientStats, slow: bool,
-                        slow_period_s: float) -> None:
+async def stream_client(
+    base: str, stop_at: float, stats: ClientStats, slow: bool, slow_period_s: float
+) -> None:
     """Read /api/stream until stop_at; reconnect when the server drops the connection."""
     loop = asyncio.get_running_loop()
     while loop.time() < stop_at:
@@ -210,10 +224,14 @@ async def stalled_client(base: str, stop_at: float) -> None:
     try:
         sock = writer.get_extra_info("socket")
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-        writer.write((f"GET /api/stream?decimate=1 HTTP/1.1\r\nHost: {parts.netloc}\r\n"
-                      "Upgrade: websocket\r\nConnection: Upgrade\r\n"
-                      "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
-                      "Sec-WebSocket-Version: 13\r\n\r\n").encode())
+        writer.write(
+            (
+                f"GET /api/stream?decimate=1 HTTP/1.1\r\nHost: {parts.netloc}\r\n"
+                "Upgrade: websocket\r\nConnection: Upgrade\r\n"
+                "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
+                "Sec-WebSocket-Version: 13\r\n\r\n"
+            ).encode()
+        )
         await writer.drain()
         await asyncio.wait_for(reader.readuntil(b"\r\n\r\n"), 10)
         transport = writer.transport
@@ -225,20 +243,27 @@ async def stalled_client(base: str, stop_at: float) -> None:
         writer.transport.abort()
 
 
-async def connect_leave(base: str, viser_url: str | None, i: int,
-                        viser_every: int = 10) -> str | None:
+async def connect_leave(
+    base: str, viser_url: str | None, i: int, viser_every: int = 10
+) -> str | None:
     """One cycle: connect, read the first message, leave. None when fine, else the error.
     Every viser_every-th cycle is a 3D-view client on the Viser port (0: none)."""
     try:
         if viser_url is not None and viser_every and i % viser_every == viser_every - 1:
             import viser
 
-            async with connect(viser_url, subprotocols=[f"viser-v{viser.__version__}"],
-                               proxy=None, open_timeout=10, max_size=None) as ws:
+            async with connect(
+                viser_url,
+                subprotocols=[f"viser-v{viser.__version__}"],
+                proxy=None,
+                open_timeout=10,
+                max_size=None,
+            ) as ws:
                 await asyncio.wait_for(ws.recv(), 10)
             return None
-        async with connect(_ws_url(base), proxy=None, open_timeout=10,
-                           max_size=16 * 1024 * 1024) as ws:
+        async with connect(
+            _ws_url(base), proxy=None, open_timeout=10, max_size=16 * 1024 * 1024
+        ) as ws:
             await asyncio.wait_for(ws.recv(), 10)
             if i % 3 == 2:  # abrupt: no closing handshake
                 ws.transport.abort()
@@ -268,17 +293,32 @@ def _snapshot(client: httpx.Client, pid: int | None) -> dict:
     h = _get(client, "/api/health")
     s = _get(client, "/api/state")
     pid = pid or h.get("pid")
-    return {"loop": s["loop"], "viewers": s.get("viewers", h.get("viewers")),
-            "rss_kb": rss_kb(pid) if pid else h.get("rss_kb"),
-            "threads": h.get("threads"), "asyncio_tasks": h.get("asyncio_tasks"),
-            "open_fds": h.get("open_fds"), "stream_clients": h["guards"]["stream_clients"],
-            "stream_dropped": h["guards"]["stream_dropped"], "pid": pid}
+    return {
+        "loop": s["loop"],
+        "viewers": s.get("viewers", h.get("viewers")),
+        "rss_kb": rss_kb(pid) if pid else h.get("rss_kb"),
+        "threads": h.get("threads"),
+        "asyncio_tasks": h.get("asyncio_tasks"),
+        "open_fds": h.get("open_fds"),
+        "stream_clients": h["guards"]["stream_clients"],
+        "stream_dropped": h["guards"]["stream_dropped"],
+        "pid": pid,
+    }
 
 
-async def soak(base: str, pid: int | None, clients: int = 20, seconds: float = 600.0,
-               cycles: int = 1000, slow: int = 1, slow_period_s: float = 1.0,
-               warmup_s: float = 3.0, viser_every: int = 10,
-               parallel: int = CYCLE_PARALLEL, stalled: int = 0) -> dict:
+async def soak(
+    base: str,
+    pid: int | None,
+    clients: int = 20,
+    seconds: float = 600.0,
+    cycles: int = 1000,
+    slow: int = 1,
+    slow_period_s: float = 1.0,
+    warmup_s: float = 3.0,
+    viser_every: int = 10,
+    parallel: int = CYCLE_PARALLEL,
+    stalled: int = 0,
+) -> dict:
     """The soak against a running server at base (loopback); returns the measurements."""
     clients, slow = max(0, min(clients, 500)), max(0, min(slow, clients))
     seconds = max(0.0, min(seconds, MAX_MINUTES * 60.0))
@@ -286,8 +326,7 @@ async def soak(base: str, pid: int | None, clients: int = 20, seconds: float = 6
     loop = asyncio.get_running_loop()
     with httpx.Client(base_url=base, timeout=10.0, trust_env=False) as http:
         info = _get(http, "/api/info")
-        viser_url = (f"ws://127.0.0.1:{info['viser_port']}" if info.get("viser_port")
-                     else None)
+        viser_url = f"ws://127.0.0.1:{info['viser_port']}" if info.get("viser_port") else None
         await asyncio.sleep(warmup_s)
         before = _snapshot(http, pid)
         # ---------------------------------------------------------------- hold
@@ -295,10 +334,14 @@ async def soak(base: str, pid: int | None, clients: int = 20, seconds: float = 6
         stop_at = t0 + seconds
         stats = [ClientStats() for _ in range(clients)]
         health: list[dict] = []
-        tasks = [asyncio.create_task(stream_client(base, stop_at, st, i < slow, slow_period_s))
-                 for i, st in enumerate(stats)]
-        tasks += [asyncio.create_task(stalled_client(base, stop_at))
-                  for _ in range(max(0, min(stalled, 10)))]
+        tasks = [
+            asyncio.create_task(stream_client(base, stop_at, st, i < slow, slow_period_s))
+            for i, st in enumerate(stats)
+        ]
+        tasks += [
+            asyncio.create_task(stalled_client(base, stop_at))
+            for _ in range(max(0, min(stalled, 10)))
+        ]
         poller = asyncio.create_task(_poll(http, stop_at - 1.0, health, 5.0))
         await asyncio.wait_for(asyncio.gather(*tasks, poller), seconds + 60)
         hold_wall = loop.time() - t0
@@ -324,8 +367,13 @@ async def soak(base: str, pid: int | None, clients: int = 20, seconds: float = 6
     peak_rss = max([h.get("rss_kb") or 0 for h in health] + [after["rss_kb"] or 0])
     normal = stats[slow:]
     return {
-        "url": base, "clients": clients, "slow_clients": slow, "hold_s": round(hold_wall, 1),
-        "cycles": cycles, "cycle_failures": len(failures), "cycle_errors": failures[:5],
+        "url": base,
+        "clients": clients,
+        "slow_clients": slow,
+        "hold_s": round(hold_wall, 1),
+        "cycles": cycles,
+        "cycle_failures": len(failures),
+        "cycle_errors": failures[:5],
         "cycles_s": round(cycles_wall, 1),
         "steps": after["loop"]["steps"] - before["loop"]["steps"],
         "late_steps": after["loop"]["late_steps"] - before["loop"]["late_steps"],
@@ -333,36 +381,50 @@ async def soak(base: str, pid: int | None, clients: int = 20, seconds: float = 6
         "resyncs": after["loop"]["resyncs"] - before["loop"]["resyncs"],
         "max_lag_s_before": before["loop"]["max_lag_s"],
         "max_lag_s_after": after["loop"]["max_lag_s"],
-        "rss_kb_before": before["rss_kb"], "rss_kb_after_hold": after_hold["rss_kb"],
-        "rss_kb_after": after["rss_kb"], "rss_kb_peak": peak_rss,
+        "rss_kb_before": before["rss_kb"],
+        "rss_kb_after_hold": after_hold["rss_kb"],
+        "rss_kb_after": after["rss_kb"],
+        "rss_kb_peak": peak_rss,
         "threads": [before["threads"], after_hold["threads"], after["threads"]],
-        "asyncio_tasks": [before["asyncio_tasks"], after_hold["asyncio_tasks"],
-                          after["asyncio_tasks"]],
+        "asyncio_tasks": [
+            before["asyncio_tasks"],
+            after_hold["asyncio_tasks"],
+            after["asyncio_tasks"],
+        ],
         "open_fds": [before["open_fds"], after_hold["open_fds"], after["open_fds"]],
         "viewers": [before["viewers"], after_hold["viewers"], after["viewers"]],
         "stream_clients_after": after["stream_clients"],
         "stalled_clients": stalled,
-        "stream_clients_end_of_hold": (health[-1]["guards"]["stream_clients"] if health
-                                       else None),
+        "stream_clients_end_of_hold": (health[-1]["guards"]["stream_clients"] if health else None),
         "server_dropped": after["stream_dropped"] - before["stream_dropped"],
-        "client_drops": {"normal": sum(s.drops for s in normal),
-                         "slow": sum(s.drops for s in stats[:slow])},
+        "client_drops": {
+            "normal": sum(s.drops for s in normal),
+            "slow": sum(s.drops for s in stats[:slow]),
+        },
         "client_errors": [e for s in stats for e in s.errors][:5],
-        "messages": {"normal_min": min((s.messages for s in normal), default=0),
-                     "normal_max": max((s.messages for s in normal), default=0),
-                     "slow": [s.messages for s in stats[:slow]]},
+        "messages": {
+            "normal_min": min((s.messages for s in normal), default=0),
+            "normal_max": max((s.messages for s in normal), default=0),
+            "slow": [s.messages for s in stats[:slow]],
+        },
         "samples_per_normal_client_min": min((s.samples for s in normal), default=0),
         "order_violations": sum(s.order_violations for s in stats),
         "largest_message_bytes": max((s.largest_message for s in stats), default=0),
         # (s into the hold, RSS MB, late steps so far) about every 30 s
-        "timeline": [(round(h["at_s"]), round((h.get("rss_kb") or 0) / 1024, 1),
-                      h["loop"]["late_steps"] - before["loop"]["late_steps"])
-                     for h in health[::6]],
+        "timeline": [
+            (
+                round(h["at_s"]),
+                round((h.get("rss_kb") or 0) / 1024, 1),
+                h["loop"]["late_steps"] - before["loop"]["late_steps"],
+            )
+            for h in health[::6]
+        ],
     }
 
 
-def verdict(r: dict, max_late: int, max_rss_growth_mb: float,
-            max_cycle_rss_growth_mb: float = 20.0) -> list[str]:
+def verdict(
+    r: dict, max_late: int, max_rss_growth_mb: float, max_cycle_rss_growth_mb: float = 20.0
+) -> list[str]:
     """The failed checks of a soak result (empty: passed)."""
     bad = []
     if r["late_steps"] > max_late:
@@ -401,18 +463,31 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cycles", type=int, default=1000)
     p.add_argument("--slow", type=int, default=1, help="slow clients among --clients")
     p.add_argument("--slow-period", type=float, default=1.0, help="s between slow reads")
-    p.add_argument("--stalled", type=int, default=0,
-                   help="extra clients that never read (the server must drop them)")
-    p.add_argument("--viser-every", type=int, default=10,
-                   help="every N-th cycle is a 3D-view client (0: none)")
+    p.add_argument(
+        "--stalled",
+        type=int,
+        default=0,
+        help="extra clients that never read (the server must drop them)",
+    )
+    p.add_argument(
+        "--viser-every", type=int, default=10, help="every N-th cycle is a 3D-view client (0: none)"
+    )
     p.add_argument("--parallel", type=int, default=CYCLE_PARALLEL, help="cycles at once")
-    p.add_argument("--max-late-fraction", type=float, default=0.01,
-                   help="late steps allowed, as a fraction of the steps")
+    p.add_argument(
+        "--max-late-fraction",
+        type=float,
+        default=0.01,
+        help="late steps allowed, as a fraction of the steps",
+    )
     # The run's recorder (300 s) and move buffer (600 s) fill during the first minutes:
     # ~75 MB measured in 10 min, the same with no client at all.
     p.add_argument("--max-rss-growth-mb", type=float, default=120.0)
-    p.add_argument("--max-cycle-rss-growth-mb", type=float, default=20.0,
-                   help="RSS growth allowed across the connect/leave cycles alone")
+    p.add_argument(
+        "--max-cycle-rss-growth-mb",
+        type=float,
+        default=20.0,
+        help="RSS growth allowed across the connect/leave cycles alone",
+    )
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     if not 0 < a.minutes <= MAX_MINUTES or not 0 <= a.cycles <= MAX_CYCLES:
@@ -421,36 +496,61 @@ def main(argv: list[str] | None = None) -> int:
     try:
         server.wait_ready()
         pid = server.proc.pid if server.proc is not None else None
-        result = asyncio.run(soak(server.base, pid, a.clients, a.minutes * 60.0, a.cycles,
-                                  a.slow, a.slow_period, viser_every=a.viser_every,
-                                  parallel=a.parallel, stalled=a.stalled))
+        result = asyncio.run(
+            soak(
+                server.base,
+                pid,
+                a.clients,
+                a.minutes * 60.0,
+                a.cycles,
+                a.slow,
+                a.slow_period,
+                viser_every=a.viser_every,
+                parallel=a.parallel,
+                stalled=a.stalled,
+            )
+        )
     finally:
         server.stop()
-    failed = verdict(result, int(a.max_late_fraction * result["steps"]), a.max_rss_growth_mb,
-                     a.max_cycle_rss_growth_mb)
+    failed = verdict(
+        result,
+        int(a.max_late_fraction * result["steps"]),
+        a.max_rss_growth_mb,
+        a.max_cycle_rss_growth_mb,
+    )
     result["failed"] = failed
     if a.json:
         print(json.dumps(result, indent=1))
     else:
         rb, ra = result["rss_kb_before"] or 0, result["rss_kb_after"] or 0
-        print(f"soak {result['url']}: {result['clients']} clients ({result['slow_clients']} "
-              f"slow) for {result['hold_s']} s, then {result['cycles']} connect/leave cycles "
-              f"in {result['cycles_s']} s")
-        print(f"  steps {result['steps']}, late {result['late_steps']} (in the hold "
-              f"{result['late_steps_hold']}), resyncs {result['resyncs']}, max lag "
-              f"{result['max_lag_s_before'] * 1e3:.1f} -> {result['max_lag_s_after'] * 1e3:.1f}"
-              " ms (lifetime max before -> after)")
+        print(
+            f"soak {result['url']}: {result['clients']} clients ({result['slow_clients']} "
+            f"slow) for {result['hold_s']} s, then {result['cycles']} connect/leave cycles "
+            f"in {result['cycles_s']} s"
+        )
+        print(
+            f"  steps {result['steps']}, late {result['late_steps']} (in the hold "
+            f"{result['late_steps_hold']}), resyncs {result['resyncs']}, max lag "
+            f"{result['max_lag_s_before'] * 1e3:.1f} -> {result['max_lag_s_after'] * 1e3:.1f}"
+            " ms (lifetime max before -> after)"
+        )
         rh = result["rss_kb_after_hold"] or 0
-        print(f"  server RSS {rb / 1024:.1f} -> {rh / 1024:.1f} (after the hold) -> "
-              f"{ra / 1024:.1f} MB (peak "
-              f"{result['rss_kb_peak'] / 1024:.1f}), threads {result['threads']}, tasks "
-              f"{result['asyncio_tasks']}, fds {result['open_fds']}, viewers "
-              f"{result['viewers']}")
-        print(f"  stalled clients {result['stalled_clients']} (stream clients at the end of "
-              f"the hold: {result['stream_clients_end_of_hold']})")
-        print(f"  dropped by the server {result['server_dropped']}, client drops "
-              f"{result['client_drops']}, cycle failures {result['cycle_failures']}, "
-              f"messages {result['messages']}, largest {result['largest_message_bytes']} B")
+        print(
+            f"  server RSS {rb / 1024:.1f} -> {rh / 1024:.1f} (after the hold) -> "
+            f"{ra / 1024:.1f} MB (peak "
+            f"{result['rss_kb_peak'] / 1024:.1f}), threads {result['threads']}, tasks "
+            f"{result['asyncio_tasks']}, fds {result['open_fds']}, viewers "
+            f"{result['viewers']}"
+        )
+        print(
+            f"  stalled clients {result['stalled_clients']} (stream clients at the end of "
+            f"the hold: {result['stream_clients_end_of_hold']})"
+        )
+        print(
+            f"  dropped by the server {result['server_dropped']}, client drops "
+            f"{result['client_drops']}, cycle failures {result['cycle_failures']}, "
+            f"messages {result['messages']}, largest {result['largest_message_bytes']} B"
+        )
         print("  PASS" if not failed else "  FAIL: " + "; ".join(failed))
     return 0 if not failed else 1
 

@@ -30,8 +30,13 @@ ROOT = Path(__file__).resolve().parent.parent
 OUTPUT = ROOT / "test-output"
 CHROMIUM = os.environ.get("MPCLAB_CHROMIUM", "/usr/bin/chromium")
 CHROMIUM_ARGS = [
-    "--no-sandbox", "--disable-background-networking", "--disable-component-update",
-    "--disable-sync", "--no-first-run", "--use-gl=angle", "--use-angle=swiftshader",
+    "--no-sandbox",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--use-gl=angle",
+    "--use-angle=swiftshader",
     "--enable-unsafe-swiftshader",
     # offline: no host name resolves (the page and the 3D view are on 127.0.0.1)
     "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1",
@@ -63,14 +68,12 @@ class LiveServer:
 
     def post(self, path: str, body=None, raw: str | None = None) -> httpx.Response:
         if raw is not None:
-            return self.client.post(path, content=raw,
-                                    headers={"Content-Type": "application/json"})
+            return self.client.post(path, content=raw, headers={"Content-Type": "application/json"})
         return self.client.post(path, json=body)
 
     def put(self, path: str, body=None, raw: str | None = None) -> httpx.Response:
         if raw is not None:
-            return self.client.put(path, content=raw,
-                                   headers={"Content-Type": "application/json"})
+            return self.client.put(path, content=raw, headers={"Content-Type": "application/json"})
         return self.client.put(path, json=body)
 
     def state(self) -> dict:
@@ -111,9 +114,21 @@ def _start_server(tmp_dir: Path) -> tuple[subprocess.Popen, LiveServer]:
     log = open(log_path, "w")  # closed with the process
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "mpclab.app.server", "--host", "127.0.0.1", "--port", str(port),
-         "--viser-port", str(viser_port)],
-        cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env,
+        [
+            sys.executable,
+            "-m",
+            "mpclab.app.server",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "--viser-port",
+            str(viser_port),
+        ],
+        cwd=ROOT,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        env=env,
     )
     server = LiveServer(port, viser_port, log_path)
     deadline = time.monotonic() + 300  # a fresh cache compiles the controller's C first
@@ -219,8 +234,7 @@ class PageWatch:
 
     def _request(self, request) -> None:
         # (observed, not intercepted: a routed request waits for the test thread)
-        if not request.url.startswith(("http://127.0.0.1:", "ws://127.0.0.1:", "data:",
-                                       "blob:")):
+        if not request.url.startswith(("http://127.0.0.1:", "ws://127.0.0.1:", "data:", "blob:")):
             self.external.append(request.url)
 
     def stats(self) -> dict:
@@ -240,13 +254,13 @@ def dashboard(browser, live_server):
     (the middle of the 3D view), and its 3D view connected."""
     live_server.standard()
     live_server.post("/api/target", GIZMO_HOME).raise_for_status()
-    context = browser.new_context(viewport={"width": 1280, "height": 800},
-                                  accept_downloads=True)
+    context = browser.new_context(viewport={"width": 1280, "height": 800}, accept_downloads=True)
     page = context.new_page()
     watch = PageWatch(page)
     page.goto(live_server.base + "/", wait_until="load")
-    page.wait_for_function("() => window.__mpclab && window.__mpclab.stateMessages > 0",
-                           timeout=60000)
+    page.wait_for_function(
+        "() => window.__mpclab && window.__mpclab.stateMessages > 0", timeout=60000
+    )
     try:
         yield watch
     finally:

@@ -48,22 +48,27 @@ def test_target_is_set_in_m_and_deg_and_the_arm_follows(server):
     assert close(s["y"][:3], goal[:3], 0.002), s["y"]
     assert s["move_start_s"] > 0  # a new move started at the set-point change
     # the long field names mean the same
-    r = server.post("/api/target", {"x_m": 0.40, "y_m": 0.0, "z_m": 0.40, "roll_deg": 180,
-                                    "pitch_deg": 0, "yaw_deg": 90})
+    r = server.post(
+        "/api/target",
+        {"x_m": 0.40, "y_m": 0.0, "z_m": 0.40, "roll_deg": 180, "pitch_deg": 0, "yaw_deg": 90},
+    )
     assert r.status_code == 200 and close(r.json()["target"][:3], [0.40, 0.0, 0.40], 1e-12)
 
 
-@pytest.mark.parametrize("raw, field", [
-    ('{"x": NaN, "y": 0, "z": 0.4, "roll": 180, "pitch": 0, "yaw": 0}', "x"),
-    ('{"x": 0.4, "y": Infinity, "z": 0.4, "roll": 180, "pitch": 0, "yaw": 0}', "y"),
-    ('{"x": 0.4, "y": 0, "z": 1e999, "roll": 180, "pitch": 0, "yaw": 0}', "z"),
-    ('{"x": 0.4, "y": 0, "z": 0.4, "roll": 180, "pitch": 0}', "yaw"),
-    ('{"x": "0.4", "y": 0, "z": 0.4, "roll": 180, "pitch": 0, "yaw": 0}', "x"),
-    ('{"x": 0.4, "y": 0, "z": 0.4, "roll": 181, "pitch": 0, "yaw": 0}', "roll"),
-    ('{"x": 0.7, "y": 0, "z": 0.4, "roll": 180, "pitch": 0, "yaw": 0}', "x"),
-    ('{"x": 0.4, "y": 0, "z": -0.2, "roll": 180, "pitch": 0, "yaw": 0}', "z"),
-    ('{"x": 0.4, "y": 0, "z": 0.4, "roll": 180, "pitch": 0, "yaw": 0, "w": 1}', "w"),
-])
+@pytest.mark.parametrize(
+    "raw, field",
+    [
+        ('{"x": NaN, "y": 0, "z": 0.4, "roll": 180, "pitch": 0, "yaw": 0}', "x"),
+        ('{"x": 0.4, "y": Infinity, "z": 0.4, "roll": 180, "pitch": 0, "yaw": 0}', "y"),
+        ('{"x": 0.4, "y": 0, "z": 1e999, "roll": 180, "pitch": 0, "yaw": 0}', "z"),
+        ('{"x": 0.4, "y": 0, "z": 0.4, "roll": 180, "pitch": 0}', "yaw"),
+        ('{"x": "0.4", "y": 0, "z": 0.4, "roll": 180, "pitch": 0, "yaw": 0}', "x"),
+        ('{"x": 0.4, "y": 0, "z": 0.4, "roll": 181, "pitch": 0, "yaw": 0}', "roll"),
+        ('{"x": 0.7, "y": 0, "z": 0.4, "roll": 180, "pitch": 0, "yaw": 0}', "x"),
+        ('{"x": 0.4, "y": 0, "z": -0.2, "roll": 180, "pitch": 0, "yaw": 0}', "z"),
+        ('{"x": 0.4, "y": 0, "z": 0.4, "roll": 180, "pitch": 0, "yaw": 0, "w": 1}', "w"),
+    ],
+)
 def test_bad_targets_are_422_with_the_field_and_change_nothing(server, raw, field):
     before = server.state()["target"]
     r = server.post("/api/target", raw=raw)
@@ -75,8 +80,9 @@ def test_bad_targets_are_422_with_the_field_and_change_nothing(server, raw, fiel
 
 
 def test_target_outside_the_soft_bounds_names_the_range(server):
-    d = details(server.post("/api/target", {"x": 0.7, "y": 0, "z": 0.4, "roll": 180,
-                                            "pitch": 0, "yaw": 0}))
+    d = details(
+        server.post("/api/target", {"x": 0.7, "y": 0, "z": 0.4, "roll": 180, "pitch": 0, "yaw": 0})
+    )
     assert "[-0.56, 0.58]" in d["x"]["allowed"]
 
 
@@ -100,9 +106,17 @@ def test_config_get_and_put(server):
     assert c["mpc"]["mv_max_deg_s"] == pytest.approx([250, 250, 250, 320, 320, 420], abs=0.01)
     assert c["mpc"]["mv_rate_max_deg"] == pytest.approx([10] * 6)
     assert "per control interval" in c["units"]["mv_rate_max_deg"]
-    r = server.put("/api/config", {"mpc": {"output_weights": [80, 90, 90, 50, 50, 40],
-                                           "prediction_horizon": 8, "control_horizon": 4},
-                                   "pid": {"kd": [0.1, 0, 0, 0, 0, 0]}})
+    r = server.put(
+        "/api/config",
+        {
+            "mpc": {
+                "output_weights": [80, 90, 90, 50, 50, 40],
+                "prediction_horizon": 8,
+                "control_horizon": 4,
+            },
+            "pid": {"kd": [0.1, 0, 0, 0, 0, 0]},
+        },
+    )
     assert r.status_code == 200, r.text
     c = server.config()
     assert c["mpc"]["output_weights"] == [80, 90, 90, 50, 50, 40]
@@ -110,27 +124,31 @@ def test_config_get_and_put(server):
     assert c["pid"]["kd"][0] == 0.1
     r = server.put("/api/config", {"mpc": {"orientation_error": "rpy"}})
     assert r.status_code == 200 and r.json()["mpc"]["orientation_error"] == "rpy"
-    r = server.put("/api/config", {"mpc": {"rate_bound_reading": "per_s2",
-                                           "mv_rate_max_deg": [1000] * 6}})
+    r = server.put(
+        "/api/config", {"mpc": {"rate_bound_reading": "per_s2", "mv_rate_max_deg": [1000] * 6}}
+    )
     assert r.status_code == 200 and "deg/s^2" in r.json()["units"]["mv_rate_max_deg"]
     assert server.state()["t"] > 0  # still running
 
 
-@pytest.mark.parametrize("body, field", [
-    ({"mpc": {"prediction_horizon": 0}}, "mpc.prediction_horizon"),
-    ({"mpc": {"prediction_horizon": 2.5}}, "mpc.prediction_horizon"),
-    ({"mpc": {"prediction_horizon": 2, "control_horizon": 3}}, "mpc.control_horizon"),
-    ({"mpc": {"output_weights": [1, 2, 3]}}, "mpc.output_weights"),
-    ({"mpc": {"output_weights": [1, 2, 3, 4, 5, -6]}}, "mpc.output_weights[5]"),
-    ({"mpc": {"mv_max_deg_s": [300, 250, 250, 320, 320, 420]}}, "mpc.mv_max_deg_s[0]"),
-    ({"mpc": {"ecr": "big"}}, "mpc.ecr"),
-    ({"mpc": {"sample_time_s": 0.02}}, "mpc.sample_time_s"),
-    ({"mpc": {"position_min_m": [0.6, -0.58, -0.112]}}, "mpc.position_min_m[0]"),
-    ({"mpc": {"qp_solver": "cplex"}}, "mpc.qp_solver"),
-    ({"plant": "rigid"}, "plant"),
-    ({"pid": {"kp": [1, 1, 1, 1, 1, -1]}}, "pid.kp[5]"),
-    ({"mpc": {"horizon": 5}}, "mpc.horizon"),
-])
+@pytest.mark.parametrize(
+    "body, field",
+    [
+        ({"mpc": {"prediction_horizon": 0}}, "mpc.prediction_horizon"),
+        ({"mpc": {"prediction_horizon": 2.5}}, "mpc.prediction_horizon"),
+        ({"mpc": {"prediction_horizon": 2, "control_horizon": 3}}, "mpc.control_horizon"),
+        ({"mpc": {"output_weights": [1, 2, 3]}}, "mpc.output_weights"),
+        ({"mpc": {"output_weights": [1, 2, 3, 4, 5, -6]}}, "mpc.output_weights[5]"),
+        ({"mpc": {"mv_max_deg_s": [300, 250, 250, 320, 320, 420]}}, "mpc.mv_max_deg_s[0]"),
+        ({"mpc": {"ecr": "big"}}, "mpc.ecr"),
+        ({"mpc": {"sample_time_s": 0.02}}, "mpc.sample_time_s"),
+        ({"mpc": {"position_min_m": [0.6, -0.58, -0.112]}}, "mpc.position_min_m[0]"),
+        ({"mpc": {"qp_solver": "cplex"}}, "mpc.qp_solver"),
+        ({"plant": "rigid"}, "plant"),
+        ({"pid": {"kp": [1, 1, 1, 1, 1, -1]}}, "pid.kp[5]"),
+        ({"mpc": {"horizon": 5}}, "mpc.horizon"),
+    ],
+)
 def test_bad_config_is_422_and_nothing_is_half_applied(server, body, field):
     before = server.config()
     # a valid change travels with the invalid one: it must not be applied either
@@ -141,8 +159,9 @@ def test_bad_config_is_422_and_nothing_is_half_applied(server, body, field):
 
 
 def test_nan_in_config_is_a_json_safe_422(server):
-    r = server.put("/api/config", raw='{"mpc": {"ecr": NaN, "mv_weights": [1, 1, 1, 1, 1, '
-                                      'Infinity]}}')
+    r = server.put(
+        "/api/config", raw='{"mpc": {"ecr": NaN, "mv_weights": [1, 1, 1, 1, 1, Infinity]}}'
+    )
     d = details(r)  # parses as strict JSON: no bare NaN in the answer
     assert "mpc.ecr" in d and "mpc.mv_weights[5]" in d
     assert "[0, 1e+06]" in d["mpc.ecr"]["allowed"]
@@ -225,8 +244,7 @@ def test_change_in_one_client_shows_in_another(server):
                 if m["type"] == "config":
                     seen += 1
                     if seen == 1:  # the initial one; now another client changes it
-                        await asyncio.to_thread(server.put, "/api/config",
-                                                {"mpc": {"ecr": 123.0}})
+                        await asyncio.to_thread(server.put, "/api/config", {"mpc": {"ecr": 123.0}})
                     else:
                         return m
 

@@ -7,7 +7,6 @@ import math
 
 import numpy as np
 import pytest
-
 from mpclab.app import session as session_module
 from mpclab.app.api import ConfigIn, FieldError, merged_config
 from mpclab.app.server import is_loopback
@@ -68,9 +67,13 @@ def test_snapshot_is_json_safe_si(live):
 def test_a_rejected_configuration_changes_nothing(live):
     before = live.sim.config
     with pytest.raises(FieldError) as err:
-        merged_config(before, ConfigIn.model_validate(
-            {"controller": "nmpc", "mpc": {"prediction_horizon": 2, "control_horizon": 3}}),
-            live.robot)
+        merged_config(
+            before,
+            ConfigIn.model_validate(
+                {"controller": "nmpc", "mpc": {"prediction_horizon": 2, "control_horizon": 3}}
+            ),
+            live.robot,
+        )
     assert err.value.field == "mpc.control_horizon"
     with pytest.raises(ValueError):
         live.configure(SimulationConfig(mpc=MPCConfig(sample_time_s=0.02), plant_dt_s=0.001))

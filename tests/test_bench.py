@@ -11,15 +11,34 @@ import json
 
 import numpy as np
 import pytest
-
-from mpclab.core import bench
 from mpclab.app.cli import main as cli_main
+from mpclab.core import bench
 
-RESULT_KEYS = {"controller", "nmpc_method", "qp_solver", "step_time_s", "iterations",
-               "real_time_factor", "failed_solves", "memory", "target_median_s", "verdict",
-               "per_scenario"}
-TOP_KEYS = {"schema", "quick", "machine", "protocol", "scenarios", "results", "errors",
-            "dompc", "targets", "wall_time_s"}
+RESULT_KEYS = {
+    "controller",
+    "nmpc_method",
+    "qp_solver",
+    "step_time_s",
+    "iterations",
+    "real_time_factor",
+    "failed_solves",
+    "memory",
+    "target_median_s",
+    "verdict",
+    "per_scenario",
+}
+TOP_KEYS = {
+    "schema",
+    "quick",
+    "machine",
+    "protocol",
+    "scenarios",
+    "results",
+    "errors",
+    "dompc",
+    "targets",
+    "wall_time_s",
+}
 
 
 @pytest.fixture(scope="module")
@@ -82,9 +101,13 @@ def test_no_controller_step_regressed_3x_against_the_baseline(quick_run):
         again = bench.quick_medians(keys=set(slow))
         medians = {k: min(v, again.get(k, v)) for k, v in medians.items()}
         slow = bench.regressions(medians, baseline)
-    assert not slow, "step time regressed more than 3x its recorded median: " + ", ".join(
-        f"{k}: {got * 1e6:.1f} us vs baseline {b * 1e6:.1f} us" for k, (got, b) in slow.items()
-    ) + " (re-record after a deliberate change: python -m core.bench --record-baseline)"
+    assert not slow, (
+        "step time regressed more than 3x its recorded median: "
+        + ", ".join(
+            f"{k}: {got * 1e6:.1f} us vs baseline {b * 1e6:.1f} us" for k, (got, b) in slow.items()
+        )
+        + " (re-record after a deliberate change: python -m core.bench --record-baseline)"
+    )
 
 
 @pytest.mark.filterwarnings("ignore::FutureWarning")  # casadi's numpy notice, via do-mpc
@@ -125,10 +148,14 @@ def test_dompc_solves_the_same_problem_as_our_nlp():
     q0 = np.radians(bench.STANDARD_START_DEG)
     target = np.asarray(bench.STANDARD_TARGET)
     wide = (np.pi,) * 3
-    cfg = MPCConfig(nmpc_method="ipopt", mv_rate_max=(100.0,) * 6,
-                    output_min=(-5.0,) * 3 + tuple(-v for v in wide),
-                    output_max=(5.0,) * 3 + wide, solve_time_limit_s=5.0,
-                    **bench.dompc_shaped_overrides())
+    cfg = MPCConfig(
+        nmpc_method="ipopt",
+        mv_rate_max=(100.0,) * 6,
+        output_min=(-5.0,) * 3 + tuple(-v for v in wide),
+        output_max=(5.0,) * 3 + wide,
+        solve_time_limit_s=5.0,
+        **bench.dompc_shaped_overrides(),
+    )
     ours = make_controller("nmpc", robot, cfg)
     ours.reset(q0)
     u_ours, record = ours.step(q0, target)

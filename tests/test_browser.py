@@ -13,7 +13,6 @@ import time
 import pytest
 from conftest_app import *  # noqa: F403 - the fixtures
 from conftest_app import GIZMO_HOME, OUTPUT
-
 from mpclab.app.scene import CAMERA_FOV_DEG, CAMERA_LOOK_AT, CAMERA_POSITION, GIZMO_SCALE
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(400)]
@@ -26,8 +25,18 @@ def _wait_viewer(server, timeout=90.0) -> dict:
 def test_page_loads_with_its_controls_and_no_errors(shot_on_failure, live_server):
     page = shot_on_failure.page
     assert page.title().startswith("MPC Lab")
-    for selector in ("#viser", "#controller", "#btn-pause", "#btn-compare", "#export-html",
-                     "#plot-position", "#plot-speeds", "#plot-cost", "#plot-solve", "#cards"):
+    for selector in (
+        "#viser",
+        "#controller",
+        "#btn-pause",
+        "#btn-compare",
+        "#export-html",
+        "#plot-position",
+        "#plot-speeds",
+        "#plot-cost",
+        "#plot-solve",
+        "#cards",
+    ):
         assert page.locator(selector).count() == 1, selector
     # units in the labels
     text = page.locator("#panel").inner_text()
@@ -56,8 +65,7 @@ def test_3d_view_connects_and_draws(shot_on_failure, live_server):
     assert any("Connected" in text for _, text in shot_on_failure.console)
 
 
-def test_dragging_the_gizmo_moves_the_target_and_the_arm_follows(shot_on_failure,
-                                                                 live_server):
+def test_dragging_the_gizmo_moves_the_target_and_the_arm_follows(shot_on_failure, live_server):
     page = shot_on_failure.page
     _wait_viewer(live_server)
     s0 = live_server.state()
@@ -89,8 +97,14 @@ def test_dragging_the_gizmo_moves_the_target_and_the_arm_follows(shot_on_failure
 
 def test_target_fields_set_the_target(shot_on_failure, live_server):
     page = shot_on_failure.page
-    for name, value in (("x_m", "0.45"), ("y_m", "-0.10"), ("z_m", "0.40"),
-                        ("roll_deg", "180"), ("pitch_deg", "0"), ("yaw_deg", "90")):
+    for name, value in (
+        ("x_m", "0.45"),
+        ("y_m", "-0.10"),
+        ("z_m", "0.40"),
+        ("roll_deg", "180"),
+        ("pitch_deg", "0"),
+        ("yaw_deg", "90"),
+    ):
         page.fill(f"#target-{name}", value)
     page.click("#btn-target")
     s = live_server.wait_for(lambda s: abs(s["target"][1] + 0.10) < 1e-9, timeout=10)
@@ -98,8 +112,10 @@ def test_target_fields_set_the_target(shot_on_failure, live_server):
     # out of the soft bounds: refused, said on the page, nothing changed
     page.fill("#target-x_m", "0.9")
     page.click("#btn-target")
-    page.wait_for_function("() => document.getElementById('messages').textContent"
-                           ".includes('soft output bounds')", timeout=10000)
+    page.wait_for_function(
+        "() => document.getElementById('messages').textContent.includes('soft output bounds')",
+        timeout=10000,
+    )
     assert live_server.state()["target"][0] == pytest.approx(0.45)
 
 
@@ -117,8 +133,9 @@ def test_controller_and_weight_changed_through_the_page(shot_on_failure, live_se
         time.sleep(0.2)
     assert live_server.config()["mpc"]["output_weights"][0] == 77
     page.select_option("#rate_bound_reading", "per_s2")
-    page.wait_for_function("() => document.getElementById('rate-unit').textContent"
-                           ".includes('deg/s²')", timeout=10000)
+    page.wait_for_function(
+        "() => document.getElementById('rate-unit').textContent.includes('deg/s²')", timeout=10000
+    )
     assert live_server.config()["mpc"]["rate_bound_reading"] == "per_s2"
     page.select_option("#rate_bound_reading", "per_interval")
 
@@ -141,10 +158,16 @@ def test_plots_grow_with_extend_traces(shot_on_failure, live_server):
     rate = updates["plot-position"] / (w1 - w0)
     flushes = s1["flushes"] - s0["flushes"]
     OUTPUT.mkdir(exist_ok=True)
-    (OUTPUT / "browser-plot-rate.json").write_text(json.dumps({
-        "plot_position_updates_per_s": rate, "updates_per_plot": updates,
-        "ms_per_update_tick": (s1["extendMs"] - s0["extendMs"]) / max(flushes, 1),
-        "points": n1}))
+    (OUTPUT / "browser-plot-rate.json").write_text(
+        json.dumps(
+            {
+                "plot_position_updates_per_s": rate,
+                "updates_per_plot": updates,
+                "ms_per_update_tick": (s1["extendMs"] - s0["extendMs"]) / max(flushes, 1),
+                "points": n1,
+            }
+        )
+    )
     # 6 channels, the orientation as one rotation angle, the controller time
     assert page.locator("#cards .card").count() == 8
     page.locator("#viser").scroll_into_view_if_needed()
@@ -162,8 +185,9 @@ def test_export_downloads_a_report_that_opens(shot_on_failure, live_server, brow
     report = browser.new_page()
     errors = []
     report.on("pageerror", lambda e: errors.append(str(e)))
-    report.route("**/*", lambda r: r.abort() if not r.request.url.startswith("file:")
-                 else r.continue_())  # offline: everything it needs is inside
+    report.route(
+        "**/*", lambda r: r.abort() if not r.request.url.startswith("file:") else r.continue_()
+    )  # offline: everything it needs is inside
     report.goto(path.as_uri())
     report.wait_for_selector(".plotly-graph-div .main-svg", timeout=60000)
     assert report.title() == "MPC Lab run"

@@ -11,7 +11,6 @@ from contextlib import contextmanager
 
 import pytest
 from conftest_app import _start_server
-
 from mpclab.app.classroom import ClassroomManager
 from mpclab.core.report import make_run_record, to_json
 from mpclab.core.simulation import Simulation, SimulationConfig
@@ -79,8 +78,10 @@ def wait_state(srv, key, pred, timeout=20.0):
 def test_two_sessions_stay_independent(srv, sessions):
     a, b = sessions(), sessions()
     assert a["id"] != b["id"] and a["follow_token"] != b["follow_token"]
-    r = srv.post(f"/api/classroom/sessions/{a['id']}/target",
-                 {"x": 0.30, "y": -0.10, "z": 0.45, "roll": 180, "pitch": 0, "yaw": 90})
+    r = srv.post(
+        f"/api/classroom/sessions/{a['id']}/target",
+        {"x": 0.30, "y": -0.10, "z": 0.45, "roll": 180, "pitch": 0, "yaw": 90},
+    )
     assert r.status_code == 200, r.text
     srv.post(f"/api/classroom/sessions/{b['id']}/pause").raise_for_status()
     sa = wait_state(srv, a["id"], lambda s: s["t"] > 0.5)
@@ -96,9 +97,10 @@ def test_two_sessions_stay_independent(srv, sessions):
 
 def test_the_race_has_three_lanes_on_one_target(srv, sessions):
     a = sessions()
-    srv.post(f"/api/classroom/sessions/{a['id']}/target",
-             {"x": 0.35, "y": 0.10, "z": 0.40, "roll": 180, "pitch": 0, "yaw": 0}
-             ).raise_for_status()
+    srv.post(
+        f"/api/classroom/sessions/{a['id']}/target",
+        {"x": 0.35, "y": 0.10, "z": 0.40, "roll": 180, "pitch": 0, "yaw": 0},
+    ).raise_for_status()
     s = wait_state(srv, a["id"], lambda s: len(s["samples"]) > 5 and s["t"] > 1.0)
     assert s["lanes"] == ["lmpc", "ampc", "nmpc"]
     assert set(s["arms"]) == {"lmpc", "ampc", "nmpc"}
@@ -122,8 +124,7 @@ def test_the_race_has_three_lanes_on_one_target(srv, sessions):
 
 def test_a_target_out_of_bounds_is_422_and_changes_nothing(srv, sessions):
     a = sessions()
-    r = srv.post(f"/api/classroom/sessions/{a['id']}/target",
-                 {"x": 2.0, "y": 0.0, "z": 0.4})
+    r = srv.post(f"/api/classroom/sessions/{a['id']}/target", {"x": 2.0, "y": 0.0, "z": 0.4})
     assert r.status_code == 422
     json.loads(r.text)
     assert abs(state(srv, a["id"])["target_m_deg"][0] - 0.40) < 1e-9
@@ -134,17 +135,24 @@ def test_a_follower_reads_and_gets_403_on_writes(srv, sessions):
     tok = a["follow_token"]
     info = srv.get(f"/api/classroom/sessions/{tok}").json()
     assert info["role"] == "follower" and "id" not in info and "follow_token" not in info
-    srv.post(f"/api/classroom/sessions/{a['id']}/target",
-             {"x": 0.30, "y": 0.05, "z": 0.50, "roll": 180, "pitch": 0, "yaw": 0}
-             ).raise_for_status()
+    srv.post(
+        f"/api/classroom/sessions/{a['id']}/target",
+        {"x": 0.30, "y": 0.05, "z": 0.50, "roll": 180, "pitch": 0, "yaw": 0},
+    ).raise_for_status()
     s = state(srv, tok)
     assert s["role"] == "follower"
     assert abs(s["target_m_deg"][2] - 0.50) < 1e-9  # the leader's target
-    writes = [("post", "/target", {"x": 0.3, "y": 0.0, "z": 0.3}),
-              ("post", "/mode", {"mode": "ampc"}), ("post", "/pause", None),
-              ("post", "/resume", None), ("post", "/reset", None), ("post", "/runs", None),
-              ("post", "/lessons/horizon/start", None), ("post", "/replay", {}),
-              ("delete", "", None)]
+    writes = [
+        ("post", "/target", {"x": 0.3, "y": 0.0, "z": 0.3}),
+        ("post", "/mode", {"mode": "ampc"}),
+        ("post", "/pause", None),
+        ("post", "/resume", None),
+        ("post", "/reset", None),
+        ("post", "/runs", None),
+        ("post", "/lessons/horizon/start", None),
+        ("post", "/replay", {}),
+        ("delete", "", None),
+    ]
     for method, path, body in writes:
         url = f"/api/classroom/sessions/{tok}{path}"
         r = srv.client.request(method, url, json=body)
@@ -216,8 +224,9 @@ def test_replay_upload_good_and_bad(srv, sessions):
 def test_a_finished_move_is_a_replayable_run(srv, sessions):
     a = sessions()
     time.sleep(0.6)
-    srv.post(f"/api/classroom/sessions/{a['id']}/target",
-             {"x": 0.3, "y": 0.1, "z": 0.4}).raise_for_status()
+    srv.post(
+        f"/api/classroom/sessions/{a['id']}/target", {"x": 0.3, "y": 0.1, "z": 0.4}
+    ).raise_for_status()
     runs = state(srv, a["id"])["runs"]
     assert runs, "the move before the new target is kept as a run"
     run = srv.get(f"/api/classroom/sessions/{a['id']}/runs/{runs[-1]['id']}").json()

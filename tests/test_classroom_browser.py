@@ -13,7 +13,6 @@ from contextlib import contextmanager
 
 import pytest
 from conftest_app import OUTPUT, PageWatch, _start_server, browser  # noqa: F401
-
 from mpclab.core.report import make_run_record, to_json
 from mpclab.core.simulation import Simulation, SimulationConfig
 
@@ -46,15 +45,17 @@ class Pages:
         self.contexts, self.watches = [], []
 
     def open(self, path: str = "/classroom") -> PageWatch:
-        ctx = self.browser.new_context(viewport={"width": 1400, "height": 1000},
-                                       accept_downloads=True)
+        ctx = self.browser.new_context(
+            viewport={"width": 1400, "height": 1000}, accept_downloads=True
+        )
         self.contexts.append(ctx)
         page = ctx.new_page()
         watch = PageWatch(page)
         self.watches.append(watch)
         page.goto(self.srv.base + path, wait_until="load")
-        page.wait_for_function("() => window.__classroom && window.__classroom.stateMessages > 1",
-                               timeout=30000)
+        page.wait_for_function(
+            "() => window.__classroom && window.__classroom.stateMessages > 1", timeout=30000
+        )
         return watch
 
     def close(self):
@@ -111,8 +112,9 @@ def test_two_students_have_independent_sessions(pages, srv):
         assert abs(target_of(srv, ka)[1] + 0.10) < 1e-6
         assert abs(target_of(srv, kb)[1] - 0.20) < 1e-6  # b untouched
         b.page.click("#pause")
-        b.page.wait_for_function("() => document.getElementById('pause').textContent === "
-                                 "'Resume'", timeout=10000)
+        b.page.wait_for_function(
+            "() => document.getElementById('pause').textContent === 'Resume'", timeout=10000
+        )
         assert srv.get(f"/api/classroom/sessions/{ka}/state").json()["paused"] is False
 
 
@@ -127,11 +129,14 @@ def test_a_follower_sees_the_leader_and_cannot_change_it(pages, srv):
         set_target_on_page(lead, 0.25, 0.15, 0.50)
         fol.page.wait_for_function(
             "() => Math.abs(Number(document.querySelector('#target-form input[name=z]')"
-            ".value) - 0.5) < 1e-6", timeout=15000)
+            ".value) - 0.5) < 1e-6",
+            timeout=15000,
+        )
         status = fol.page.evaluate(
             """async () => (await fetch(`/api/classroom/sessions/${window.__classroom.key}`
                + '/target', {method: 'POST', headers: {'Content-Type': 'application/json'},
-               body: JSON.stringify({x: 0.3, y: 0.0, z: 0.3})})).status""")
+               body: JSON.stringify({x: 0.3, y: 0.0, z: 0.3})})).status"""
+        )
         assert status == 403
         fol.errors[:] = [e for e in fol.errors if "403" not in e]  # that refusal, expected
         assert abs(target_of(srv, stats(lead)["key"])[2] - 0.50) < 1e-6
@@ -148,15 +153,18 @@ def test_the_race_view_shows_three_arms_and_three_traces(pages, srv):
         set_target_on_page(w, 0.35, 0.10, 0.40)
         w.page.wait_for_function(
             "() => window.__classroom.armsDrawn === 3 && window.__classroom.plotTraces['plot-x']"
-            " === 3", timeout=15000)
+            " === 3",
+            timeout=15000,
+        )
         s = stats(w)
         assert s["lanes"] == ["lmpc", "ampc", "nmpc"]
         for plot in ("plot-x", "plot-y", "plot-z", "plot-solve"):
             assert s["plotTraces"][plot] == 3
             n = w.page.locator(f"#{plot} .scatterlayer .trace").count()
             assert n == 3, (plot, n)
-        w.page.wait_for_function("() => document.querySelectorAll('#table3 tr').length > 5",
-                                 timeout=15000)
+        w.page.wait_for_function(
+            "() => document.querySelectorAll('#table3 tr').length > 5", timeout=15000
+        )
         assert w.page.locator("#cost-table tr").count() == 6
         assert "J" in w.page.inner_text("#cost-table")
         w.page.select_option("#layout", "side")
@@ -170,8 +178,9 @@ def test_the_race_view_shows_three_arms_and_three_traces(pages, srv):
 def test_a_lesson_loads_runs_and_replays(pages, srv):
     w = pages.open()
     with no_page_errors(w):
-        w.page.wait_for_function("() => document.querySelectorAll('#lesson-select option')"
-                                 ".length === 6")
+        w.page.wait_for_function(
+            "() => document.querySelectorAll('#lesson-select option').length === 6"
+        )
         lesson_id = w.page.eval_on_selector("#lesson-select", "s => s.options[0].value")
         w.page.select_option("#lesson-select", lesson_id)
         assert w.page.inner_text("#lesson-question")
@@ -179,7 +188,8 @@ def test_a_lesson_loads_runs_and_replays(pages, srv):
         w.page.wait_for_function(
             f"() => window.__classroom.stateMessages > 0 && "
             f"document.getElementById('status').textContent.includes('lesson {lesson_id}')",
-            timeout=30000)
+            timeout=30000,
+        )
         w.page.click("#lesson-answer")  # runs the variants, then reveals the measured answer
         w.page.wait_for_selector("#lesson-answer-box:not([hidden])", timeout=90000)
         check = w.page.inner_text("#lesson-check")
@@ -210,8 +220,10 @@ def test_replay_of_a_run_record_file(pages, srv, tmp_path):
         (tmp_path / "bad.json").write_text(json.dumps(bad))
         (tmp_path / "good.json").write_text(json.dumps(good))
         w.page.set_input_files("#replay-file", str(tmp_path / "bad.json"))
-        w.page.wait_for_function("() => document.getElementById('replay-error').textContent"
-                                 ".includes('q:')", timeout=10000)
+        w.page.wait_for_function(
+            "() => document.getElementById('replay-error').textContent.includes('q:')",
+            timeout=10000,
+        )
         w.errors[:] = [e for e in w.errors if "422" not in e]  # that refusal, expected
         w.page.set_input_files("#replay-file", str(tmp_path / "good.json"))
         w.page.wait_for_function("() => window.__classroom.replay !== null", timeout=10000)

@@ -14,23 +14,26 @@ def run(*args, timeout=120):
     return subprocess.run([*MPCLAB, *args], capture_output=True, text=True, timeout=timeout)
 
 
-@pytest.mark.parametrize("args,fragment", [
-    (["run", "--controller", "pid"], "--controller"),
-    (["run", "--duration", "0"], "--duration"),
-    (["run", "--duration", "-3"], "--duration"),
-    (["run", "--duration", "nan"], "--duration"),
-    (["run", "--target", "0.4", "0.2", "nan", "180", "0", "150"], "--target"),
-    (["run", "--target", "0.4", "0.2", "0.4"], "--target"),
-    (["run", "--start", "0", "0", "0", "0", "90"], "--start"),
-    (["run", "--start", "170", "0", "0", "0", "90", "0"], "q1"),
-    (["run", "--start", "0", "0", "80", "0", "90", "0"], "q3"),
-    (["run", "--target", "0.4", "0.2", "0.9", "180", "0", "150"], "Z"),
-    (["run", "--target", "-0.6", "0.2", "0.4", "180", "0", "150"], "X"),
-    (["run", "--target", "0.4", "0.2", "0.4", "inf", "0", "150"], "--target"),
-    (["run", "--prediction-horizon", "2", "--control-horizon", "3"], "control_horizon"),
-    (["compare", "--duration", "abc"], "--duration"),
-    (["frobnicate"], "invalid choice"),
-])
+@pytest.mark.parametrize(
+    "args,fragment",
+    [
+        (["run", "--controller", "pid"], "--controller"),
+        (["run", "--duration", "0"], "--duration"),
+        (["run", "--duration", "-3"], "--duration"),
+        (["run", "--duration", "nan"], "--duration"),
+        (["run", "--target", "0.4", "0.2", "nan", "180", "0", "150"], "--target"),
+        (["run", "--target", "0.4", "0.2", "0.4"], "--target"),
+        (["run", "--start", "0", "0", "0", "0", "90"], "--start"),
+        (["run", "--start", "170", "0", "0", "0", "90", "0"], "q1"),
+        (["run", "--start", "0", "0", "80", "0", "90", "0"], "q3"),
+        (["run", "--target", "0.4", "0.2", "0.9", "180", "0", "150"], "Z"),
+        (["run", "--target", "-0.6", "0.2", "0.4", "180", "0", "150"], "X"),
+        (["run", "--target", "0.4", "0.2", "0.4", "inf", "0", "150"], "--target"),
+        (["run", "--prediction-horizon", "2", "--control-horizon", "3"], "control_horizon"),
+        (["compare", "--duration", "abc"], "--duration"),
+        (["frobnicate"], "invalid choice"),
+    ],
+)
 def test_bad_input_exits_2_with_one_line(args, fragment):
     out = run(*args)
     assert out.returncode == 2, out
@@ -43,8 +46,19 @@ def test_bad_input_exits_2_with_one_line(args, fragment):
 
 def test_run_writes_the_run_record(tmp_path):
     out_json, out_csv = tmp_path / "run.json", tmp_path / "run.csv"
-    out = run("run", "--controller", "ampc", "--duration", "0.5", "--plant", "ideal",
-              "--out", str(out_json), "--csv", str(out_csv))
+    out = run(
+        "run",
+        "--controller",
+        "ampc",
+        "--duration",
+        "0.5",
+        "--plant",
+        "ideal",
+        "--out",
+        str(out_json),
+        "--csv",
+        str(out_csv),
+    )
     assert out.returncode == 0, out.stderr
     rec = json.loads(out_json.read_text())
     n = len(rec["t"])

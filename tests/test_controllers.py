@@ -5,19 +5,20 @@ import math
 
 import numpy as np
 import pytest
-from scipy.optimize import least_squares
-
 from mpclab.core.controllers import REGISTRY, MPCConfig, make_controller
 from mpclab.core.report import make_run_record
 from mpclab.core.robot import Robot, pose_error, rotation_error, wrap_angle
 from mpclab.core.simulation import STANDARD_TARGET, Simulation, SimulationConfig
+from scipy.optimize import least_squares
 
 ROBOT = Robot()
 Q_TEST = np.radians([10.0, 15.0, -20.0, 30.0, 70.0, -40.0])
 TARGET_NEAR = ROBOT.pose(Q_TEST) + np.array([0.02, -0.015, 0.01, 0.05, -0.04, 0.03])
 UNCONSTRAINED = dict(
-    mv_max=(1e3,) * 6, mv_rate_max=(1e3,) * 6,
-    output_min=(-1e3,) * 6, output_max=(1e3,) * 6,
+    mv_max=(1e3,) * 6,
+    mv_rate_max=(1e3,) * 6,
+    output_min=(-1e3,) * 6,
+    output_max=(1e3,) * 6,
 )
 
 
@@ -26,7 +27,7 @@ def _prediction_matrix(B, p, m, T):
     S = np.zeros((6 * p, 6 * m))
     for i in range(p):
         for j in range(i + 1):
-            S[6 * i:6 * i + 6, 6 * min(j, m - 1):6 * min(j, m - 1) + 6] += T * B
+            S[6 * i : 6 * i + 6, 6 * min(j, m - 1) : 6 * min(j, m - 1) + 6] += T * B
     return S
 
 
@@ -38,15 +39,15 @@ def _closed_form(B, error, u_prev, cfg):
     rhs = [wy * np.tile(error, p)]
     for i in range(p):  # J_u: u(k+i) = z_min(i, m-1)
         blk = np.zeros((6, 6 * m))
-        blk[:, 6 * min(i, m - 1):6 * min(i, m - 1) + 6] = np.eye(6)
+        blk[:, 6 * min(i, m - 1) : 6 * min(i, m - 1) + 6] = np.eye(6)
         rows.append(np.asarray(cfg.mv_weights)[:, None] * blk)
         rhs.append(np.zeros(6))
     for i in range(m):  # J_du
         blk = np.zeros((6, 6 * m))
-        blk[:, 6 * i:6 * i + 6] = np.eye(6)
+        blk[:, 6 * i : 6 * i + 6] = np.eye(6)
         prev = u_prev if i == 0 else np.zeros(6)
         if i > 0:
-            blk[:, 6 * (i - 1):6 * i] = -np.eye(6)
+            blk[:, 6 * (i - 1) : 6 * i] = -np.eye(6)
         rows.append(np.asarray(cfg.mv_rate_weights)[:, None] * blk)
         rhs.append(np.asarray(cfg.mv_rate_weights) * prev)
     z, *_ = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)
@@ -91,8 +92,11 @@ def test_linear_mpc_keeps_its_linearisation_point():
 
 
 def _error(q, target, orientation):
-    return _model(q, target, orientation)[1] if orientation == "log" else pose_error(
-        target, ROBOT.pose(q))
+    return (
+        _model(q, target, orientation)[1]
+        if orientation == "log"
+        else pose_error(target, ROBOT.pose(q))
+    )
 
 
 def _nlp_residual(U_flat, q0, target, u_prev, cfg):
@@ -113,15 +117,22 @@ def _nlp_residual(U_flat, q0, target, u_prev, cfg):
 @pytest.mark.parametrize("method", ["sqp", "ipopt"])
 def test_converged_nmpc_equals_an_independent_nonlinear_least_squares(method, orientation):
     """Far from the target, so the FK's curvature matters over the horizon."""
-    cfg = MPCConfig(nmpc_method=method, orientation_error=orientation, **UNCONSTRAINED,
-                    solve_time_limit_s=5.0)
+    cfg = MPCConfig(
+        nmpc_method=method, orientation_error=orientation, **UNCONSTRAINED, solve_time_limit_s=5.0
+    )
     ctrl = make_controller("nmpc", ROBOT, cfg)
     target = ROBOT.pose(Q_TEST) + np.array([0.3, -0.25, 0.2, 0.8, -0.6, 0.9])
     target[3:] = wrap_angle(target[3:])
     ctrl.reset(Q_TEST)
     u, rec = ctrl.step(Q_TEST, target)
-    ref = least_squares(_nlp_residual, np.zeros(18), args=(Q_TEST, target, np.zeros(6), cfg),
-                        xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    ref = least_squares(
+        _nlp_residual,
+        np.zeros(18),
+        args=(Q_TEST, target, np.zeros(6), cfg),
+        xtol=1e-15,
+        ftol=1e-15,
+        gtol=1e-15,
+    )
     assert rec.ok
     np.testing.assert_allclose(u, ref.x[:6], atol=1e-5 * max(1.0, np.abs(ref.x).max()))
 
@@ -189,8 +200,7 @@ def test_every_controller_stays_within_limits_on_random_moves(name, seed):
     goal = start + rng.uniform(-0.8, 0.8, 6)
     goal = np.clip(goal, ROBOT.limits.lower, ROBOT.limits.upper)
     target = ROBOT.pose(goal)
-    sim = Simulation(SimulationConfig(controller=name, plant="ideal"), start_q=start,
-                     target=target)
+    sim = Simulation(SimulationConfig(controller=name, plant="ideal"), start_q=start, target=target)
     sim.run(4.0)
     rec = make_run_record(sim)
     s = rec["summary"]
@@ -229,8 +239,7 @@ def test_repeated_failures_decelerate_to_rest():
 def test_rti_tracks_within_one_percent_of_the_converged_nlp():
     errs = {}
     for method in ("rti", "sqp"):
-        cfg = SimulationConfig(controller="nmpc", plant="ideal",
-                               mpc=MPCConfig(nmpc_method=method))
+        cfg = SimulationConfig(controller="nmpc", plant="ideal", mpc=MPCConfig(nmpc_method=method))
         sim = Simulation(cfg)
         sim.run(3.0)
         a = sim.recorder.arrays()
@@ -258,14 +267,17 @@ def test_invalid_configuration_changes_nothing():
     assert sim.config is before
 
 
-@pytest.mark.parametrize("field,value,message", [
-    ("prediction_horizon", 0, "prediction_horizon"),
-    ("output_weights", (1.0,) * 5, "output_weights"),
-    ("mv_weights", (-1.0,) * 6, "mv_weights"),
-    ("mv_rate_max", (0.0,) * 6, "mv_rate_max"),
-    ("ecr", float("nan"), "ecr"),
-    ("qp_solver", "cplex", "qp_solver"),
-])
+@pytest.mark.parametrize(
+    "field,value,message",
+    [
+        ("prediction_horizon", 0, "prediction_horizon"),
+        ("output_weights", (1.0,) * 5, "output_weights"),
+        ("mv_weights", (-1.0,) * 6, "mv_weights"),
+        ("mv_rate_max", (0.0,) * 6, "mv_rate_max"),
+        ("ecr", float("nan"), "ecr"),
+        ("qp_solver", "cplex", "qp_solver"),
+    ],
+)
 def test_config_validation_names_the_field(field, value, message):
     with pytest.raises(ValueError, match=message):
         MPCConfig(**{field: value})
@@ -300,8 +312,9 @@ def test_compiled_qp_builder_equals_the_numpy_reference(name, orientation):
             ctrl._set_linearisation()
         ctrl._build.trigger()
         for attr in ("H", "f", "A", "bu", "bl"):
-            np.testing.assert_allclose(getattr(ctrl.qp, attr), getattr(ref, attr),
-                                       rtol=1e-9, atol=1e-9, err_msg=attr)
+            np.testing.assert_allclose(
+                getattr(ctrl.qp, attr), getattr(ref, attr), rtol=1e-9, atol=1e-9, err_msg=attr
+            )
         # the builder's unconstrained minimiser (its own Cholesky) and how far it breaks
         # the constraints, against numpy's solve of the reference QP
         z = np.linalg.solve(ref.H, -ref.f)

@@ -11,7 +11,8 @@ def test_state_says_unreachable_and_then_reachable(server):
     assert server.post("/api/target", far).status_code == 200
     s = server.wait_for(
         lambda s: s.get("diagnostics") and s["diagnostics"]["target"]["reachable"] is False,
-        timeout=15)
+        timeout=15,
+    )
     d = s["diagnostics"]
     assert d["target"]["wrist_distance_m"] > d["target"]["max_reach_m"]
     assert d["condition_number"] is None or d["condition_number"] >= 1.0
@@ -19,4 +20,5 @@ def test_state_says_unreachable_and_then_reachable(server):
     assert server.post("/api/target", near).status_code == 200
     server.wait_for(
         lambda s: s.get("diagnostics") and s["diagnostics"]["target"]["reachable"] is True,
-        timeout=15)
+        timeout=15,
+    )

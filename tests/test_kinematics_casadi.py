@@ -3,7 +3,6 @@
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
 from mpclab.core.kinematics_casadi import pose_functions, prediction_function
 from mpclab.core.robot import Robot, pose_error
 
@@ -11,8 +10,7 @@ ROBOT = Robot()
 FK, JAC = pose_functions(ROBOT.model)
 
 joints = st.lists(st.floats(-1.0, 1.0), min_size=6, max_size=6).map(
-    lambda u: ROBOT.limits.lower + (np.array(u) + 1) / 2 * (ROBOT.limits.upper
-                                                            - ROBOT.limits.lower)
+    lambda u: ROBOT.limits.lower + (np.array(u) + 1) / 2 * (ROBOT.limits.upper - ROBOT.limits.lower)
 )
 
 

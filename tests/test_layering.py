@@ -75,8 +75,10 @@ def test_core_source_never_imports_web_code():
     assert offenders == []
 
 
-@pytest.mark.parametrize("module", ["mpclab.core.simulation", "mpclab.core.report",
-                                    "mpclab.core.metrics", "mpclab.core.lessons"])
+@pytest.mark.parametrize(
+    "module",
+    ["mpclab.core.simulation", "mpclab.core.report", "mpclab.core.metrics", "mpclab.core.lessons"],
+)
 def test_importing_core_loads_no_web_code(module):
     code = (
         f"import sys, {module}\n"

@@ -5,7 +5,6 @@ import json
 
 import numpy as np
 import pytest
-
 from mpclab.core.lessons import lessons, run_lesson
 from mpclab.core.race import Race
 from mpclab.core.report import RunRecordError, load_run_record, make_run_record, to_json
@@ -54,14 +53,17 @@ def test_a_run_record_round_trips_for_replay():
     assert len(rec["t"]) == 30 and len(rec["q"][0]) == 6
 
 
-@pytest.mark.parametrize("mutate,field", [
-    (lambda r: r.pop("q"), "q"),
-    (lambda r: r.__setitem__("u", r["u"][:-1]), "u"),
-    (lambda r: r.__setitem__("schema", "other/1"), "schema"),
-    (lambda r: r.__setitem__("target", [0, 0, 0]), "target"),
-    (lambda r: r.__setitem__("t", list(reversed(r["t"]))), "t"),
-    (lambda r: r["y"][3].__setitem__(2, "abc"), "y"),
-])
+@pytest.mark.parametrize(
+    "mutate,field",
+    [
+        (lambda r: r.pop("q"), "q"),
+        (lambda r: r.__setitem__("u", r["u"][:-1]), "u"),
+        (lambda r: r.__setitem__("schema", "other/1"), "schema"),
+        (lambda r: r.__setitem__("target", [0, 0, 0]), "target"),
+        (lambda r: r.__setitem__("t", list(reversed(r["t"]))), "t"),
+        (lambda r: r["y"][3].__setitem__(2, "abc"), "y"),
+    ],
+)
 def test_a_bad_run_record_is_refused_naming_the_field(mutate, field):
     sim = Simulation(SimulationConfig(plant="ideal"))
     sim.run(0.1)

@@ -4,7 +4,6 @@ import math
 
 import numpy as np
 import pytest
-
 from mpclab.core.metrics import channel_metrics, run_metrics, solve_time_summary
 
 T = np.arange(0, 15, 0.001)

@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-
 from mpclab.core.plant import DynamicPlant, IdealPlant, PIDGains
 from mpclab.core.robot import Robot
 
@@ -67,7 +66,6 @@ def test_newton_euler_dynamics_equal_pinocchio_at_random_states():
     plant runs, and Pinocchio's RNEA / CRBA / ABA."""
     import casadi as ca
     import pinocchio as pin
-
     from mpclab.core.dynamics_casadi import (
         forward_dynamics_expression,
         mass_matrix_expression,
@@ -77,9 +75,15 @@ def test_newton_euler_dynamics_equal_pinocchio_at_random_states():
     model = ROBOT.model
     pm, data = model.model, model.model.createData()
     q, qd, x = (ca.SX.sym(n, 6) for n in ("q", "qd", "x"))
-    f = ca.Function("dyn", [q, qd, x], [rnea_expression(model, q, qd, x),
-                                        mass_matrix_expression(model, q),
-                                        forward_dynamics_expression(model, q, qd, x)])
+    f = ca.Function(
+        "dyn",
+        [q, qd, x],
+        [
+            rnea_expression(model, q, qd, x),
+            mass_matrix_expression(model, q),
+            forward_dynamics_expression(model, q, qd, x),
+        ],
+    )
     rng = np.random.default_rng(3)
     for _ in range(40):
         a, b, c = rng.uniform(-3, 3, 6), rng.uniform(-4, 4, 6), rng.uniform(-20, 20, 6)

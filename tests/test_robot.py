@@ -8,7 +8,6 @@ import pinocchio as pin
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
 from mpclab.core.robot import Robot, pose_error, rpy_rate_matrix, wrap_angle
 
 # The joint table of the facts file, typed here independently of the URDF:
@@ -47,9 +46,7 @@ def table_fk(q):
     return T @ tool
 
 
-joint_vectors = st.lists(st.floats(-1.0, 1.0), min_size=6, max_size=6).map(
-    lambda v: np.array(v)
-)
+joint_vectors = st.lists(st.floats(-1.0, 1.0), min_size=6, max_size=6).map(lambda v: np.array(v))
 
 
 @pytest.fixture(scope="module")
@@ -167,8 +164,9 @@ def test_wrap_angle_lands_in_the_half_open_interval(a):
 def test_wrap_angle_keeps_pi_and_maps_minus_pi_to_pi():
     assert wrap_angle(math.pi) == math.pi
     assert wrap_angle(-math.pi) == math.pi
-    np.testing.assert_allclose(wrap_angle(np.radians([179, 181, -181, 540])),
-                               np.radians([179, -179, 179, 180]), atol=1e-12)
+    np.testing.assert_allclose(
+        wrap_angle(np.radians([179, 181, -181, 540])), np.radians([179, -179, 179, 180]), atol=1e-12
+    )
 
 
 def test_pose_error_wraps_through_180_degrees():

@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
 from mpclab.core.controllers import REGISTRY, MPCConfig, make_controller
 from mpclab.core.report import make_run_record
 from mpclab.core.robot import Robot, pose_error
@@ -27,8 +26,9 @@ def _targets(seed, n, spread=0.6):
 
 
 def test_ten_thousand_steps_with_a_fault_every_tenth():
-    cfg = SimulationConfig(controller="ampc", plant="dynamic",
-                           faults=FaultInjection(fail_every=10, nan_state_every=0))
+    cfg = SimulationConfig(
+        controller="ampc", plant="dynamic", faults=FaultInjection(fail_every=10, nan_state_every=0)
+    )
     sim = Simulation(cfg)
     targets = _targets(0, 10, spread=0.4)
     for k in range(10_000):
@@ -51,8 +51,7 @@ def test_ten_thousand_steps_with_a_fault_every_tenth():
 
 @pytest.mark.parametrize("name", list(REGISTRY))
 def test_nan_in_the_measurement_never_reaches_a_solver_or_the_plant(name):
-    cfg = SimulationConfig(controller=name, plant="ideal",
-                           faults=FaultInjection(nan_state_every=5))
+    cfg = SimulationConfig(controller=name, plant="ideal", faults=FaultInjection(nan_state_every=5))
     sim = Simulation(cfg)
     sim.run(2.0)
     rec = make_run_record(sim)
@@ -68,10 +67,12 @@ unit = st.floats(0.0, 1.0)
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(name=st.sampled_from(list(REGISTRY)),
-       qs=st.lists(unit, min_size=6, max_size=6),
-       target=st.lists(finite, min_size=6, max_size=6),
-       us=st.lists(st.floats(-1.0, 1.0), min_size=6, max_size=6))
+@given(
+    name=st.sampled_from(list(REGISTRY)),
+    qs=st.lists(unit, min_size=6, max_size=6),
+    target=st.lists(finite, min_size=6, max_size=6),
+    us=st.lists(st.floats(-1.0, 1.0), min_size=6, max_size=6),
+)
 def test_any_finite_input_gives_a_finite_command_within_every_bound(name, qs, target, us):
     ctrl = CONTROLLERS[name]
     q = LIM.lower + np.array(qs) * (LIM.upper - LIM.lower)
@@ -92,8 +93,9 @@ def test_the_mpc_brakes_before_a_joint_range_limit(name):
     """A target that needs joint 1 past its range: the arm stops at the limit, not in it."""
     start = np.radians([150, 10, 10, 0, 60, 0])
     beyond = np.radians([200, 10, 10, 0, 60, 0])  # q1 = 200 deg > 165 deg
-    sim = Simulation(SimulationConfig(controller=name, plant="ideal"), start_q=start,
-                     target=ROBOT.pose(beyond))
+    sim = Simulation(
+        SimulationConfig(controller=name, plant="ideal"), start_q=start, target=ROBOT.pose(beyond)
+    )
     sim.run(3.0)
     q = np.asarray(sim.recorder.q)
     assert sim.plant.limit_hits == 0
@@ -123,8 +125,9 @@ def test_a_start_on_the_wrist_singularity_is_left_safely(name):
 def test_a_target_at_pitch_90_stays_finite(name, orientation):
     """pitch = 90 deg: the rpy representation is singular (tool z along base x)."""
     target = np.array([0.45, 0.0, 0.45, 0.0, math.pi / 2, 0.0])
-    cfg = SimulationConfig(controller=name, plant="ideal",
-                           mpc=MPCConfig(orientation_error=orientation))
+    cfg = SimulationConfig(
+        controller=name, plant="ideal", mpc=MPCConfig(orientation_error=orientation)
+    )
     sim = Simulation(cfg, target=target)
     sim.run(3.0)
     rec = make_run_record(sim)
@@ -155,8 +158,9 @@ def _strip_timing(rec):
     for key in ("solve_time_s",):
         rec.pop(key)
     rec["metrics"] = {k: v for k, v in rec["metrics"].items() if k != "solve_time"}
-    rec["summary"] = {k: v for k, v in rec["summary"].items()
-                      if k not in ("wall_time_s", "real_time_factor")}
+    rec["summary"] = {
+        k: v for k, v in rec["summary"].items() if k not in ("wall_time_s", "real_time_factor")
+    }
     return rec
 
 

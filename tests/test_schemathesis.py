@@ -83,6 +83,7 @@ def tame(case) -> None:
 def _strict(text: str):
     def bad(name):
         raise ValueError(f"bare {name} in a JSON answer")
+
     return json.loads(text, parse_constant=bad)
 
 
@@ -109,9 +110,14 @@ def test_schemathesis_finds_no_server_error(fuzz_server):
             strategy = op.as_strategy(mode, path_parameters={"key": key} if real_key else None)
 
             @given(case=strategy)
-            @settings(max_examples=MAX_EXAMPLES // 2 + 1, deadline=None, derandomize=True,
-                      database=None, phases=[Phase.explicit, Phase.generate],
-                      suppress_health_check=list(HealthCheck))
+            @settings(
+                max_examples=MAX_EXAMPLES // 2 + 1,
+                deadline=None,
+                derandomize=True,
+                database=None,
+                phases=[Phase.explicit, Phase.generate],
+                suppress_health_check=list(HealthCheck),
+            )
             def run(case):
                 tame(case)
                 response = case.call(session=http, timeout=120)
@@ -119,8 +125,9 @@ def test_schemathesis_finds_no_server_error(fuzz_server):
                 code = response.status_code
                 counts["by_status"][code] = counts["by_status"].get(code, 0) + 1
                 if code >= 500:
-                    errors.append((case.method, case.path, repr(case.body)[:300],
-                                   response.text[:300]))
+                    errors.append(
+                        (case.method, case.path, repr(case.body)[:300], response.text[:300])
+                    )
                 content_type = response.headers.get("content-type") or [""]
                 if str(content_type[0]).startswith("application/json"):
                     _strict(response.text)
@@ -132,8 +139,10 @@ def test_schemathesis_finds_no_server_error(fuzz_server):
                     raise
                 print(f"  {op.label} {mode.value}: {type(exc).__name__}")
     wall = time.monotonic() - t0
-    print(f"schemathesis: {len(operations)} operations, {counts['cases']} cases in {wall:.0f} s, "
-          f"{len(errors)} 5xx, by status {dict(sorted(counts['by_status'].items()))}")
+    print(
+        f"schemathesis: {len(operations)} operations, {counts['cases']} cases in {wall:.0f} s, "
+        f"{len(errors)} 5xx, by status {dict(sorted(counts['by_status'].items()))}"
+    )
     assert not errors, errors[:5]
     assert counts["cases"] >= 10 * len(operations)
     # and the live loop still runs

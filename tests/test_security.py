@@ -22,7 +22,6 @@ import httpx
 import pytest
 from conftest_app import _start_server, details
 from fastapi import FastAPI, WebSocket, WebSocketDisconnect
-
 from mpclab.app import security
 from mpclab.app.security import Guard, GuardStats, RateRule, Settings, TokenBuckets, same_origin
 
@@ -53,8 +52,10 @@ def fresh(srv):
 
 def strict_json(text: str):
     """Parse as strict JSON: a bare NaN or Infinity raises."""
+
     def bad(name):
         raise ValueError(f"non-standard JSON constant {name}")
+
     return json.loads(text, parse_constant=bad)
 
 
@@ -62,9 +63,16 @@ def observable(server) -> dict:
     """What a rejected change must leave untouched: the configuration and the live state's
     settings (not its time, which runs)."""
     s = server.state()
-    return {"config": server.config(), "target": s["target"], "controller": s["controller"],
-            "plant": s["plant"], "paused": s["paused"], "speed": s["speed"],
-            "config_version": s["config_version"], "scene": server.get("/api/scene").json()}
+    return {
+        "config": server.config(),
+        "target": s["target"],
+        "controller": s["controller"],
+        "plant": s["plant"],
+        "paused": s["paused"],
+        "speed": s["speed"],
+        "config_version": s["config_version"],
+        "scene": server.get("/api/scene").json(),
+    }
 
 
 # --------------------------------------------------------------------------- bad input
@@ -94,8 +102,7 @@ BAD = [
     ("POST", "/api/target", _t(roll=181), "roll", True),
     ("POST", "/api/target", _t(pitch=-180.5), "pitch", True),
     ("POST", "/api/target", _t(yaw=1e6), "yaw", True),
-    ("POST", "/api/target", json.dumps({k: v for k, v in T.items() if k != "yaw"}), "yaw",
-     False),
+    ("POST", "/api/target", json.dumps({k: v for k, v in T.items() if k != "yaw"}), "yaw", False),
     ("POST", "/api/target", _t(w=1), "w", False),
     ("POST", "/api/target", "{}", "x", False),
     ("POST", "/api/target", "[0.4, 0, 0.4, 180, 0, 0]", "body", False),
@@ -130,79 +137,187 @@ BAD = [
     ("POST", "/api/reset", '{"start_deg": "home"}', "start_deg", True),
     # configuration: horizons
     ("PUT", "/api/config", '{"mpc": {"prediction_horizon": 0}}', "mpc.prediction_horizon", True),
-    ("PUT", "/api/config", '{"mpc": {"prediction_horizon": 101}}', "mpc.prediction_horizon",
-     True),
+    ("PUT", "/api/config", '{"mpc": {"prediction_horizon": 101}}', "mpc.prediction_horizon", True),
     ("PUT", "/api/config", '{"mpc": {"prediction_horizon": -1}}', "mpc.prediction_horizon", True),
-    ("PUT", "/api/config", '{"mpc": {"prediction_horizon": 2.5}}', "mpc.prediction_horizon",
-     True),
-    ("PUT", "/api/config", '{"mpc": {"prediction_horizon": "5"}}', "mpc.prediction_horizon",
-     True),
-    ("PUT", "/api/config", '{"mpc": {"prediction_horizon": true}}', "mpc.prediction_horizon",
-     True),
-    ("PUT", "/api/config", '{"mpc": {"prediction_horizon": 1e999}}', "mpc.prediction_horizon",
-     True),
+    ("PUT", "/api/config", '{"mpc": {"prediction_horizon": 2.5}}', "mpc.prediction_horizon", True),
+    ("PUT", "/api/config", '{"mpc": {"prediction_horizon": "5"}}', "mpc.prediction_horizon", True),
+    ("PUT", "/api/config", '{"mpc": {"prediction_horizon": true}}', "mpc.prediction_horizon", True),
+    (
+        "PUT",
+        "/api/config",
+        '{"mpc": {"prediction_horizon": 1e999}}',
+        "mpc.prediction_horizon",
+        True,
+    ),
     ("PUT", "/api/config", '{"mpc": {"control_horizon": 0}}', "mpc.control_horizon", True),
-    ("PUT", "/api/config", '{"mpc": {"prediction_horizon": 4, "control_horizon": 5}}',
-     "mpc.control_horizon", True),
+    (
+        "PUT",
+        "/api/config",
+        '{"mpc": {"prediction_horizon": 4, "control_horizon": 5}}',
+        "mpc.control_horizon",
+        True,
+    ),
     ("PUT", "/api/config", '{"mpc": {"control_horizon": 6}}', "mpc.control_horizon", True),
     # weights (>= 0, finite, six of them)
-    ("PUT", "/api/config", '{"mpc": {"output_weights": [1, 1, 1, 1, 1, -1]}}',
-     "mpc.output_weights[5]", True),
-    ("PUT", "/api/config", '{"mpc": {"output_weights": [1, 1, 1, 1, 1, NaN]}}',
-     "mpc.output_weights[5]", True),
-    ("PUT", "/api/config", '{"mpc": {"output_weights": [1, 1, 1, 1, 1, Infinity]}}',
-     "mpc.output_weights[5]", True),
+    (
+        "PUT",
+        "/api/config",
+        '{"mpc": {"output_weights": [1, 1, 1, 1, 1, -1]}}',
+        "mpc.output_weights[5]",
+        True,
+    ),
+    (
+        "PUT",
+        "/api/config",
+        '{"mpc": {"output_weights": [1, 1, 1, 1, 1, NaN]}}',
+        "mpc.output_weights[5]",
+        True,
+    ),
+    (
+        "PUT",
+        "/api/config",
+        '{"mpc": {"output_weights": [1, 1, 1, 1, 1, Infinity]}}',
+        "mpc.output_weights[5]",
+        True,
+    ),
     ("PUT", "/api/config", '{"mpc": {"output_weights": [1, 1, 1]}}', "mpc.output_weights", True),
-    ("PUT", "/api/config", '{"mpc": {"output_weights": [1, 1, 1, 1, 1, 1, 1]}}',
-     "mpc.output_weights", True),
-    ("PUT", "/api/config", '{"mpc": {"output_weights": [1, 1, 1, 1, 1, 1e5]}}',
-     "mpc.output_weights[5]", True),
-    ("PUT", "/api/config", '{"mpc": {"mv_weights": [1, 1, 1, 1, 1, "a"]}}',
-     "mpc.mv_weights[5]", True),
-    ("PUT", "/api/config", '{"mpc": {"mv_rate_weights": [-0.1, 1, 1, 1, 1, 1]}}',
-     "mpc.mv_rate_weights[0]", True),
+    (
+        "PUT",
+        "/api/config",
+        '{"mpc": {"output_weights": [1, 1, 1, 1, 1, 1, 1]}}',
+        "mpc.output_weights",
+        True,
+    ),
+    (
+        "PUT",
+        "/api/config",
+        '{"mpc": {"output_weights": [1, 1, 1, 1, 1, 1e5]}}',
+        "mpc.output_weights[5]",
+        True,
+    ),
+    (
+        "PUT",
+        "/api/config",
+        '{"mpc": {"mv_weights": [1, 1, 1, 1, 1, "a"]}}',
+        "mpc.mv_weights[5]",
+        True,
+    ),
+    (
+        "PUT",
+        "/api/config",
+        '{"mpc": {"mv_rate_weights": [-0.1, 1, 1, 1, 1, 1]}}',
+        "mpc.mv_rate_weights[0]",
+        True,
+    ),
     ("PUT", "/api/config", '{"mpc": {"mv_rate_weights": 1}}', "mpc.mv_rate_weights", True),
     ("PUT", "/api/config", '{"mpc": {"ecr": -1}}', "mpc.ecr", True),
     ("PUT", "/api/config", '{"mpc": {"ecr": NaN}}', "mpc.ecr", True),
     ("PUT", "/api/config", '{"mpc": {"ecr": 1e7}}', "mpc.ecr", True),
     # limits (> 0, at most the URDF's)
-    ("PUT", "/api/config", '{"mpc": {"mv_max_deg_s": [0, 250, 250, 320, 320, 420]}}',
-     "mpc.mv_max_deg_s[0]", True),
-    ("PUT", "/api/config", '{"mpc": {"mv_max_deg_s": [-1, 250, 250, 320, 320, 420]}}',
-     "mpc.mv_max_deg_s[0]", True),
-    ("PUT", "/api/config", '{"mpc": {"mv_max_deg_s": [251, 250, 250, 320, 320, 420]}}',
-     "mpc.mv_max_deg_s[0]", True),
-    ("PUT", "/api/config", '{"mpc": {"mv_max_deg_s": [250, 250, 250, 320, 320, 1e9]}}',
-     "mpc.mv_max_deg_s[5]", True),
-    ("PUT", "/api/config", '{"mpc": {"mv_rate_max_deg": [0, 10, 10, 10, 10, 10]}}',
-     "mpc.mv_rate_max_deg[0]", True),
-    ("PUT", "/api/config", '{"mpc": {"mv_rate_max_deg": [10, 10, 10, 10, 10, -Infinity]}}',
-     "mpc.mv_rate_max_deg[5]", True),
-    ("PUT", "/api/config", '{"mpc": {"rate_bound_reading": "per_hour"}}',
-     "mpc.rate_bound_reading", True),
-    ("PUT", "/api/config", '{"mpc": {"position_min_m": [0.6, -0.58, -0.112]}}',
-     "mpc.position_min_m[0]", True),
-    ("PUT", "/api/config", '{"mpc": {"position_max_m": [0.5, 0.5]}}', "mpc.position_max_m",
-     True),
-    ("PUT", "/api/config", '{"mpc": {"position_max_m": [3, 0.5, 0.5]}}',
-     "mpc.position_max_m[0]", True),
-    ("PUT", "/api/config", '{"mpc": {"angle_min_deg": [-181, -180, -180]}}',
-     "mpc.angle_min_deg[0]", True),
-    ("PUT", "/api/config", '{"mpc": {"linearization_q_deg": [0, 0, 0, 0, 0]}}',
-     "mpc.linearization_q_deg", True),
-    ("PUT", "/api/config", '{"mpc": {"linearization_q_deg": [0, 0, 0, 0, 0, 401]}}',
-     "mpc.linearization_q_deg[5]", True),
+    (
+        "PUT",
+        "/api/config",
+        '{"mpc": {"mv_max_deg_s": [0, 250, 250, 320, 320, 420]}}',
+        "mpc.mv_max_deg_s[0]",
+        True,
+    ),
+    (
+        "PUT",
+        "/api/config",
+        '{"mpc": {"mv_max_deg_s": [-1, 250, 250, 320, 320, 420]}}',
+        "mpc.mv_max_deg_s[0]",
+        True,
+    ),
+    (
+        "PUT",
+        "/api/config",
+        '{"mpc": {"mv_max_deg_s": [251, 250, 250, 320, 320, 420]}}',
+        "mpc.mv_max_deg_s[0]",
+        True,
+    ),
+    (
+        "PUT",
+        "/api/config",
+        '{"mpc": {"mv_max_deg_s": [250, 250, 250, 320, 320, 1e9]}}',
+        "mpc.mv_max_deg_s[5]",
+        True,
+    ),
+    (
+        "PUT",
+        "/api/config",
+        '{"mpc": {"mv_rate_max_deg": [0, 10, 10, 10, 10, 10]}}',
+        "mpc.mv_rate_max_deg[0]",
+        True,
+    ),
+    (
+        "PUT",
+        "/api/config",
+        '{"mpc": {"mv_rate_max_deg": [10, 10, 10, 10, 10, -Infinity]}}',
+        "mpc.mv_rate_max_deg[5]",
+        True,
+    ),
+    (
+        "PUT",
+        "/api/config",
+        '{"mpc": {"rate_bound_reading": "per_hour"}}',
+        "mpc.rate_bound_reading",
+        True,
+    ),
+    (
+        "PUT",
+        "/api/config",
+        '{"mpc": {"position_min_m": [0.6, -0.58, -0.112]}}',
+        "mpc.position_min_m[0]",
+        True,
+    ),
+    ("PUT", "/api/config", '{"mpc": {"position_max_m": [0.5, 0.5]}}', "mpc.position_max_m", True),
+    (
+        "PUT",
+        "/api/config",
+        '{"mpc": {"position_max_m": [3, 0.5, 0.5]}}',
+        "mpc.position_max_m[0]",
+        True,
+    ),
+    (
+        "PUT",
+        "/api/config",
+        '{"mpc": {"angle_min_deg": [-181, -180, -180]}}',
+        "mpc.angle_min_deg[0]",
+        True,
+    ),
+    (
+        "PUT",
+        "/api/config",
+        '{"mpc": {"linearization_q_deg": [0, 0, 0, 0, 0]}}',
+        "mpc.linearization_q_deg",
+        True,
+    ),
+    (
+        "PUT",
+        "/api/config",
+        '{"mpc": {"linearization_q_deg": [0, 0, 0, 0, 0, 401]}}',
+        "mpc.linearization_q_deg[5]",
+        True,
+    ),
     ("PUT", "/api/config", '{"mpc": {"qp_solver": "cplex"}}', "mpc.qp_solver", True),
     ("PUT", "/api/config", '{"mpc": {"nmpc_method": "magic"}}', "mpc.nmpc_method", True),
-    ("PUT", "/api/config", '{"mpc": {"nmpc_max_iterations": 0}}', "mpc.nmpc_max_iterations",
-     True),
-    ("PUT", "/api/config", '{"mpc": {"nmpc_max_iterations": 1.5}}', "mpc.nmpc_max_iterations",
-     True),
+    ("PUT", "/api/config", '{"mpc": {"nmpc_max_iterations": 0}}', "mpc.nmpc_max_iterations", True),
+    (
+        "PUT",
+        "/api/config",
+        '{"mpc": {"nmpc_max_iterations": 1.5}}',
+        "mpc.nmpc_max_iterations",
+        True,
+    ),
     ("PUT", "/api/config", '{"mpc": {"solve_time_limit_s": 0}}', "mpc.solve_time_limit_s", True),
-    ("PUT", "/api/config", '{"mpc": {"solve_time_limit_s": 0.5}}', "mpc.solve_time_limit_s",
-     True),
-    ("PUT", "/api/config", '{"mpc": {"max_consecutive_failures": 0}}',
-     "mpc.max_consecutive_failures", True),
+    ("PUT", "/api/config", '{"mpc": {"solve_time_limit_s": 0.5}}', "mpc.solve_time_limit_s", True),
+    (
+        "PUT",
+        "/api/config",
+        '{"mpc": {"max_consecutive_failures": 0}}',
+        "mpc.max_consecutive_failures",
+        True,
+    ),
     ("PUT", "/api/config", '{"mpc": {"sample_time_s": 0.02}}', "mpc.sample_time_s", True),
     ("PUT", "/api/config", '{"mpc": {"sample_time_s": NaN}}', "mpc.sample_time_s", False),
     ("PUT", "/api/config", '{"mpc": {"horizon": 5}}', "mpc.horizon", False),
@@ -228,8 +343,9 @@ def test_every_bad_input_is_a_json_safe_422_naming_the_field_and_changes_nothing
             body = json.loads(raw, parse_constant=lambda c: c)  # keep NaN text as is
             if isinstance(body, dict) and "controller" not in body:
                 raw = raw[:-1] + ', "controller": "nmpc"}'
-        r = fresh.client.request(method, path, content=raw,
-                                 headers={"Content-Type": "application/json"})
+        r = fresh.client.request(
+            method, path, content=raw, headers={"Content-Type": "application/json"}
+        )
         assert r.status_code == 422, (method, path, raw, r.status_code, r.text)
         body = strict_json(r.text)  # never a bare NaN in the answer
         by_field = {d["field"]: d for d in body["detail"]}
@@ -243,12 +359,22 @@ def test_every_bad_input_is_a_json_safe_422_naming_the_field_and_changes_nothing
 
 
 def test_query_and_path_garbage_is_rejected(fresh):
-    for params in ({"format": "pdf"}, {"format": "../../etc/passwd"}, {"source": "../run"},
-                   {"source": "/etc/passwd"}, {"format": "HTML"}):
+    for params in (
+        {"format": "pdf"},
+        {"format": "../../etc/passwd"},
+        {"source": "../run"},
+        {"source": "/etc/passwd"},
+        {"format": "HTML"},
+    ):
         d = details(fresh.get("/api/report", params=params))
         assert any(k.startswith("query.") for k in d), d
-    for path in ("/api/report/../../etc/passwd", "/api/report/%2e%2e%2fetc%2fpasswd",
-                 "/static/../app/api.py", "/static/%2e%2e/app/api.py", "/api/nothing"):
+    for path in (
+        "/api/report/../../etc/passwd",
+        "/api/report/%2e%2e%2fetc%2fpasswd",
+        "/static/../app/api.py",
+        "/static/%2e%2e/app/api.py",
+        "/api/nothing",
+    ):
         r = fresh.get(path)
         assert r.status_code == 404, (path, r.status_code)
         assert "import" not in r.text
@@ -273,7 +399,6 @@ def test_both_servers_bind_loopback_by_default_and_a_wide_bind_warns(monkeypatch
     import inspect
 
     import uvicorn
-
     from mpclab.app import server as server_module
     from mpclab.app.cli import build_parser
 
@@ -312,12 +437,20 @@ def test_host_header_is_checked_on_loopback(fresh):
 
 def test_state_changing_requests_from_a_foreign_origin_are_refused(fresh):
     before = observable(fresh)
-    for origin in ("http://evil.example", f"http://localhost:{fresh.port}", "null",
-                   f"https://127.0.0.1:{fresh.port}", f"http://127.0.0.1:{fresh.port + 1}"):
+    for origin in (
+        "http://evil.example",
+        f"http://localhost:{fresh.port}",
+        "null",
+        f"https://127.0.0.1:{fresh.port}",
+        f"http://127.0.0.1:{fresh.port + 1}",
+    ):
         h = {"Origin": origin}
-        for method, path, body in (("POST", "/api/pause", None), ("POST", "/api/reset", None),
-                                   ("POST", "/api/target", T),
-                                   ("PUT", "/api/config", {"mpc": {"ecr": 3.0}})):
+        for method, path, body in (
+            ("POST", "/api/pause", None),
+            ("POST", "/api/reset", None),
+            ("POST", "/api/target", T),
+            ("PUT", "/api/config", {"mpc": {"ecr": 3.0}}),
+        ):
             r = fresh.client.request(method, path, json=body, headers=h)
             assert r.status_code == 403, (origin, path, r.status_code)
             assert "Origin" in r.json()["detail"]
@@ -350,8 +483,13 @@ def test_websocket_handshake_from_a_foreign_origin_is_refused(fresh):
     url = fresh.base.replace("http://", "ws://") + "/api/stream"
     assert _ws_status(url, None) == 101  # tools and tests send no Origin
     assert _ws_status(url, fresh.base) == 101  # the page's own origin
-    for origin in ("http://evil.example", f"http://localhost:{fresh.port}", "null",
-                   f"http://127.0.0.1:{fresh.port + 1}", f"https://127.0.0.1:{fresh.port}"):
+    for origin in (
+        "http://evil.example",
+        f"http://localhost:{fresh.port}",
+        "null",
+        f"http://127.0.0.1:{fresh.port + 1}",
+        f"https://127.0.0.1:{fresh.port}",
+    ):
         assert _ws_status(url, origin) == 403, origin
     guards = fresh.get("/api/health").json()["guards"]
     assert guards["refused_origin"] >= 5
@@ -371,12 +509,14 @@ def test_request_bodies_are_capped_chunked_ones_too(fresh):
     r = fresh.client.post("/api/speed", content=big, headers={"Content-Type": "application/json"})
     assert r.status_code == 413 and str(cap) in r.json()["detail"]
     # chunked: no Content-Length
-    r = fresh.client.post("/api/speed", content=_chunks(cap + 1),
-                          headers={"Content-Type": "application/json"})
+    r = fresh.client.post(
+        "/api/speed", content=_chunks(cap + 1), headers={"Content-Type": "application/json"}
+    )
     assert "content-length" not in r.request.headers
     assert r.status_code == 413, r.text
-    r = fresh.client.put("/api/config", content=_chunks(10 * cap),
-                         headers={"Content-Type": "application/json"})
+    r = fresh.client.put(
+        "/api/config", content=_chunks(10 * cap), headers={"Content-Type": "application/json"}
+    )
     assert r.status_code == 413
     # a GET with a body, too
     r = fresh.client.request("GET", "/api/state", content=_chunks(cap + 1))
@@ -476,8 +616,9 @@ def test_a_stalled_client_is_dropped_under_real_flow_control():
     stats = GuardStats()
     app = Guard(inner, Settings(send_timeout_s=1.0), stats)
     port = _free_port()
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="error",
-                                           ws="websockets-sansio"))
+    server = uvicorn.Server(
+        uvicorn.Config(app, host="127.0.0.1", port=port, log_level="error", ws="websockets-sansio")
+    )
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
     s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -489,10 +630,14 @@ def test_a_stalled_client_is_dropped_under_real_flow_control():
         s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
         s.settimeout(10)
         s.connect(("127.0.0.1", port))
-        s.sendall((f"GET /api/stream HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n"
-                   "Upgrade: websocket\r\nConnection: Upgrade\r\n"
-                   "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
-                   "Sec-WebSocket-Version: 13\r\n\r\n").encode())
+        s.sendall(
+            (
+                f"GET /api/stream HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n"
+                "Upgrade: websocket\r\nConnection: Upgrade\r\n"
+                "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
+                "Sec-WebSocket-Version: 13\r\n\r\n"
+            ).encode()
+        )
         assert b"101" in s.recv(64)  # accepted; from now on nothing is read
         deadline = time.monotonic() + 60
         while progress["ended"] is None:
@@ -589,9 +734,13 @@ def test_stream_client_cap_and_send_timeout_in_process():
     guard = Guard(ws_app, Settings(max_stream_clients=2, send_timeout_s=0.2), stats)
 
     def scope(query=b""):
-        return {"type": "websocket", "path": "/api/stream", "query_string": query,
-                "headers": [(b"host", b"127.0.0.1:8000")],
-                "extensions": {"websocket.http.response": {}}}
+        return {
+            "type": "websocket",
+            "path": "/api/stream",
+            "query_string": query,
+            "headers": [(b"host", b"127.0.0.1:8000")],
+            "extensions": {"websocket.http.response": {}},
+        }
 
     async def connect_msg():
         return {"type": "websocket.connect"}
@@ -602,6 +751,7 @@ def test_stream_client_cap_and_send_timeout_in_process():
         def sender(i):
             async def send(m):
                 sent[i].append(m)
+
             return send
 
         tasks = [asyncio.create_task(guard(scope(), connect_msg, sender(i))) for i in range(2)]
@@ -644,8 +794,12 @@ def test_a_departed_client_ends_its_route_at_once_in_process():
 
     stats = GuardStats()
     guard = Guard(sender_only, Settings(), stats)
-    scope = {"type": "websocket", "path": "/api/stream", "query_string": b"",
-             "headers": [(b"host", b"127.0.0.1:8000")]}
+    scope = {
+        "type": "websocket",
+        "path": "/api/stream",
+        "query_string": b"",
+        "headers": [(b"host", b"127.0.0.1:8000")],
+    }
 
     async def go():
         messages = asyncio.Queue()

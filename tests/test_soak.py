@@ -35,8 +35,16 @@ def test_short_soak_twenty_clients_one_slow_then_connect_leave_cycles(tmp_path):
     server = soak.Server(log_dir=tmp_path)
     try:
         server.wait_ready()
-        r = asyncio.run(soak.soak(server.base, server.proc.pid, clients=SOAK_CLIENTS,
-                                  seconds=SOAK_S, cycles=SOAK_CYCLES, slow=1))
+        r = asyncio.run(
+            soak.soak(
+                server.base,
+                server.proc.pid,
+                clients=SOAK_CLIENTS,
+                seconds=SOAK_S,
+                cycles=SOAK_CYCLES,
+                slow=1,
+            )
+        )
     finally:
         server.stop()
     report = json.dumps(r, indent=1)

@@ -60,6 +60,7 @@ def ui_server(tmp_path_factory):
 def _strict(text: str):
     def bad(name):
         raise AssertionError(f"bare {name} in a JSON answer")
+
     return json.loads(text, parse_constant=bad)
 
 
@@ -76,9 +77,16 @@ def _wrap(a: float) -> float:
 
 
 finite = st.floats(allow_nan=False, allow_infinity=False)
-garbage = st.one_of(st.just(float("nan")), st.just(float("inf")), st.just(-float("inf")),
-                    st.text(max_size=5), st.booleans(), st.none(), st.lists(finite, max_size=2),
-                    st.dictionaries(st.text(max_size=3), finite, max_size=2))
+garbage = st.one_of(
+    st.just(float("nan")),
+    st.just(float("inf")),
+    st.just(-float("inf")),
+    st.text(max_size=5),
+    st.booleans(),
+    st.none(),
+    st.lists(finite, max_size=2),
+    st.dictionaries(st.text(max_size=3), finite, max_size=2),
+)
 weights = st.lists(st.floats(0.0, 1e4), min_size=6, max_size=6)
 
 #: invalid configuration changes: (body, the field the 422 names)
@@ -130,8 +138,12 @@ class UIMachine(RuleBasedStateMachine):
         for i, v in enumerate(u):
             assert abs(v) <= self.urdf[i] + MV_TOL, ("u over the joint's speed limit", i, v)
             assert abs(v) <= max(self.limit[i], self.allow[i]) + MV_TOL, (
-                "u over the MV limit (and not falling to it)", i, v, self.limit[i],
-                self.allow[i])
+                "u over the MV limit (and not falling to it)",
+                i,
+                v,
+                self.limit[i],
+                self.allow[i],
+            )
             self.allow[i] = abs(v) if abs(v) > self.limit[i] else self.limit[i]
 
     def _reject(self, r: httpx.Response, field: str | None = None) -> None:
@@ -156,12 +168,19 @@ class UIMachine(RuleBasedStateMachine):
         self.paused = False
 
     # ------------------------------------------------------------------ target
-    @rule(fx=st.floats(0, 1), fy=st.floats(0, 1), fz=st.floats(0, 1),
-          roll=st.floats(-180, 180), pitch=st.floats(-180, 180), yaw=st.floats(-180, 180))
+    @rule(
+        fx=st.floats(0, 1),
+        fy=st.floats(0, 1),
+        fz=st.floats(0, 1),
+        roll=st.floats(-180, 180),
+        pitch=st.floats(-180, 180),
+        yaw=st.floats(-180, 180),
+    )
     def set_target(self, fx, fy, fz, roll, pitch, yaw):
         lo, hi = self.config["mpc"]["position_min_m"], self.config["mpc"]["position_max_m"]
-        xyz = [min(max(lo[i] + f * (hi[i] - lo[i]), lo[i]), hi[i])
-               for i, f in enumerate((fx, fy, fz))]
+        xyz = [
+            min(max(lo[i] + f * (hi[i] - lo[i]), lo[i]), hi[i]) for i, f in enumerate((fx, fy, fz))
+        ]
         body = {"x": xyz[0], "y": xyz[1], "z": xyz[2], "roll": roll, "pitch": pitch, "yaw": yaw}
         r = self.s.post("/api/target", body)
         assert r.status_code == 200, r.text
@@ -173,8 +192,9 @@ class UIMachine(RuleBasedStateMachine):
         raw = json.dumps(body)  # NaN and Infinity go as the bare tokens a client may send
         self._reject(self.s.post("/api/target", raw=raw), field)
 
-    @rule(field=st.sampled_from(["x", "y", "z", "roll", "pitch", "yaw"]),
-          excess=st.floats(1e-3, 1e6))
+    @rule(
+        field=st.sampled_from(["x", "y", "z", "roll", "pitch", "yaw"]), excess=st.floats(1e-3, 1e6)
+    )
     def set_target_out_of_range(self, field, excess):
         body = {"x": 0.4, "y": 0.0, "z": 0.4, "roll": 180, "pitch": 0, "yaw": 0}
         if field in ("x", "y", "z"):
@@ -208,8 +228,10 @@ class UIMachine(RuleBasedStateMachine):
     # ------------------------------------------------------------------ configuration
     @rule(output=weights, mv=weights, rate=weights)
     def change_weights(self, output, mv, rate):
-        r = self.s.put("/api/config", {"mpc": {"output_weights": output, "mv_weights": mv,
-                                               "mv_rate_weights": rate}})
+        r = self.s.put(
+            "/api/config",
+            {"mpc": {"output_weights": output, "mv_weights": mv, "mv_rate_weights": rate}},
+        )
         assert r.status_code == 200, r.text
         self._accept_config(r.json())
 
@@ -238,10 +260,16 @@ class UIMachine(RuleBasedStateMachine):
             body["plant"] = "ideal" if self.config["plant"] == "dynamic" else "dynamic"
         self._reject(self.s.put("/api/config", body), field)
 
-    @rule(name=st.sampled_from(["output_weights", "mv_weights", "mv_rate_weights"]),
-          index=st.integers(0, 5), value=st.one_of(
-              st.floats(max_value=-1e-9, allow_nan=False), st.floats(1e4 + 1, 1e300),
-              st.just(float("nan")), st.just(float("inf"))))
+    @rule(
+        name=st.sampled_from(["output_weights", "mv_weights", "mv_rate_weights"]),
+        index=st.integers(0, 5),
+        value=st.one_of(
+            st.floats(max_value=-1e-9, allow_nan=False),
+            st.floats(1e4 + 1, 1e300),
+            st.just(float("nan")),
+            st.just(float("inf")),
+        ),
+    )
     def change_weight_invalid(self, name, index, value):
         w = [1.0] * 6
         w[index] = value
@@ -297,8 +325,13 @@ class UIMachine(RuleBasedStateMachine):
 
 
 UIMachine.TestCase.settings = settings(
-    max_examples=30, stateful_step_count=20, deadline=None, derandomize=True, database=None,
-    suppress_health_check=list(HealthCheck))
+    max_examples=30,
+    stateful_step_count=20,
+    deadline=None,
+    derandomize=True,
+    database=None,
+    suppress_health_check=list(HealthCheck),
+)
 
 
 @pytest.mark.timeout(300)

@@ -7,7 +7,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-
 from mpclab.core.controllers.codegen import N_PARAMS, PARAM_SLICES, Buffered, lin_size, qp_functions
 from mpclab.core.controllers.config import MPCConfig
 from mpclab.core.controllers.qp import CondensedQP, QPSolution, make_backend
@@ -59,17 +58,31 @@ class MPCController:
         self.qp = qp = CondensedQP(cfg, self.mv_max, lim.lower, lim.upper)
         p, m, n, rows = qp.p, qp.m, qp.n, qp.n_rows
         self.params = np.zeros(N_PARAMS)
-        for key, value in (("wy", cfg.output_weights), ("wu", cfg.mv_weights),
-                           ("wdu", cfg.mv_rate_weights), ("rho", [cfg.ecr]),
-                           ("umax", self.mv_max), ("dumax", self.du_max),
-                           ("ylo", cfg.output_min), ("yhi", cfg.output_max),
-                           ("T", [cfg.sample_time_s]), ("damping", [1e-3]),
-                           ("qlo", lim.lower), ("qhi", lim.upper), ("brake", qp.brake)):
+        for key, value in (
+            ("wy", cfg.output_weights),
+            ("wu", cfg.mv_weights),
+            ("wdu", cfg.mv_rate_weights),
+            ("rho", [cfg.ecr]),
+            ("umax", self.mv_max),
+            ("dumax", self.du_max),
+            ("ylo", cfg.output_min),
+            ("yhi", cfg.output_max),
+            ("T", [cfg.sample_time_s]),
+            ("damping", [1e-3]),
+            ("qlo", lim.lower),
+            ("qhi", lim.upper),
+            ("brake", qp.brake),
+        ):
             self.params[PARAM_SLICES[key]] = value
         self.orientation = cfg.orientation_error
-        builder, post = qp_functions(robot.model, self.name, p, m,
-                                     tuple(int(c) for c in qp.bounded_channels),
-                                     self.orientation)
+        builder, post = qp_functions(
+            robot.model,
+            self.name,
+            p,
+            m,
+            tuple(int(c) for c in qp.bounded_channels),
+            self.orientation,
+        )
         self._qr = np.zeros(12)  # one buffer: a single finiteness check covers both
         self._q = self._qr[:6]  # measured joints, rad
         self._r = self._qr[6:]  # target pose, m and rad
@@ -89,13 +102,31 @@ class MPCController:
         self._build = Buffered(
             builder,
             inputs=[self._q, self._r, self._u_prev, self._lin, self.params],
-            outputs=[qp.H, qp.f, qp.A, qp.bu, qp.bl, self._c, self._S, self._e0,
-                     self._z_unc, self._violation],
+            outputs=[
+                qp.H,
+                qp.f,
+                qp.A,
+                qp.bu,
+                qp.bl,
+                self._c,
+                self._S,
+                self._e0,
+                self._z_unc,
+                self._violation,
+            ],
         )
         self._post = Buffered(
             post,
-            inputs=[self._z, self._c, self._S, self._e0, self._u_prev, self.params,
-                    self._command, self._r],
+            inputs=[
+                self._z,
+                self._c,
+                self._S,
+                self._e0,
+                self._u_prev,
+                self.params,
+                self._command,
+                self._r,
+            ],
             outputs=[np.zeros(4), np.zeros((p, 6)), np.zeros(2)],
         )
         assert rows == qp.A.shape[0]
@@ -203,10 +234,18 @@ class MPCController:
         u_prev[:] = command
         at_mv, at_rate = counts.tolist()
         record = StepRecord(
-            solution.status, accepted, solution.iterations, 0.0,
+            solution.status,
+            accepted,
+            solution.iterations,
+            0.0,
             dict(zip(COST_TERMS, cost_v.tolist(), strict=True)),
-            predicted.copy(), slack, fallback, int(at_mv), int(at_rate),
-            fallback == FALLBACK_DECELERATE, extra,
+            predicted.copy(),
+            slack,
+            fallback,
+            int(at_mv),
+            int(at_rate),
+            fallback == FALLBACK_DECELERATE,
+            extra,
         )
         out = command.copy()
         record.solve_time_s = time.perf_counter() - t0
@@ -245,7 +284,6 @@ class MPCController:
         ref.build(c, S, error0, self._u_prev.copy(), q=q)
         return ref
 
-
     def jacobian(self, q) -> np.ndarray:
         """(6, 6) dy/dq of the output coordinates the MPC predicts: the analytic Jacobian
         for "rpy", the geometric one for "log" (Pinocchio)."""
@@ -258,8 +296,12 @@ class MPCController:
         pose = self.robot.pose(q)
         if self.orientation == "rpy":
             return pose, pose_error(target, pose)
-        err = np.concatenate([target[:3] - pose[:3],
-                              rotation_error(target[3:], self.robot.tool_transform(q).rotation)])
+        err = np.concatenate(
+            [
+                target[:3] - pose[:3],
+                rotation_error(target[3:], self.robot.tool_transform(q).rotation),
+            ]
+        )
         return np.concatenate([pose[:3], -err[3:]]), err
 
 
@@ -274,4 +316,3 @@ class LinearModelMPC(MPCController):
         y0, err = self.output_and_error(q, target)
         p = self.qp.p
         return np.tile(y0, p), self.qp.linear_prediction_matrix(B), np.tile(err, p)
-

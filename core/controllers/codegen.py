@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import casadi as ca
 import numpy as np
-
 from mpclab.core.kinematics_casadi import (
     exp3_expression,
     kinematics_expression,
@@ -45,12 +44,22 @@ ORIENTATIONS = ("rpy", "log")
 # params layout: wy(6) wu(6) wdu(6) rho(1) umax(6) dumax(6) ylo(6) yhi(6) T(1) damping(1)
 #                qlo(6) qhi(6) brake(6)
 PARAM_SLICES = {
-    "wy": slice(0, 6), "wu": slice(6, 12), "wdu": slice(12, 18), "rho": slice(18, 19),
-    "umax": slice(19, 25), "dumax": slice(25, 31), "ylo": slice(31, 37), "yhi": slice(37, 43),
-    "T": slice(43, 44), "damping": slice(44, 45),
-    "qlo": slice(45, 51), "qhi": slice(51, 57), "brake": slice(57, 63),
+    "wy": slice(0, 6),
+    "wu": slice(6, 12),
+    "wdu": slice(12, 18),
+    "rho": slice(18, 19),
+    "umax": slice(19, 25),
+    "dumax": slice(25, 31),
+    "ylo": slice(31, 37),
+    "yhi": slice(37, 43),
+    "T": slice(43, 44),
+    "damping": slice(44, 45),
+    "qlo": slice(45, 51),
+    "qhi": slice(51, 57),
+    "brake": slice(57, 63),
 }
 N_PARAMS = 63
+
 
 def _wrap(a):
     return ca.atan2(ca.sin(a), ca.cos(a))
@@ -68,8 +77,9 @@ def lin_size(kind: str, m: int) -> int:
     return {"lmpc": 36, "ampc": 1, "nmpc": 6 * m}[kind]
 
 
-def build_qp_function(model: RobotModel, kind: str, p: int, m: int,
-                      bounded: tuple[int, ...], orientation: str = "rpy") -> ca.Function:
+def build_qp_function(
+    model: RobotModel, kind: str, p: int, m: int, bounded: tuple[int, ...], orientation: str = "rpy"
+) -> ca.Function:
     """The symbolic QP builder; see the module docstring. Outputs (numpy shapes when read
     through :class:`Buffered`): H (n, n), f (n,), A (rows, n), bu (n + rows,),
     bl (n + rows,), c (6p,), S (6p, 6m), error0 (6p,), z_unc (n,) the unconstrained
@@ -148,7 +158,7 @@ def build_qp_function(model: RobotModel, kind: str, p: int, m: int,
     )
     distinct = 1 if kind != "nmpc" else p
     G = [J_st[i].T @ Q @ J_st[i] for i in range(distinct)]
-    g = [J_st[i].T @ Q @ error0[6 * i:6 * i + 6] for i in range(p)]
+    g = [J_st[i].T @ Q @ error0[6 * i : 6 * i + 6] for i in range(p)]
     blocks = [[None] * m for _ in range(m)]
     for j in range(m):
         for k in range(m):
@@ -215,9 +225,13 @@ def build_qp_function(model: RobotModel, kind: str, p: int, m: int,
 
     outs = [H, f, A.T, bu, bl, c, S.T, error0, z_unc, violation]
     name = f"mpclab_qp_{kind}_{orientation}_p{p}_m{m}_b{''.join(map(str, bounded))}"
-    return ca.Function(name, [q, r, u_prev, lin, prm], [ca.densify(o) for o in outs],
-                       ["q", "r", "u_prev", "lin", "params"],
-                       ["H", "f", "At", "bu", "bl", "c", "St", "error0", "z_unc", "violation"])
+    return ca.Function(
+        name,
+        [q, r, u_prev, lin, prm],
+        [ca.densify(o) for o in outs],
+        ["q", "r", "u_prev", "lin", "params"],
+        ["H", "f", "At", "bu", "bl", "c", "St", "error0", "z_unc", "violation"],
+    )
 
 
 def build_post_function(p: int, m: int, orientation: str = "rpy") -> ca.Function:
@@ -246,31 +260,39 @@ def build_post_function(p: int, m: int, orientation: str = "rpy") -> ca.Function
     Jeps = P["rho"] * z[n_u] ** 2
     y = c + Su
     if orientation == "rpy":
-        pred = ca.vertcat(*[
-            ca.vertcat(y[6 * i:6 * i + 3], _wrap(y[6 * i + 3:6 * i + 6])) for i in range(p)
-        ])
+        pred = ca.vertcat(
+            *[ca.vertcat(y[6 * i : 6 * i + 3], _wrap(y[6 * i + 3 : 6 * i + 6])) for i in range(p)]
+        )
     else:  # predicted rotation exp(-e) R_target from the predicted rotation error e
         R_t = rpy_to_matrix_expression(r[3:])
-        pred = ca.vertcat(*[
-            ca.vertcat(y[6 * i:6 * i + 3],
-                       rpy_expression(exp3_expression(-e[6 * i + 3:6 * i + 6]) @ R_t))
-            for i in range(p)
-        ])
+        pred = ca.vertcat(
+            *[
+                ca.vertcat(
+                    y[6 * i : 6 * i + 3],
+                    rpy_expression(exp3_expression(-e[6 * i + 3 : 6 * i + 6]) @ R_t),
+                )
+                for i in range(p)
+            ]
+        )
     at_mv = ca.sum1(ca.fabs(command) >= P["umax"] - 1e-6)
     at_rate = ca.sum1(ca.fabs(command - u_prev) >= P["dumax"] - 1e-6)
-    return ca.Function(f"mpclab_post_{orientation}_p{p}_m{m}",
-                       [z, c, St, e0, u_prev, prm, command, r],
-                       [ca.vertcat(Jy, Ju, Jdu, Jeps), pred, ca.vertcat(at_mv, at_rate)])
+    return ca.Function(
+        f"mpclab_post_{orientation}_p{p}_m{m}",
+        [z, c, St, e0, u_prev, prm, command, r],
+        [ca.vertcat(Jy, Ju, Jdu, Jeps), pred, ca.vertcat(at_mv, at_rate)],
+    )
 
 
-def qp_functions(model: RobotModel, kind: str, p: int, m: int, bounded: tuple[int, ...],
-                 orientation: str = "rpy"):
+def qp_functions(
+    model: RobotModel, kind: str, p: int, m: int, bounded: tuple[int, ...], orientation: str = "rpy"
+):
     """(builder, post), compiled and cached per (kind, p, m, bounded channels, orientation).
     While a background compile runs, the virtual-machine functions are returned; controllers
     built after it finishes get the compiled ones."""
     key = (id(model), kind, p, m, bounded, orientation)
     builder = compiled_cached(
-        ("qp", *key), lambda: build_qp_function(model, kind, p, m, bounded, orientation))
+        ("qp", *key), lambda: build_qp_function(model, kind, p, m, bounded, orientation)
+    )
     post = compiled_cached(("post", *key), lambda: build_post_function(p, m, orientation))
     return builder, post
 

@@ -122,8 +122,11 @@ def validate_config(c: MPCConfig) -> list[str]:
         if nonneg and min(values) < 0:
             errs.append(f"{name}: values must be >= 0")
 
-    if not (isinstance(c.sample_time_s, (int, float)) and math.isfinite(c.sample_time_s)
-            and 1e-4 <= c.sample_time_s <= 1.0):
+    if not (
+        isinstance(c.sample_time_s, (int, float))
+        and math.isfinite(c.sample_time_s)
+        and 1e-4 <= c.sample_time_s <= 1.0
+    ):
         errs.append("sample_time_s: must be in [0.0001, 1] s")
     if not isinstance(c.prediction_horizon, int) or not 1 <= c.prediction_horizon <= 100:
         errs.append("prediction_horizon: must be an integer in [1, 100]")
@@ -153,8 +156,7 @@ def validate_config(c: MPCConfig) -> list[str]:
         errs.append(f"nmpc_method: one of {NMPC_METHODS}")
     if not isinstance(c.nmpc_max_iterations, int) or not 1 <= c.nmpc_max_iterations <= 100:
         errs.append("nmpc_max_iterations: must be an integer in [1, 100]")
-    if not (isinstance(c.solve_time_limit_s, (int, float)) and 1e-4 <= c.solve_time_limit_s
-            <= 10):
+    if not (isinstance(c.solve_time_limit_s, (int, float)) and 1e-4 <= c.solve_time_limit_s <= 10):
         errs.append("solve_time_limit_s: must be in [0.0001, 10] s")
     if not isinstance(c.max_consecutive_failures, int) or c.max_consecutive_failures < 1:
         errs.append("max_consecutive_failures: must be an integer >= 1")

@@ -19,7 +19,6 @@ import math
 
 import casadi as ca
 import numpy as np
-
 from mpclab.core.controllers.base import MPCController
 from mpclab.core.controllers.qp import QPSolution
 from mpclab.core.kinematics_casadi import (
@@ -46,7 +45,7 @@ class NonlinearMPC(MPCController):
         n_u = self.qp.n_u
         if self._has_plan:
             out[:-6] = self._z[6:n_u]
-            out[-6:] = self._z[n_u - 6:n_u]
+            out[-6:] = self._z[n_u - 6 : n_u]
         else:
             out[:] = np.tile(self._u_prev, self.qp.m)
         return out
@@ -98,7 +97,7 @@ class NonlinearMPC(MPCController):
             errs.append(err)
             J = self.jacobian(q_bar)
             for j in range(qp.m):
-                S[6 * i:6 * i + 6, 6 * j:6 * j + 6] = T * qp.cumulative[i, j] * J
+                S[6 * i : 6 * i + 6, 6 * j : 6 * j + 6] = T * qp.cumulative[i, j] * J
         u_bar = U_bar.ravel()
         c = np.concatenate(ys) - S @ u_bar
         error0 = S @ u_bar + np.concatenate(errs)
@@ -124,8 +123,9 @@ class NonlinearMPC(MPCController):
             d = r_sym - ca.vertcat(p_q, rpy_expression(R_q))
             e_sym = ca.vertcat(d[:3], ca.atan2(ca.sin(d[3:]), ca.cos(d[3:])))
         else:
-            e_sym = ca.vertcat(r_sym[:3] - p_q,
-                               log3_expression(rpy_to_matrix_expression(r_sym[3:]) @ R_q.T))
+            e_sym = ca.vertcat(
+                r_sym[:3] - p_q, log3_expression(rpy_to_matrix_expression(r_sym[3:]) @ R_q.T)
+            )
         y_sym = ca.vertcat(p_q, rpy_expression(R_q))
         stage = ca.Function("stage_nlp", [q_sym, r_sym], [y_sym, e_sym])
         J = 0
@@ -150,9 +150,12 @@ class NonlinearMPC(MPCController):
         J += cfg.ecr * eps**2
         nlp = {"x": z, "p": ca.vertcat(q0, r, u_prev), "f": J, "g": ca.vertcat(*g)}
         opts = {
-            "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
+            "ipopt.print_level": 0,
+            "print_time": False,
+            "ipopt.sb": "yes",
             "ipopt.max_wall_time": float(cfg.solve_time_limit_s),
-            "ipopt.tol": 1e-10, "ipopt.max_iter": 200,
+            "ipopt.tol": 1e-10,
+            "ipopt.max_iter": 200,
             # the MX graph expanded to SX: evaluations several times faster
             "expand": True,
         }
@@ -168,8 +171,12 @@ class NonlinearMPC(MPCController):
         guess = self._initial_guess()
         x0 = np.concatenate([guess.ravel(), [0.0]])
         res = self._ipopt(
-            x0=x0, p=np.concatenate([self._q, self._r, self._u_prev]),
-            lbx=self._ipopt_lbx, ubx=self._ipopt_ubx, lbg=self._ipopt_lbg, ubg=self._ipopt_ubg,
+            x0=x0,
+            p=np.concatenate([self._q, self._r, self._u_prev]),
+            lbx=self._ipopt_lbx,
+            ubx=self._ipopt_ubx,
+            lbg=self._ipopt_lbg,
+            ubg=self._ipopt_ubg,
         )
         stats = self._ipopt.stats()
         status = str(stats.get("return_status", "unknown"))

@@ -28,7 +28,6 @@ from typing import ClassVar
 
 import numpy as np
 import scipy.sparse as sp
-
 from mpclab.core.controllers.config import MPCConfig
 
 INF = 1e30  # DAQP treats |bound| >= 1e30 as infinite
@@ -68,9 +67,7 @@ class CondensedQP:
         self.block_u = np.kron(block, np.eye(6))  # (6p, 6m): z -> u(k..k+p-1)
         self.diff_u = np.kron(diff, np.eye(6))  # (6m, 6m): z -> du(k..k+m-1)
         # constant part of the Hessian (J_u, J_du)
-        self.H_const = (
-            np.kron(block.T @ block, np.diag(ru)) + np.kron(diff.T @ diff, np.diag(rd))
-        )
+        self.H_const = np.kron(block.T @ block, np.diag(ru)) + np.kron(diff.T @ diff, np.diag(rd))
         self.mv_max = np.asarray(mv_max, float)
         self.du_max = config.rate_limit_per_interval()
         # joint ranges [rad] and the braking deceleration [rad/s^2] used near them: half what
@@ -82,9 +79,10 @@ class CondensedQP:
         hi = np.asarray(config.output_max, float)
         # angle bounds only for the rpy outputs, and only when narrower than the circle
         bounded = [
-            j for j in range(6) if j < 3 or (
-                config.orientation_error == "rpy" and (hi[j] - lo[j]) < 2.0 * math.pi - 1e-9
-            )
+            j
+            for j in range(6)
+            if j < 3
+            or (config.orientation_error == "rpy" and (hi[j] - lo[j]) < 2.0 * math.pi - 1e-9)
         ]
         self.bounded_channels = np.array(bounded, dtype=int)
         self.y_lo, self.y_hi = lo, hi
@@ -114,8 +112,14 @@ class CondensedQP:
     def linear_prediction_matrix(self, B: np.ndarray) -> np.ndarray:
         return np.kron(self.cumulative, self.T * B)
 
-    def build(self, c: np.ndarray, S: np.ndarray, error0: np.ndarray, u_prev: np.ndarray,
-              q: np.ndarray | None = None):
+    def build(
+        self,
+        c: np.ndarray,
+        S: np.ndarray,
+        error0: np.ndarray,
+        u_prev: np.ndarray,
+        q: np.ndarray | None = None,
+    ):
         """Fill H, f, A, bu, bl for prediction ``Y = c + S u`` (the numpy reference of the
         compiled builder in :mod:`core.controllers.codegen`).
 
@@ -155,8 +159,9 @@ class CondensedQP:
         self.bu[o + nb :] = INF
         self.bl[o + nb :] = lo - cb
 
-    def cost_terms(self, z: np.ndarray, S: np.ndarray, error0: np.ndarray,
-                   u_prev: np.ndarray) -> dict[str, float]:
+    def cost_terms(
+        self, z: np.ndarray, S: np.ndarray, error0: np.ndarray, u_prev: np.ndarray
+    ) -> dict[str, float]:
         u = z[: self.n_u]
         e = error0 - S @ u
         useq = self.block_u @ u
@@ -180,8 +185,14 @@ class DaqpBackend:
 
     name = "daqp"
     _STATUS: ClassVar[dict[int, str]] = {
-        1: "solved", 2: "solved (soft)", -1: "primal infeasible", -2: "cycling",
-        -3: "unbounded", -4: "iteration limit", -5: "nonconvex", -6: "infeasible start",
+        1: "solved",
+        2: "solved (soft)",
+        -1: "primal infeasible",
+        -2: "cycling",
+        -3: "unbounded",
+        -4: "iteration limit",
+        -5: "nonconvex",
+        -6: "infeasible start",
     }
 
     def __init__(self, qp: CondensedQP, time_limit_s: float):
@@ -214,8 +225,9 @@ class DaqpBackend:
         flag = int(flag)
         status = self._STATUS.get(flag, f"exitflag {flag}")
         ok = flag in (1, 2)
-        return QPSolution(np.asarray(x, float) if ok else None, status, ok,
-                          int(info.get("iterations", 0)))
+        return QPSolution(
+            np.asarray(x, float) if ok else None, status, ok, int(info.get("iterations", 0))
+        )
 
 
 class OsqpBackend:
@@ -254,9 +266,19 @@ class OsqpBackend:
         A = self._csc(self._full_A(), A_mask, self._A_idx)
         self.solver = osqp.OSQP()
         self.solver.setup(
-            P, qp.f.copy(), A, self._l(), self._u(),
-            verbose=False, eps_abs=1e-8, eps_rel=1e-8, max_iter=10000, polishing=False,
-            warm_starting=True, check_termination=5, time_limit=float(time_limit_s),
+            P,
+            qp.f.copy(),
+            A,
+            self._l(),
+            self._u(),
+            verbose=False,
+            eps_abs=1e-8,
+            eps_rel=1e-8,
+            max_iter=10000,
+            polishing=False,
+            warm_starting=True,
+            check_termination=5,
+            time_limit=float(time_limit_s),
         )
 
     @staticmethod
@@ -284,8 +306,11 @@ class OsqpBackend:
     def solve(self, structure_changed: bool = True) -> QPSolution:
         qp = self.qp
         self.solver.update(
-            Px=qp.H[self._P_idx], Ax=self._full_A()[self._A_idx], q=qp.f,
-            l=self._l(), u=self._u(),
+            Px=qp.H[self._P_idx],
+            Ax=self._full_A()[self._A_idx],
+            q=qp.f,
+            l=self._l(),
+            u=self._u(),
         )
         res = self.solver.solve(raise_error=False)
         status = str(res.info.status)
