@@ -339,7 +339,7 @@ def cmd_compare(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from mpclab.core.bench import main as bench_main
+    from mpclab.bench.cli import main as bench_main
 
     return bench_main(json_path=args.json, quick=args.quick, dompc=not args.no_dompc)
 
