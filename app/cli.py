@@ -241,7 +241,7 @@ def _sim_config(args, controller: str) -> SimulationConfig:
     return SimulationConfig(controller=controller, plant=args.plant, mpc=mpc, faults=faults)
 
 
-def _simulate(cfg: SimulationConfig, start, target, duration, quiet=False) -> dict:
+def _simulate(cfg: SimulationConfig, start, target, duration) -> dict:
     from mpclab.core.report import make_run_record
 
     sim = Simulation(cfg, start_q=start, target=target)
