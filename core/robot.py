@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
+from scipy.optimize import least_squares
 
 URDF_NAME = "irb120.urdf"
 
@@ -61,29 +62,6 @@ def rotation_error(target_rpy, R) -> np.ndarray:
     """The rotation vector (3,) [rad] log(R_target R^T) in the base frame: the rotation still
     to go from R to the target, free of the rpy singularity."""
     return np.asarray(pin.log3(rpy_matrix(target_rpy) @ np.asarray(R, float).T))
-
-
-def rotation_angle(target_rpy, R) -> float:
-    """The angle [rad] between the target orientation and R."""
-    return float(np.linalg.norm(rotation_error(target_rpy, R)))
-
-
-def rpy_rate_matrix(rpy):
-    """E(rpy) (3, 3) with ``omega = E @ d(rpy)/dt`` for ``R = Rz(yaw) Ry(pitch) Rx(roll)``.
-
-    omega is the angular velocity in the base frame. ``det(E) = cos(pitch)``: singular at
-    pitch = +-pi/2.
-    """
-    _, pitch, yaw = rpy
-    cp, sp = np.cos(pitch), np.sin(pitch)
-    cy, sy = np.cos(yaw), np.sin(yaw)
-    return np.array(
-        [
-            [cy * cp, -sy, 0.0],
-            [sy * cp, cy, 0.0],
-            [-sp, 0.0, 1.0],
-        ]
-    )
 
 
 @dataclass(frozen=True)
@@ -135,9 +113,6 @@ class RobotModel:
         out.append((frame.placement.rotation.copy(), frame.placement.translation.copy(), ""))
         return out
 
-    def workspace(self) -> Robot:
-        return Robot(self)
-
 
 class Robot:
     """A workspace over a :class:`RobotModel`: kinematics at given joint angles."""
@@ -173,7 +148,9 @@ class Robot:
 
     def analytic_jacobian(self, q, damping: float = 1e-3) -> np.ndarray:
         """(6, 6) Jacobian of the pose representation the MPC predicts:
-        d(x, y, z, roll, pitch, yaw)/dq = blockdiag(I, E(rpy)^-1) @ J_geometric.
+        d(x, y, z, roll, pitch, yaw)/dq = blockdiag(I, E(rpy)^-1) @ J_geometric, with E(rpy)
+        the rpy-rate matrix ``omega = E @ d(rpy)/dt`` (omega in the base frame:
+        ``pin.rpy.computeRpyJacobian`` in LOCAL_WORLD_ALIGNED; ``det(E) = cos(pitch)``).
 
         Near the rpy singularity (pitch = +-pi/2) E^-1 is replaced by the damped
         pseudo-inverse (E^T E + lambda^2 I)^-1 E^T with ``lambda = damping`` scaled in only
@@ -181,11 +158,11 @@ class Robot:
         """
         J = self.geometric_jacobian(q)
         rpy = self.pose(q)[3:]
-        E = rpy_rate_matrix(rpy)
         cp = abs(np.cos(rpy[1]))
         if cp > 1e-2:
-            E_inv = np.linalg.inv(E)
+            E_inv = pin.rpy.computeRpyJacobianInverse(rpy, pin.LOCAL_WORLD_ALIGNED)
         else:
+            E = pin.rpy.computeRpyJacobian(rpy, pin.LOCAL_WORLD_ALIGNED)
             lam2 = damping**2 * (1.0 - cp / 1e-2) + 1e-12
             E_inv = np.linalg.solve(E.T @ E + lam2 * np.eye(3), E.T)
         out = J.copy()
@@ -215,20 +192,47 @@ class Robot:
         q = np.asarray(q, dtype=float)
         return bool(np.all(q >= self.limits.lower - tol) and np.all(q <= self.limits.upper + tol))
 
+    def ik_residual(self, target_pose, q) -> np.ndarray:
+        """(6,) what IK drives to zero: the position error p_target - p [m] and the rotation
+        vector log(R_target R^T) [rad] (base frame), free of the rpy singularity."""
+        target = np.asarray(target_pose, dtype=float)
+        T = self.tool_transform(q)
+        return np.concatenate([target[:3] - T.translation, rotation_error(target[3:], T.rotation)])
+
     def inverse_kinematics(
         self, target_pose, q_init, iterations: int = 200, tol: float = 1e-7
     ) -> tuple[np.ndarray, bool]:
-        """Damped least-squares IK to a pose (6,); returns (q, converged). For scenario
-        checks and tests, not used by the controllers."""
-        q = np.array(q_init, dtype=float)
-        for _ in range(iterations):
-            err = pose_error(target_pose, self.pose(q))
-            if np.linalg.norm(err) < tol:
-                return q, True
-            J = self.analytic_jacobian(q)
-            dq = J.T @ np.linalg.solve(J @ J.T + 1e-6 * np.eye(6), err)
-            q = np.clip(q + dq, self.limits.lower, self.limits.upper)
-        return q, bool(np.linalg.norm(pose_error(target_pose, self.pose(q))) < tol)
+        """IK to a pose (6,) within the joint ranges; returns (q, converged).
+
+        Bounded nonlinear least squares (``scipy.optimize.least_squares``, trust-region
+        reflective, ``bounds`` = the joint ranges) over :meth:`ik_residual` from ``q_init``
+        (clipped into the ranges), at most ``iterations`` residual evaluations; converged
+        when the residual's norm (m and rad mixed) is below ``tol``. Local: it finds the
+        solution near ``q_init``. For scenario checks and tests, not used by the controllers.
+        """
+        target = np.asarray(target_pose, dtype=float)
+        R_target = rpy_matrix(target[3:])
+        lower, upper = self.limits.lower, self.limits.upper
+
+        def jacobian(q):
+            # d/dq log(R_target R(q)^T) = -Jlog3 @ J_omega (a right perturbation by -omega)
+            R_rel = R_target @ self.tool_transform(q).rotation.T
+            J = self.geometric_jacobian(q)
+            return -np.vstack([J[:3], pin.Jlog3(R_rel) @ J[3:]])
+
+        solution = least_squares(
+            lambda q: self.ik_residual(target, q),
+            np.clip(np.asarray(q_init, dtype=float), lower, upper),
+            jac=jacobian,
+            bounds=(lower, upper),
+            method="trf",
+            xtol=1e-15,
+            ftol=1e-15,
+            gtol=1e-15,
+            max_nfev=iterations,
+        )
+        q = np.clip(solution.x, lower, upper)
+        return q, bool(np.linalg.norm(self.ik_residual(target, q)) < tol)
 
     # -- reach and singularity -------------------------------------------------------
     def reach(self, target_pose, q_seed, iterations: int = 100) -> dict:
@@ -236,15 +240,12 @@ class Robot:
 
         A quick geometric test first: the wrist centre (0.072 m behind tool0 along its z
         axis) must lie within the shoulder-to-wrist reach (0.27 m + |(0.302, 0.07)| m =
-        0.58 m from joint 2's axis, the arm's specified reach); then damped least-squares IK
-        from ``q_seed``. Returns ``reachable``, ``wrist_distance_m``, ``max_reach_m`` and
-        ``residual`` (the IK's remaining pose error norm, m and rad mixed)."""
+        0.58 m from joint 2's axis, the arm's specified reach); then bounded IK
+        (:meth:`inverse_kinematics`) from ``q_seed``. Returns ``reachable``,
+        ``wrist_distance_m``, ``max_reach_m`` and ``residual`` (the norm of the IK's remaining
+        :meth:`ik_residual`, m and rad mixed)."""
         target = np.asarray(target_pose, dtype=float)
-        rpy = target[3:]
-        cr, sr = np.cos(rpy[0]), np.sin(rpy[0])
-        cp, sp = np.cos(rpy[1]), np.sin(rpy[1])
-        cy, sy = np.cos(rpy[2]), np.sin(rpy[2])
-        z_tool = np.array([cy * sp * cr + sy * sr, sy * sp * cr - cy * sr, cp * cr])
+        z_tool = rpy_matrix(target[3:])[:, 2]
         wrist = target[:3] - WRIST_OFFSET_M * z_tool
         distance = float(np.linalg.norm(wrist - SHOULDER_M))
         out = {"wrist_distance_m": distance, "max_reach_m": MAX_REACH_M}
@@ -256,7 +257,7 @@ class Robot:
         centre = (self.limits.lower + self.limits.upper) / 2
         for seed in (np.asarray(q_seed, float), ready, centre):
             q, ok = self.inverse_kinematics(target, seed, iterations=iterations, tol=1e-6)
-            residual = float(np.linalg.norm(pose_error(target, self.pose(q))))
+            residual = float(np.linalg.norm(self.ik_residual(target, q)))
             if best is None or residual < best:
                 best = residual
             if ok:

@@ -8,7 +8,14 @@ import pinocchio as pin
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from mpclab.core.robot import Robot, pose_error, rpy_rate_matrix, wrap_angle
+from mpclab.core.robot import (
+    MAX_REACH_M,
+    SHOULDER_M,
+    WRIST_OFFSET_M,
+    Robot,
+    pose_error,
+    wrap_angle,
+)
 
 # The joint table of the facts file, typed here independently of the URDF:
 # (origin xyz in parent [m], axis), all origin rpy 0; tool0 = rpy (0, 90 deg, 0).
@@ -141,7 +148,49 @@ def test_analytic_jacobian_stays_finite_at_the_rpy_singularity(robot):
     assert np.all(np.isfinite(J))
 
 
-def test_rpy_rate_matrix_maps_rpy_rates_to_angular_velocity():
+def _rpy_rate_matrix(rpy):
+    """The oracle: E(rpy) with omega = E d(rpy)/dt, omega in the base frame, for
+    R = Rz(yaw) Ry(pitch) Rx(roll) (the hand-written matrix core/robot.py used before it
+    called pin.rpy.computeRpyJacobian)."""
+    _, pitch, yaw = rpy
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    return np.array([[cy * cp, -sy, 0.0], [sy * cp, cy, 0.0], [-sp, 0.0, 1.0]])
+
+
+def _analytic_jacobian(robot, q, damping=1e-3):
+    """The oracle: the analytic Jacobian on the hand-written E (the code it replaces)."""
+    J = robot.geometric_jacobian(q)
+    rpy = robot.pose(q)[3:]
+    E = _rpy_rate_matrix(rpy)
+    cp = abs(np.cos(rpy[1]))
+    if cp > 1e-2:
+        E_inv = np.linalg.inv(E)
+    else:
+        lam2 = damping**2 * (1.0 - cp / 1e-2) + 1e-12
+        E_inv = np.linalg.solve(E.T @ E + lam2 * np.eye(3), E.T)
+    return np.vstack([J[:3], E_inv @ J[3:]])
+
+
+angles = st.floats(-math.pi, math.pi)
+
+
+@settings(max_examples=300, deadline=None)
+@given(roll=angles, pitch=angles, yaw=angles)
+def test_pinocchio_rpy_jacobian_is_the_base_frame_rate_matrix(roll, pitch, yaw):
+    rpy = np.array([roll, pitch, yaw])
+    E = _rpy_rate_matrix(rpy)
+    for frame in (pin.LOCAL_WORLD_ALIGNED, pin.WORLD):  # the same for an angular velocity
+        np.testing.assert_allclose(pin.rpy.computeRpyJacobian(rpy, frame), E, atol=1e-15)
+    if abs(math.cos(pitch)) > 1e-3:  # det(E) = cos(pitch)
+        E_inv = pin.rpy.computeRpyJacobianInverse(rpy, pin.LOCAL_WORLD_ALIGNED)
+        np.testing.assert_allclose(E_inv, np.linalg.inv(E), atol=1e-12 / abs(math.cos(pitch)))
+    # not the tool frame: LOCAL is the same omega expressed in tool0, R^T E
+    R = _rot("z", yaw) @ _rot("y", pitch) @ _rot("x", roll)
+    np.testing.assert_allclose(pin.rpy.computeRpyJacobian(rpy, pin.LOCAL), R.T @ E, atol=1e-15)
+
+
+def test_rpy_jacobian_maps_rpy_rates_to_angular_velocity():
     rpy = np.array([0.3, -0.4, 1.1])
     h = 1e-7
     rates = np.array([0.2, -0.5, 0.7])
@@ -150,7 +199,18 @@ def test_rpy_rate_matrix_maps_rpy_rates_to_angular_velocity():
         return _rot("z", a[2]) @ _rot("y", a[1]) @ _rot("x", a[0])
 
     w = pin.log3(R(rpy + h * rates) @ R(rpy).T) / h
-    np.testing.assert_allclose(rpy_rate_matrix(rpy) @ rates, w, atol=1e-6)
+    E = pin.rpy.computeRpyJacobian(rpy, pin.LOCAL_WORLD_ALIGNED)
+    np.testing.assert_allclose(E @ rates, w, atol=1e-6)
+
+
+def test_analytic_jacobian_equals_the_hand_written_rate_matrix_version(robot):
+    rng = np.random.default_rng(5)
+    qs = [rng.uniform(robot.limits.lower, robot.limits.upper) for _ in range(200)]
+    qs += [np.zeros(6), np.radians([0, 0, 0, 0, 89.7, 0])]  # pitch 90 deg (damped) and near
+    for q in qs:
+        np.testing.assert_allclose(
+            robot.analytic_jacobian(q), _analytic_jacobian(robot, q), rtol=1e-9, atol=1e-9
+        )
 
 
 @given(a=st.floats(-1e3, 1e3))
@@ -180,3 +240,79 @@ def test_inverse_kinematics_reaches_the_standard_target(robot):
 
     q, ok = robot.inverse_kinematics(STANDARD_TARGET, np.radians(STANDARD_START_DEG))
     assert ok and robot.within_limits(q)
+
+
+def _clipped_dls_ik(robot, target, q_init, iterations=200, tol=1e-7):
+    """The oracle: the clipped damped least-squares IK core/robot.py used before it called
+    scipy.optimize.least_squares with bounds (it stalls when a step is clipped at a limit)."""
+    q = np.array(q_init, dtype=float)
+    for _ in range(iterations):
+        err = pose_error(target, robot.pose(q))
+        if np.linalg.norm(err) < tol:
+            return q, True
+        J = robot.analytic_jacobian(q)
+        dq = J.T @ np.linalg.solve(J @ J.T + 1e-6 * np.eye(6), err)
+        q = np.clip(q + dq, robot.limits.lower, robot.limits.upper)
+    return q, bool(np.linalg.norm(pose_error(target, robot.pose(q))) < tol)
+
+
+@pytest.mark.parametrize("at_limit", [False, True], ids=["inside", "one_joint_at_a_limit"])
+def test_bounded_ik_reaches_random_reachable_poses_within_the_ranges(robot, at_limit):
+    """Targets from FK of random joints in range (one of them on its lower or upper limit,
+    where the solution sits on the bound), seeds up to 0.5 rad away per joint, away from
+    kinematic singularities: the bounded least squares reaches every one within the ranges,
+    every target the clipped DLS reaches, and more than it."""
+    from mpclab.core.robot import NEAR_SINGULAR_CONDITION
+
+    lower, upper = robot.limits.lower, robot.limits.upper
+    rng = np.random.default_rng(11)
+    reached_new = reached_old = n = 0
+    while n < 60:
+        q_true = rng.uniform(lower, upper)
+        j = rng.integers(0, 6)
+        if at_limit:
+            q_true[j] = lower[j] if rng.random() < 0.5 else upper[j]
+        if robot.jacobian_condition(q_true) > NEAR_SINGULAR_CONDITION:
+            continue
+        n += 1
+        target = robot.pose(q_true)
+        seed = np.clip(q_true + rng.uniform(-0.5, 0.5, 6), lower, upper)
+        q, ok = robot.inverse_kinematics(target, seed)
+        assert np.all(q >= lower) and np.all(q <= upper), (q, lower, upper)
+        assert ok, (np.degrees(q_true), np.degrees(seed))
+        # the pose reached, measured independently of the solver's own residual
+        np.testing.assert_allclose(robot.tool_transform(q).translation, target[:3], atol=1e-7)
+        np.testing.assert_allclose(pose_error(target, robot.pose(q))[3:], 0.0, atol=1e-6)
+        _, ok_old = _clipped_dls_ik(robot, target, seed)
+        reached_new += ok
+        reached_old += ok_old
+    assert reached_new == n > reached_old
+
+
+def test_bounded_ik_solution_on_a_limit_stays_on_it(robot):
+    """A target whose solution has joint 3 on its upper limit (70 deg), from a seed 25 deg
+    inside the range: the answer is that q, on the bound, not past it."""
+    q_true = np.radians([20.0, 30.0, 70.0, 40.0, 60.0, -30.0])
+    q_true[2] = robot.limits.upper[2]
+    target = robot.pose(q_true)
+    q, ok = robot.inverse_kinematics(target, q_true + np.radians([10, -10, -25, 10, -10, 10]))
+    assert ok
+    assert q[2] <= robot.limits.upper[2]
+    np.testing.assert_allclose(q, q_true, atol=1e-6)
+
+
+def test_reach_measures_the_wrist_centre_behind_tool0(robot):
+    """wrist_distance_m against the hand-written tool z axis reach() used before it read
+    the third column of pin.rpy.rpyToMatrix."""
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        target = np.concatenate([rng.uniform(-0.8, 0.8, 3), rng.uniform(-math.pi, math.pi, 3)])
+        roll, pitch, yaw = target[3:]
+        cr, sr, cp, sp = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
+        cy, sy = math.cos(yaw), math.sin(yaw)
+        z_tool = np.array([cy * sp * cr + sy * sr, sy * sp * cr - cy * sr, cp * cr])
+        expected = np.linalg.norm(target[:3] - WRIST_OFFSET_M * z_tool - SHOULDER_M)
+        r = robot.reach(target, np.zeros(6), iterations=20)
+        assert r["wrist_distance_m"] == pytest.approx(expected, abs=1e-15)
+        if expected > MAX_REACH_M:
+            assert r["reachable"] is False and r["residual"] is None
