@@ -127,9 +127,14 @@ def orientation_metrics(rpy, target_rpy) -> dict:
     target = np.broadcast_to(np.asarray(target_rpy, float), rpy.shape)
     if len(rpy) == 0:
         return {"final_error_deg": 0.0, "rmse_deg": 0.0, "initial_error_deg": 0.0}
-    rel = np.einsum("nji,njk->nik", _rpy_matrices(target), _rpy_matrices(rpy))
-    cos_angle = np.clip((np.trace(rel, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
-    angle = np.degrees(np.arccos(cos_angle))
+    rel = np.einsum("nji,njk->nik", _rpy_matrices(target), _rpy_matrices(rpy))  # R_t^T R
+    # the angle of rel from its cosine (the trace) and its sine (the skew part, the norm of
+    # pin.log3's sin(angle) axis) through atan2: exact at every angle, where the arccos of
+    # the trace alone loses half the digits near 0 (1e-7 rad came back 8e-9 rad off)
+    cos_angle = (np.trace(rel, axis1=1, axis2=2) - 1.0) / 2.0
+    skew = rel - np.swapaxes(rel, 1, 2)
+    sin_angle = 0.5 * np.sqrt(skew[:, 2, 1] ** 2 + skew[:, 0, 2] ** 2 + skew[:, 1, 0] ** 2)
+    angle = np.degrees(np.arctan2(sin_angle, cos_angle))
     return {
         "final_error_deg": float(angle[-1]),
         "rmse_deg": float(np.sqrt(np.mean(angle**2))),

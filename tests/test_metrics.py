@@ -3,6 +3,7 @@
 import math
 
 import numpy as np
+import pinocchio as pin
 import pytest
 from mpclab.core.metrics import channel_metrics, run_metrics, solve_time_summary
 
@@ -103,7 +104,54 @@ def test_orientation_error_is_the_rotation_angle_whatever_the_rpy():
 
     # the same rotation written two ways at pitch = 90 deg: no error
     same = orientation_metrics(np.radians([[30.0, 90.0, 30.0]]), np.radians([0.0, 90.0, 0.0]))
-    assert same["final_error_deg"] == pytest.approx(0.0, abs=1e-4)
+    assert same["final_error_deg"] == pytest.approx(0.0, abs=1e-12)
     # a pure 10 deg turn about base z
     turn = orientation_metrics(np.radians([[180.0, 0.0, 170.0]]), np.radians([180.0, 0.0, 180.0]))
-    assert turn["final_error_deg"] == pytest.approx(10.0, abs=1e-9)
+    assert turn["final_error_deg"] == pytest.approx(10.0, abs=1e-12)
+
+
+def _trace_angle_deg(rpy, target_rpy):
+    """The oracle: the angle from the arccos of the trace of R_target^T R, what
+    core/metrics.py computed before it used scipy's Rotation (loses precision near 0)."""
+    Rt = pin.rpy.rpyToMatrix(*target_rpy)
+    R = pin.rpy.rpyToMatrix(*rpy)
+    return math.degrees(math.acos(np.clip((np.trace(Rt.T @ R) - 1.0) / 2.0, -1.0, 1.0)))
+
+
+def test_orientation_angle_equals_the_trace_formula_and_scipy_at_random_rotations():
+    from mpclab.core.metrics import orientation_metrics
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(4)
+    rpy = rng.uniform(-math.pi, math.pi, (500, 3))
+    target = rng.uniform(-math.pi, math.pi, (500, 3))
+    # scipy: "xyz" (fixed axes) is Rz(yaw) Ry(pitch) Rx(roll); magnitude from the quaternion
+    scipy_deg = np.degrees(
+        (Rotation.from_euler("xyz", target).inv() * Rotation.from_euler("xyz", rpy)).magnitude()
+    )
+    for r, t, ref in zip(rpy, target, scipy_deg, strict=True):
+        got = orientation_metrics(r[None, :], t)["final_error_deg"]
+        assert got == pytest.approx(ref, rel=0, abs=1e-12)
+        # the trace formula is well conditioned away from 0 and 180 deg
+        assert got == pytest.approx(_trace_angle_deg(r, t), rel=0, abs=1e-6)
+    m = orientation_metrics(rpy, target)
+    assert m["initial_error_deg"] == pytest.approx(scipy_deg[0], rel=0, abs=1e-12)
+    assert m["rmse_deg"] == pytest.approx(math.sqrt(np.mean(scipy_deg**2)), rel=1e-13)
+
+
+@pytest.mark.parametrize("angle_rad", [1e-3, 1e-5, 1e-7, 1e-9])
+def test_orientation_angle_is_exact_at_small_angles(angle_rad):
+    """A known rotation of angle_rad about a random axis after a random target: the angle
+    comes back to 1e-12 deg (measured: within 6e-14 deg; the arccos of the trace was off by
+    5e-11 deg at 1e-3 rad and 5e-7 deg at 1e-7 rad)."""
+    from mpclab.core.metrics import orientation_metrics
+
+    rng = np.random.default_rng(int(-math.log10(angle_rad)))
+    for _ in range(20):
+        target = rng.uniform(-math.pi, math.pi, 3)
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        R = pin.rpy.rpyToMatrix(*target) @ pin.exp3(angle_rad * axis)
+        rpy = pin.rpy.matrixToRpy(R)
+        got = orientation_metrics(rpy[None, :], target)["final_error_deg"]
+        assert got == pytest.approx(math.degrees(angle_rad), rel=0, abs=1e-12)
