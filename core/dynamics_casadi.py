@@ -7,7 +7,8 @@ dynamics against ``pin.aba`` at random states): the classical recursive Newton-E
 algorithm over the chain Pinocchio read from the URDF (:attr:`RobotModel.chain`) with the
 link inertias Pinocchio holds (mass, centre of mass and rotational inertia about it, in the
 joint frame), the mass matrix as its columns M e_j = RNEA(q, 0, e_j) without gravity, and
-the accelerations by a Cholesky solve of M.
+the accelerations by a Cholesky solve of M. Written here, not taken from
+``pinocchio.casadi``: the PyPI ``pin`` wheel is built without it.
 
 :func:`plant_period_function` unrolls :class:`core.plant.DynamicPlant`'s 1 kHz step (PID
 with gravity feed-forward, torque limits, clamping anti-windup, semi-implicit Euler, joint

@@ -1,13 +1,13 @@
 """CasADi expression of the same kinematic chain, for the nonlinear MPC.
 
 Built from the placements Pinocchio read from the URDF (:attr:`RobotModel.chain`), so the
-chain is never retyped; tests check it against Pinocchio at random joint angles.
+chain is never retyped; tests check it against Pinocchio at random joint angles. Written
+here, not taken from ``pinocchio.casadi``: the PyPI ``pin`` wheel is built without it.
 """
 
 from __future__ import annotations
 
 import casadi as ca
-import numpy as np
 from mpclab.core.robot import RobotModel
 
 
@@ -159,12 +159,3 @@ def prediction_function(
     Y = ca.horzcat(*ys)
     S = ca.jacobian(ca.vec(Y), ca.vec(U))
     return ca.Function("prediction", [q0, U], [Y, S, ca.horzcat(*qs)], ["q0", "U"], ["Y", "S", "Q"])
-
-
-def evaluate(function: ca.Function, *args) -> list[np.ndarray]:
-    """Call a CasADi function on numpy inputs and return numpy outputs."""
-    return (
-        [np.asarray(out) for out in function(*args)]
-        if function.n_out() > 1
-        else [np.asarray(function(*args))]
-    )
