@@ -13,7 +13,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from mpclab.core.controllers import CONTROLLER_NAMES, MPCConfig, make_controller
 from mpclab.core.plant import PLANT_KINDS, PIDGains, make_plant
-from mpclab.core.robot import CHANNELS, Robot, wrap_angle
+from mpclab.core.robot import Robot, wrap_angle
 
 DEG = math.pi / 180.0
 
@@ -269,7 +269,3 @@ class Simulation:
             self._reach_key = key
         out["target"] = self._reach
         return out
-
-    @property
-    def channels(self):
-        return CHANNELS

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -15,10 +15,6 @@ RATE_BOUND_READINGS = (RATE_PER_INTERVAL, RATE_PER_SECOND_SQUARED)
 QP_SOLVERS = ("daqp", "osqp")
 ORIENTATION_ERRORS = ("log", "rpy")
 NMPC_METHODS = ("rti", "sqp", "ipopt")
-
-
-def _six(values) -> tuple[float, ...]:
-    return tuple(float(v) for v in values)
 
 
 @dataclass(frozen=True)
@@ -64,7 +60,6 @@ class MPCConfig:
     solve_time_limit_s: float = 0.05
     #: Consecutive failed solves after which the fallback decelerates to rest.
     max_consecutive_failures: int = 3
-    extras: dict = field(default_factory=dict, compare=False, hash=False)
 
     def __post_init__(self):
         errors = validate_config(self)
@@ -84,20 +79,7 @@ class MPCConfig:
         return replace(self, **changes)
 
     def to_dict(self) -> dict:
-        d = asdict(self)
-        d.pop("extras", None)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> MPCConfig:
-        names = {f.name for f in fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(f"unknown config fields: {sorted(unknown)}")
-        kw = {}
-        for k, v in d.items():
-            kw[k] = tuple(v) if isinstance(v, list) else v
-        return cls(**kw)
+        return asdict(self)
 
 
 def _finite(values) -> bool:

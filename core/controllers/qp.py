@@ -62,9 +62,7 @@ class CondensedQP:
         self.rd = rd
         self.rho = float(config.ecr)
         self.qy_stacked = np.tile(self.qy, p)
-        self.ru_stacked = np.tile(ru, p)
         self.rd_stacked = np.tile(rd, m)
-        self.block_u = np.kron(block, np.eye(6))  # (6p, 6m): z -> u(k..k+p-1)
         self.diff_u = np.kron(diff, np.eye(6))  # (6m, 6m): z -> du(k..k+m-1)
         # constant part of the Hessian (J_u, J_du)
         self.H_const = np.kron(block.T @ block, np.diag(ru)) + np.kron(diff.T @ diff, np.diag(rd))
@@ -158,23 +156,6 @@ class CondensedQP:
         self.bl[o : o + nb] = -INF
         self.bu[o + nb :] = INF
         self.bl[o + nb :] = lo - cb
-
-    def cost_terms(
-        self, z: np.ndarray, S: np.ndarray, error0: np.ndarray, u_prev: np.ndarray
-    ) -> dict[str, float]:
-        u = z[: self.n_u]
-        e = error0 - S @ u
-        useq = self.block_u @ u
-        d = np.zeros(self.n_u)
-        d[:6] = u_prev
-        du = self.diff_u @ u - d
-        eps = float(z[self.n_u])
-        return {
-            "J_y": float(np.sum(self.qy_stacked * e * e)),
-            "J_u": float(np.sum(self.ru_stacked * useq * useq)),
-            "J_du": float(np.sum(self.rd_stacked * du * du)),
-            "J_eps": self.rho * eps * eps,
-        }
 
 
 # ------------------------------------------------------------------------- back ends
