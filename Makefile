@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: run test lint bench clean
+.PHONY: run test lint typecheck bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -19,6 +19,13 @@ run: $(STAMP)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
+	$(MAKE) --no-print-directory typecheck
+
+# mypy over mpclab.core through a link tree (see [tool.mypy] in pyproject.toml)
+typecheck: $(STAMP)
+	mkdir -p build/typecheck/mpclab
+	ln -sfn ../../../core build/typecheck/mpclab/core
+	$(VENV)/bin/mypy
 
 test: lint
 	$(PY) -m pytest -q

@@ -91,7 +91,7 @@ def rnea_expression(model: RobotModel, q, qd, qdd, gravity: bool = True):
         F = mass * a_c
         N = I_c @ dw + ca.cross(w, I_c @ w)
         frames.append((R, ca.DM(p), c, F, N, z))
-    tau = [None] * len(links)
+    tau = [ca.SX(0.0)] * len(links)  # placeholders, each written below
     f_next = ca.SX.zeros(3)
     n_next = ca.SX.zeros(3)
     R_next = ca.DM.eye(3)
@@ -164,7 +164,8 @@ def plant_period_function(model: RobotModel, steps: int) -> ca.Function:
     x = ca.MX.sym("x", N_STATE)
     u_ref = ca.MX.sym("u_ref", 6)
     prm = ca.MX.sym("params", N_PLANT_PARAMS)
-    state, hits = x, 0
+    state = x
+    hits: ca.MX | int = 0
     for _ in range(steps):
         state, h = step(state, u_ref, prm)
         hits = hits + h

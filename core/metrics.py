@@ -21,6 +21,7 @@ are relative to the step (rise, overshoot, accuracy, settling) as ``None``: not 
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 from mpclab.core.robot import CHANNELS, wrap_angle
@@ -31,7 +32,7 @@ SETTLING_BAND = 0.02
 
 #: The paper's Table 3 (15 s simulated, MATLAB/Simulink). RMSE of LMPC x: Table 3 prints
 #: 0.003 m, the text 0.033 m; the text's figure is kept.
-PAPER_TABLE3 = {
+PAPER_TABLE3: dict[str, dict[str, Any]] = {
     "lmpc": {
         "total_solve_time_s": 5.13,
         "x": {"overshoot_pct": 7.72, "rise_time_s": 1.762, "accuracy_pct": 96.06, "rmse": 0.033},

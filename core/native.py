@@ -37,7 +37,8 @@ def cholesky_solve(H: ca.SX, b: ca.SX) -> ca.SX:
     a quarter of the instructions of ``ca.solve`` (symbolic QR) at n = 18. A singular H
     gives inf or NaN, which the caller's finiteness check catches."""
     n = H.shape[0]
-    L = [[None] * n for _ in range(n)]
+    # placeholders, each written before it is read (only the lower triangle is)
+    L = [[ca.SX(0.0)] * n for _ in range(n)]
     for j in range(n):
         s = H[j, j]
         for k in range(j):
@@ -49,13 +50,13 @@ def cholesky_solve(H: ca.SX, b: ca.SX) -> ca.SX:
             for k in range(j):
                 s = s - L[i][k] * L[j][k]
             L[i][j] = s * inv
-    y = [None] * n
+    y = [ca.SX(0.0)] * n
     for i in range(n):
         s = b[i]
         for k in range(i):
             s = s - L[i][k] * y[k]
         y[i] = s / L[i][i]
-    x = [None] * n
+    x = [ca.SX(0.0)] * n
     for i in reversed(range(n)):
         s = y[i]
         for k in range(i + 1, n):
@@ -118,9 +119,9 @@ def compiled(function: ca.Function, on_ready=None) -> ca.Function:
         cg.add(function)
         cg.generate(tmp + os.sep)
         source = Path(tmp, f"{name}.c").read_bytes()
-    key = hashlib.sha256(source + ca.__version__.encode() + " ".join(CFLAGS).encode()).hexdigest()[
-        :16
-    ]
+    key = hashlib.sha256(
+        source + ca.CasadiMeta.version().encode() + " ".join(CFLAGS).encode()
+    ).hexdigest()[:16]
     so = cache_dir() / f"{name}_{key}.so"
 
     def load() -> ca.Function:
@@ -163,15 +164,15 @@ class Buffered:
     def __init__(self, function: ca.Function, out_shapes=None, inputs=None, outputs=None):
         self.function = function
         n_in, n_out = function.n_in(), function.n_out()
-        self.inputs = list(inputs) if inputs is not None else [None] * n_in
-        for i in range(n_in):
-            if self.inputs[i] is None:
-                self.inputs[i] = np.zeros(function.nnz_in(i))
-        self.outputs = list(outputs) if outputs is not None else [None] * n_out
-        for i in range(n_out):
-            if self.outputs[i] is None:
-                shape = out_shapes[i] if out_shapes else (function.nnz_out(i),)
-                self.outputs[i] = np.zeros(shape)
+        given_in = list(inputs) if inputs is not None else [None] * n_in
+        given_out = list(outputs) if outputs is not None else [None] * n_out
+        self.inputs: list[np.ndarray] = [
+            np.zeros(function.nnz_in(i)) if a is None else a for i, a in enumerate(given_in)
+        ]
+        self.outputs: list[np.ndarray] = [
+            (np.zeros(out_shapes[i] if out_shapes else (function.nnz_out(i),)) if a is None else a)
+            for i, a in enumerate(given_out)
+        ]
         for i, a in enumerate(self.inputs):
             if a.size != function.nnz_in(i) or not a.flags.c_contiguous:
                 raise ValueError(f"{function.name()} input {i}: bad buffer")
@@ -180,9 +181,11 @@ class Buffered:
                 raise ValueError(f"{function.name()} output {i}: bad buffer")
         self._buffer, self._trigger = function.buffer()
         for i, a in enumerate(self.inputs):
-            self._buffer.set_arg(i, memoryview(a))
+            # casadi's stub asks for a size too (the SWIG wrapper takes it from the buffer);
+            # numpy's stubs give ndarray __buffer__ only from Python 3.12
+            self._buffer.set_arg(i, memoryview(a))  # type: ignore[call-arg, arg-type]
         for i, a in enumerate(self.outputs):
-            self._buffer.set_res(i, memoryview(a))
+            self._buffer.set_res(i, memoryview(a))  # type: ignore[call-arg, arg-type]  # as above
 
     def trigger(self) -> None:
         """Evaluate on the current contents of the input buffers."""

@@ -81,7 +81,7 @@ def make_run_record(sim, start: int | None = None, extra: dict | None = None) ->
     du = np.abs(np.diff(u, axis=0)) if len(u) > 1 else np.zeros((0, 6))
     du_max = sim.controller.du_max
     mv_max = sim.controller.mv_max
-    summary = {
+    summary: dict[str, Any] = {
         "steps": len(rec),
         "duration_s": float(len(rec) * T),
         "wall_time_s": getattr(sim, "wall_time_s", None),

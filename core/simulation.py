@@ -12,6 +12,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 from mpclab.core.controllers import CONTROLLER_NAMES, MPCConfig, make_controller
+from mpclab.core.controllers.base import StepRecord
 from mpclab.core.plant import PLANT_KINDS, PIDGains, make_plant
 from mpclab.core.robot import Robot, wrap_angle
 
@@ -83,13 +84,13 @@ class Sample:
     y: np.ndarray
     u: np.ndarray
     target: np.ndarray
-    record: object  # StepRecord
+    record: StepRecord
 
 
 class RunRecorder:
     """Accumulates samples into arrays (the run record's body)."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.t: list[float] = []
         self.q: list[np.ndarray] = []
         self.qd: list[np.ndarray] = []

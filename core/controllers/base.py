@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -134,7 +135,8 @@ class MPCController:
         self._has_plan = False
         self.consecutive_failures = 0
         self.failures = 0
-        self.fault_injector = None  # callable(step_index) -> bool: force a failed solve
+        # callable(step_index) -> bool: force a failed solve
+        self.fault_injector: Callable[[int], bool] | None = None
         self._step_index = 0
         self._built_once = False
 
@@ -177,6 +179,7 @@ class MPCController:
         qr = self._qr
         qr[:6] = q
         qr[6:] = target
+        extra: dict
         if not math.isfinite(qr @ qr):
             # a corrupt measurement or set-point never reaches a solver
             solution, extra = QPSolution(None, "non-finite measurement", False, 0), {}
@@ -207,6 +210,7 @@ class MPCController:
             self.consecutive_failures = 0
             self._z[:] = z
             self._has_plan = True
+            assert z is not None  # accepted: a finite solution
             slack = max(float(z[n_u]), 0.0)
         else:
             self.failures += 1

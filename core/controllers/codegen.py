@@ -159,9 +159,10 @@ def build_qp_function(
     distinct = 1 if kind != "nmpc" else p
     G = [J_st[i].T @ Q @ J_st[i] for i in range(distinct)]
     g = [J_st[i].T @ Q @ error0[6 * i : 6 * i + 6] for i in range(p)]
-    blocks = [[None] * m for _ in range(m)]
+    blocks: list[list[ca.SX | float]] = [[0.0] * m for _ in range(m)]  # each written below
     for j in range(m):
         for k in range(m):
+            acc: ca.SX | float
             if kind == "nmpc":
                 acc = 0
                 for i in range(p):
@@ -172,7 +173,7 @@ def build_qp_function(
                 acc = float(cumulative[:, j] @ cumulative[:, k]) * G[0]
             blocks[j][k] = acc
     Huu = 2 * (T**2) * ca.vertcat(*[ca.horzcat(*row) for row in blocks]) + 2 * H_const
-    grad = []
+    grad: list[ca.SX | float] = []
     for j in range(m):
         acc = 0
         for i in range(p):
@@ -190,7 +191,7 @@ def build_qp_function(
     n_rate = 6 * (m - 1)
     Sb = S[b_rows, :]
     cb = c[b_rows]
-    A_parts = []
+    A_parts: list[ca.SX | ca.DM] = []
     if m > 1:
         A_parts.append(ca.horzcat(ca.DM(np.kron(diff, np.eye(6))[6:]), ca.DM.zeros(n_rate, 1)))
     A_parts.append(ca.horzcat(Sb, -ca.DM.ones(nb, 1)))
@@ -223,7 +224,7 @@ def build_qp_function(
     zz = ca.vertcat(z_unc, A @ z_unc)
     violation = ca.mmax(ca.vertcat(bl - zz, zz - bu))
 
-    outs = [H, f, A.T, bu, bl, c, S.T, error0, z_unc, violation]
+    outs: list[ca.SX | ca.DM] = [H, f, A.T, bu, bl, c, S.T, error0, z_unc, violation]
     name = f"mpclab_qp_{kind}_{orientation}_p{p}_m{m}_b{''.join(map(str, bounded))}"
     return ca.Function(
         name,

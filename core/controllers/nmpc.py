@@ -16,6 +16,7 @@ Methods (``config.nmpc_method``):
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -37,7 +38,7 @@ class NonlinearMPC(MPCController):
 
     def __init__(self, robot, config=None):
         super().__init__(robot, config)
-        self._ipopt = None
+        self._ipopt: ca.Function | None = None  # built on the first IPOPT solve
 
     def _fill_initial_guess(self, out: np.ndarray) -> np.ndarray:
         """Write U_bar, flat (6 m,), into ``out``: the previous plan shifted by one sample,
@@ -72,7 +73,7 @@ class NonlinearMPC(MPCController):
             solution = self._solve_built()
             iterations += solution.iterations
             sqp_iterations += 1
-            if not solution.ok:
+            if not solution.ok or solution.x is None:
                 break
             step = float(np.max(np.abs(solution.x[:n_u] - self._lin)))
             if step < _SQP_TOL or sqp_iterations == max_iter:
@@ -104,7 +105,8 @@ class NonlinearMPC(MPCController):
         return c, S, error0
 
     # -- IPOPT on the full NLP -------------------------------------------------------
-    def _build_ipopt(self):
+    def _build_ipopt(self) -> ca.Function:
+        """The IPOPT solver of the full NLP (and its bounds, kept on self)."""
         cfg, qp = self.config, self.qp
         p, m, T = qp.p, qp.m, cfg.sample_time_s
         z = ca.MX.sym("z", qp.n)
@@ -128,8 +130,10 @@ class NonlinearMPC(MPCController):
             )
         y_sym = ca.vertcat(p_q, rpy_expression(R_q))
         stage = ca.Function("stage_nlp", [q_sym, r_sym], [y_sym, e_sym])
-        J = 0
-        g, lbg, ubg = [], [], []
+        J: ca.MX | float = 0
+        g: list[ca.MX] = []
+        lbg: list[float] = []
+        ubg: list[float] = []
         q = q0
         for i in range(p):
             u = U[:, min(i, m - 1)]
@@ -148,8 +152,13 @@ class NonlinearMPC(MPCController):
             lbg += list(-self.du_max)
             ubg += list(self.du_max)
         J += cfg.ecr * eps**2
-        nlp = {"x": z, "p": ca.vertcat(q0, r, u_prev), "f": J, "g": ca.vertcat(*g)}
-        opts = {
+        nlp: dict[str, ca.MX] = {
+            "x": z,
+            "p": ca.vertcat(q0, r, u_prev),
+            "f": J,
+            "g": ca.vertcat(*g),
+        }
+        opts: dict[str, Any] = {
             "ipopt.print_level": 0,
             "print_time": False,
             "ipopt.sb": "yes",
@@ -159,15 +168,16 @@ class NonlinearMPC(MPCController):
             # the MX graph expanded to SX: evaluations several times faster
             "expand": True,
         }
-        self._ipopt = ca.nlpsol("nmpc_ipopt", "ipopt", nlp, opts)
+        solver = ca.nlpsol("nmpc_ipopt", "ipopt", nlp, opts)
         self._ipopt_lbg = np.array(lbg, float)
         self._ipopt_ubg = np.array(ubg, float)
         self._ipopt_lbx = np.concatenate([np.tile(-self.mv_max, m), [0.0]])
         self._ipopt_ubx = np.concatenate([np.tile(self.mv_max, m), [math.inf]])
+        return solver
 
     def _solve_ipopt(self):
         if self._ipopt is None:
-            self._build_ipopt()
+            self._ipopt = self._build_ipopt()
         guess = self._initial_guess()
         x0 = np.concatenate([guess.ravel(), [0.0]])
         res = self._ipopt(

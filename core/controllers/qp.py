@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 import scipy.sparse as sp
@@ -183,7 +183,7 @@ class DaqpBackend:
         self.qp = qp
         self.sense = np.zeros(qp.n + qp.n_rows, dtype=np.int32)
         self.time_limit_s = time_limit_s
-        self.model = None
+        self.model: Any = None  # a daqp.Model once set up (daqp ships no type stubs)
 
     def solve(self, structure_changed: bool = True) -> QPSolution:
         qp = self.qp
