@@ -7,12 +7,11 @@ import asyncio
 import itertools
 import json
 import math
-import os
 import time
 
+import psutil
 import pytest
-from conftest_app import *  # noqa: F403 - the fixtures
-from conftest_app import close, details
+from helpers import close, details
 
 STANDARD_TARGET_DEG = [0.40, 0.20, 0.40, 180.0, 0.0, 150.0]
 
@@ -297,26 +296,17 @@ def test_page_and_plotly_are_served_locally(server):
         assert server.get("/docs-assets/swagger-ui-bundle.js").status_code == 200
 
 
-def _listening(port: int) -> set[str]:
-    """Local addresses listening on a TCP port, from /proc/net/tcp{,6} (hex)."""
-    out = set()
-    for name in ("/proc/net/tcp", "/proc/net/tcp6"):
-        try:
-            lines = open(name).read().splitlines()[1:]
-        except OSError:
-            continue
-        for line in lines:
-            local, state = line.split()[1], line.split()[3]
-            addr, hexport = local.split(":")
-            if state == "0A" and int(hexport, 16) == port:
-                out.add(addr)
-    return out
+def _listening(pid: int, port: int) -> set[str]:
+    """The local addresses process pid listens on at TCP port (psutil)."""
+    return {
+        c.laddr.ip
+        for c in psutil.Process(pid).net_connections(kind="tcp")
+        if c.status == psutil.CONN_LISTEN and c.laddr.port == port
+    }
 
 
 def test_server_and_3d_view_listen_on_loopback_only(server):
-    if not os.path.exists("/proc/net/tcp"):
-        pytest.skip("needs Linux /proc/net/tcp")
-    loopback = {"0100007F", "00000000000000000000000001000000"}  # 127.0.0.1, ::1
+    loopback = {"127.0.0.1", "::1"}
     for port in (server.port, server.get("/api/info").json()["viser_port"]):
-        addrs = _listening(port)
+        addrs = _listening(server.process.pid, port)
         assert addrs and addrs <= loopback, (port, addrs)

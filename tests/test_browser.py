@@ -11,8 +11,7 @@ import math
 import time
 
 import pytest
-from conftest_app import *  # noqa: F403 - the fixtures
-from conftest_app import GIZMO_HOME, OUTPUT
+from helpers import GIZMO_HOME, OUTPUT
 from mpclab.app.scene import CAMERA_FOV_DEG, CAMERA_LOOK_AT, CAMERA_POSITION, GIZMO_SCALE
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(400)]

@@ -5,12 +5,10 @@ lanes on one target, every lesson's variants run, replay uploads are validated."
 from __future__ import annotations
 
 import json
-import os
 import time
-from contextlib import contextmanager
 
 import pytest
-from conftest_app import _start_server
+from helpers import running_server
 from mpclab.app.classroom import ClassroomManager
 from mpclab.core.report import make_run_record, to_json
 from mpclab.core.simulation import Simulation, SimulationConfig
@@ -18,30 +16,11 @@ from mpclab.core.simulation import Simulation, SimulationConfig
 MAX_SESSIONS = 4
 
 
-@contextmanager
-def _env(**values):
-    old = {k: os.environ.get(k) for k in values}
-    os.environ.update({k: str(v) for k, v in values.items()})
-    try:
-        yield
-    finally:
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-
-
 @pytest.fixture(scope="module")
 def srv(tmp_path_factory):
-    with _env(MPCLAB_MAX_SESSIONS=MAX_SESSIONS):
-        proc, server = _start_server(tmp_path_factory.mktemp("classroom-api"))
-    try:
+    env = {"MPCLAB_MAX_SESSIONS": str(MAX_SESSIONS)}
+    with running_server(tmp_path_factory.mktemp("classroom-api"), env) as server:
         yield server
-    finally:
-        server.client.close()
-        proc.terminate()
-        proc.wait(15)
 
 
 @pytest.fixture

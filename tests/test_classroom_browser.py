@@ -7,12 +7,11 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import shutil
 from contextlib import contextmanager
 
 import pytest
-from conftest_app import OUTPUT, PageWatch, _start_server, browser  # noqa: F401
+from helpers import OUTPUT, PageWatch, running_server
 from mpclab.core.report import make_run_record, to_json
 from mpclab.core.simulation import Simulation, SimulationConfig
 
@@ -22,21 +21,9 @@ DOCS = OUTPUT.parent / "docs"
 
 @pytest.fixture(scope="module")
 def srv(tmp_path_factory):
-    old = os.environ.get("MPCLAB_MAX_SESSIONS")
-    os.environ["MPCLAB_MAX_SESSIONS"] = "6"
-    try:
-        proc, server = _start_server(tmp_path_factory.mktemp("classroom-browser"))
-    finally:
-        if old is None:
-            os.environ.pop("MPCLAB_MAX_SESSIONS")
-        else:
-            os.environ["MPCLAB_MAX_SESSIONS"] = old
-    try:
+    env = {"MPCLAB_MAX_SESSIONS": "6"}
+    with running_server(tmp_path_factory.mktemp("classroom-browser"), env) as server:
         yield server
-    finally:
-        server.client.close()
-        proc.terminate()
-        proc.wait(15)
 
 
 class Pages:
@@ -64,7 +51,7 @@ class Pages:
 
 
 @pytest.fixture
-def pages(request, browser, srv):  # noqa: F811 - the conftest_app fixture
+def pages(request, browser, srv):
     p = Pages(browser, srv)
     failed = request.session.testsfailed
     yield p

@@ -3,8 +3,6 @@ measure (real server on loopback)."""
 
 from __future__ import annotations
 
-from conftest_app import *  # noqa: F403 - the fixtures
-
 
 def test_state_says_unreachable_and_then_reachable(server):
     far = {"x": 0.55, "y": 0.35, "z": 0.35, "roll": 180.0, "pitch": 0.0, "yaw": 180.0}

@@ -10,16 +10,13 @@ and scripts/soak.py cover it)."""
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
-import subprocess
 import time
 
 import pytest
 import requests
 import schemathesis
-from conftest_app import _start_server
+from helpers import running_server
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis.errors import Unsatisfiable
 from schemathesis import GenerationMode
@@ -27,35 +24,12 @@ from schemathesis import GenerationMode
 MAX_EXAMPLES = 40  # per operation: half positive, half negative (fewer when fewer exist)
 
 
-@contextlib.contextmanager
-def _env(**values):
-    old = {k: os.environ.get(k) for k in values}
-    os.environ.update(values)
-    try:
-        yield
-    finally:
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-
-
 @pytest.fixture(scope="module")
 def fuzz_server(tmp_path_factory):
     # classroom sessions made by the fuzzer pause soon, so their races stop using the CPU
-    with _env(MPCLAB_IDLE_PAUSE_S="3", MPCLAB_IDLE_REAP_S="30"):
-        proc, server = _start_server(tmp_path_factory.mktemp("mpclab-fuzz"))
-    try:
+    env = {"MPCLAB_IDLE_PAUSE_S": "3", "MPCLAB_IDLE_REAP_S": "30"}
+    with running_server(tmp_path_factory.mktemp("mpclab-fuzz"), env) as server:
         yield server
-    finally:
-        server.client.close()
-        proc.terminate()
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
 
 
 def _is_int(v) -> bool:

@@ -15,14 +15,14 @@ import logging
 import math
 import re
 import socket
-import subprocess
 import time
 
 import httpx
 import pytest
-from conftest_app import _start_server, details
 from fastapi import FastAPI, WebSocket, WebSocketDisconnect
+from helpers import details, running_server
 from mpclab.app import security
+from mpclab.app.launcher import free_port
 from mpclab.app.security import Guard, GuardStats, RateRule, Settings, TokenBuckets, same_origin
 
 # --------------------------------------------------------------------------- the server
@@ -30,17 +30,8 @@ from mpclab.app.security import Guard, GuardStats, RateRule, Settings, TokenBuck
 
 @pytest.fixture(scope="module")
 def srv(tmp_path_factory):
-    proc, server = _start_server(tmp_path_factory.mktemp("mpclab-security"))
-    try:
+    with running_server(tmp_path_factory.mktemp("mpclab-security")) as server:
         yield server
-    finally:
-        server.client.close()
-        proc.terminate()
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
 
 
 @pytest.fixture
@@ -615,7 +606,7 @@ def test_a_stalled_client_is_dropped_under_real_flow_control():
 
     stats = GuardStats()
     app = Guard(inner, Settings(send_timeout_s=1.0), stats)
-    port = _free_port()
+    port = free_port()
     server = uvicorn.Server(
         uvicorn.Config(app, host="127.0.0.1", port=port, log_level="error", ws="websockets-sansio")
     )
@@ -650,12 +641,6 @@ def test_a_stalled_client_is_dropped_under_real_flow_control():
         s.close()
         server.should_exit = True
         thread.join(10)
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def test_configuration_changes_in_flight_are_bounded_per_client():

@@ -1,4 +1,4 @@
-"""A short soak (scripts/soak.py) as a test: a real ``mpclab serve`` on loopback, 20
+"""A short soak (scripts/soak.py) as a test: a real server on loopback, 20
 WebSocket clients (one slow) for 20 s, then 100 connect/leave cycles (every tenth a 3D-view
 client). The loop keeps real time, memory stays bounded, nothing is left behind. (Its own
 module, so no other test server of this suite's modules runs beside it but the shared one.)
@@ -13,7 +13,8 @@ import json
 import sys
 
 import pytest
-from conftest_app import ROOT
+from helpers import ROOT
+from mpclab.app.launcher import ServerProcess
 
 
 def _soak_module():
@@ -32,21 +33,17 @@ SOAK_CYCLE_RSS_GROWTH_MB = 20.0  # MB across the 100 cycles alone (the recorder 
 @pytest.mark.timeout(300)
 def test_short_soak_twenty_clients_one_slow_then_connect_leave_cycles(tmp_path):
     soak = _soak_module()
-    server = soak.Server(log_dir=tmp_path)
-    try:
-        server.wait_ready()
+    with ServerProcess(log_path=tmp_path / "server.log") as server:
         r = asyncio.run(
             soak.soak(
                 server.base,
-                server.proc.pid,
+                server.pid,
                 clients=SOAK_CLIENTS,
                 seconds=SOAK_S,
                 cycles=SOAK_CYCLES,
                 slow=1,
             )
         )
-    finally:
-        server.stop()
     report = json.dumps(r, indent=1)
     # Timing is the soak script's to report (scripts/soak.py, its own documented run): on a
     # shared 2-core machine late steps depend on what else runs, so here only what must hold

@@ -19,12 +19,11 @@ from __future__ import annotations
 import collections
 import json
 import math
-import subprocess
 import time
 
 import httpx
 import pytest
-from conftest_app import _start_server
+from helpers import running_server
 from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import (
@@ -42,19 +41,12 @@ MV_TOL = 1e-6  # rad/s over the limit tolerated (float round trip)
 
 @pytest.fixture(scope="module", autouse=True)
 def ui_server(tmp_path_factory):
-    proc, server = _start_server(tmp_path_factory.mktemp("mpclab-ui"))
-    SERVER["s"] = server
-    try:
-        yield server
-    finally:
-        SERVER.clear()
-        server.client.close()
-        proc.terminate()
+    with running_server(tmp_path_factory.mktemp("mpclab-ui")) as server:
+        SERVER["s"] = server
         try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
+            yield server
+        finally:
+            SERVER.clear()
 
 
 def _strict(text: str):

@@ -1,30 +1,21 @@
-"""Shared fixtures of the dashboard tests: a real server on loopback, HTTP helpers and a
-real headless Chromium (imported by tests/test_api*.py, test_app*.py, test_browser*.py).
+"""Plain helpers of the dashboard tests (the fixtures are in tests/conftest.py): a real
+server on loopback with HTTP helpers, the page watcher, the browser's settings, 422 parsing.
 
-The server is the real thing, ``python -m mpclab.app.server`` (what ``mpclab serve`` runs) in a
-subprocess on free ports, shared by the tests of a session. Browser tests need Debian's
-Chromium and the playwright package: missing, they skip locally but FAIL when
-``MPCLAB_REQUIRE_BROWSER=1`` (CI).
-"""
+The server is the real thing, ``python -m mpclab.app.server`` (what ``mpclab serve`` runs),
+started and stopped by :mod:`mpclab.app.launcher`."""
 
 from __future__ import annotations
 
 import contextlib
 import json
-import math
 import os
 import shutil
-import socket
-import subprocess
-import sys
 import time
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 
 import httpx
-import pytest
-
-#: The fixtures, for ``from conftest_app import *`` in the test modules.
-__all__ = ["browser", "dashboard", "live_server", "server", "shot_on_failure"]
+from mpclab.app.launcher import ServerProcess
 
 ROOT = Path(__file__).resolve().parent.parent
 OUTPUT = ROOT / "test-output"
@@ -46,20 +37,15 @@ CHROMIUM_ARGS = [
 GIZMO_HOME = {"x": 0.35, "y": 0.0, "z": 0.35, "roll": 180.0, "pitch": 0.0, "yaw": 0.0}
 
 
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 class LiveServer:
-    """A running dashboard server: base URL, HTTP helpers, its log."""
+    """A running dashboard server: base URL, ports, HTTP helpers, its log."""
 
-    def __init__(self, port: int, viser_port: int, log_path: Path):
-        self.port = port
-        self.viser_port = viser_port
-        self.base = f"http://127.0.0.1:{port}"
-        self.log_path = log_path
+    def __init__(self, process: ServerProcess):
+        self.process = process
+        self.port = process.port
+        self.viser_port = process.viser_port
+        self.base = process.base
+        self.log_path = process.log_path
         # long: the first use of new horizons or a controller compiles its C function
         self.client = httpx.Client(base_url=self.base, timeout=300.0)
 
@@ -105,69 +91,20 @@ class LiveServer:
         self.post("/api/speed", {"mode": "realtime"}).raise_for_status()
 
     def log_text(self) -> str:
-        return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
+        return self.process.log_text()
 
 
-def _start_server(tmp_dir: Path) -> tuple[subprocess.Popen, LiveServer]:
-    port, viser_port = free_port(), free_port()
-    log_path = tmp_dir / "server.log"
-    log = open(log_path, "w")  # closed with the process
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "mpclab.app.server",
-            "--host",
-            "127.0.0.1",
-            "--port",
-            str(port),
-            "--viser-port",
-            str(viser_port),
-        ],
-        cwd=ROOT,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-        env=env,
-    )
-    server = LiveServer(port, viser_port, log_path)
-    deadline = time.monotonic() + 300  # a fresh cache compiles the controller's C first
-    while True:
-        if proc.poll() is not None:
-            raise RuntimeError(f"server exited ({proc.returncode}):\n{server.log_text()}")
-        try:
-            if server.get("/api/state").status_code == 200:
-                break
-        except httpx.HTTPError:
-            pass
-        if time.monotonic() > deadline:
-            proc.kill()
-            raise RuntimeError(f"server did not start:\n{server.log_text()}")
-        time.sleep(0.25)
-    return proc, server
-
-
-@pytest.fixture(scope="session")
-def live_server(tmp_path_factory):
-    """The real dashboard server (uvicorn + Viser + the live loop) on loopback."""
-    proc, server = _start_server(tmp_path_factory.mktemp("mpclab-server"))
+@contextlib.contextmanager
+def running_server(tmp_dir: Path, env: Mapping[str, str] | None = None) -> Iterator[LiveServer]:
+    """A real server on free loopback ports (its log in tmp_dir/server.log, ``env`` added to
+    its environment), stopped on exit."""
+    process = ServerProcess(env=env, log_path=tmp_dir / "server.log", cwd=ROOT).start()
+    server = LiveServer(process)
     try:
         yield server
     finally:
         server.client.close()
-        proc.terminate()
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
-
-
-@pytest.fixture
-def server(live_server):
-    """The live server, back in the standard scenario before each test."""
-    live_server.standard()
-    return live_server
+        process.stop()
 
 
 def details(response: httpx.Response) -> dict[str, dict]:
@@ -181,12 +118,9 @@ def close(a, b, tol: float) -> bool:
     return all(abs(x - y) <= tol for x, y in zip(a, b, strict=True))
 
 
-def deg(v: float) -> float:
-    return math.degrees(v)
-
-
 # ----------------------------------------------------------------------------- browser
-def _browser_missing() -> str | None:
+def browser_missing() -> str | None:
+    """Why the browser tests cannot run here (None: they can)."""
     try:
         import playwright.sync_api  # noqa: F401
     except ImportError:
@@ -196,23 +130,8 @@ def _browser_missing() -> str | None:
     return None
 
 
-@pytest.fixture(scope="module")
-def browser():
-    """A real headless Chromium (Debian's), software WebGL."""
-    missing = _browser_missing()
-    if missing:
-        if os.environ.get("MPCLAB_REQUIRE_BROWSER") == "1":
-            pytest.fail(f"browser tests are required (MPCLAB_REQUIRE_BROWSER=1) but {missing}")
-        pytest.skip(missing)
-    from playwright.sync_api import sync_playwright
-
-    exe = CHROMIUM if Path(CHROMIUM).exists() else shutil.which("chromium")
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=exe, args=CHROMIUM_ARGS, headless=True)
-        try:
-            yield b
-        finally:
-            b.close()
+def chromium_executable() -> str | None:
+    return CHROMIUM if Path(CHROMIUM).exists() else shutil.which("chromium")
 
 
 class PageWatch:
@@ -246,31 +165,3 @@ class PageWatch:
         with contextlib.suppress(Exception):
             self.page.screenshot(path=str(path), timeout=60000, **kw)
         return path
-
-
-@pytest.fixture(scope="module")
-def dashboard(browser, live_server):
-    """The dashboard page, loaded once per module with the target at the gizmo's home
-    (the middle of the 3D view), and its 3D view connected."""
-    live_server.standard()
-    live_server.post("/api/target", GIZMO_HOME).raise_for_status()
-    context = browser.new_context(viewport={"width": 1280, "height": 800}, accept_downloads=True)
-    page = context.new_page()
-    watch = PageWatch(page)
-    page.goto(live_server.base + "/", wait_until="load")
-    page.wait_for_function(
-        "() => window.__mpclab && window.__mpclab.stateMessages > 0", timeout=60000
-    )
-    try:
-        yield watch
-    finally:
-        context.close()
-
-
-@pytest.fixture
-def shot_on_failure(request, dashboard):
-    """Keep a screenshot of the page in test-output/ when the test fails."""
-    failed_before = request.session.testsfailed
-    yield dashboard
-    if request.session.testsfailed > failed_before:
-        dashboard.screenshot(f"failed-{request.node.name}")

@@ -1,0 +1,83 @@
+"""The dashboard tests' fixtures (found by pytest): the shared real server on loopback and
+a real headless Chromium. Plain helpers are in tests/helpers.py; the server is started and
+stopped by :mod:`mpclab.app.launcher`.
+
+Browser tests need Debian's Chromium and the playwright package: missing, they skip locally
+but FAIL when ``MPCLAB_REQUIRE_BROWSER=1`` (CI).
+"""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+from helpers import (
+    CHROMIUM_ARGS,
+    GIZMO_HOME,
+    PageWatch,
+    browser_missing,
+    chromium_executable,
+    running_server,
+)
+
+
+@pytest.fixture(scope="session")
+def live_server(tmp_path_factory):
+    """The real dashboard server (uvicorn + Viser + the live loop) on loopback."""
+    with running_server(tmp_path_factory.mktemp("mpclab-server")) as server:
+        yield server
+
+
+@pytest.fixture
+def server(live_server):
+    """The live server, back in the standard scenario before each test."""
+    live_server.standard()
+    return live_server
+
+
+@pytest.fixture(scope="module")
+def browser():
+    """A real headless Chromium (Debian's), software WebGL."""
+    missing = browser_missing()
+    if missing:
+        if os.environ.get("MPCLAB_REQUIRE_BROWSER") == "1":
+            pytest.fail(f"browser tests are required (MPCLAB_REQUIRE_BROWSER=1) but {missing}")
+        pytest.skip(missing)
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(
+            executable_path=chromium_executable(), args=CHROMIUM_ARGS, headless=True
+        )
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+@pytest.fixture(scope="module")
+def dashboard(browser, live_server):
+    """The dashboard page, loaded once per module with the target at the gizmo's home
+    (the middle of the 3D view), and its 3D view connected."""
+    live_server.standard()
+    live_server.post("/api/target", GIZMO_HOME).raise_for_status()
+    context = browser.new_context(viewport={"width": 1280, "height": 800}, accept_downloads=True)
+    page = context.new_page()
+    watch = PageWatch(page)
+    page.goto(live_server.base + "/", wait_until="load")
+    page.wait_for_function(
+        "() => window.__mpclab && window.__mpclab.stateMessages > 0", timeout=60000
+    )
+    try:
+        yield watch
+    finally:
+        context.close()
+
+
+@pytest.fixture
+def shot_on_failure(request, dashboard):
+    """Keep a screenshot of the page in test-output/ when the test fails."""
+    failed_before = request.session.testsfailed
+    yield dashboard
+    if request.session.testsfailed > failed_before:
+        dashboard.screenshot(f"failed-{request.node.name}")
