@@ -6,7 +6,8 @@
     python -m app.loadcheck --duration 300 --browsers 5  # five pages, each in its own
                                                          # browser context
 
-Starts ``mpclab serve`` on free ports, waits, reads ``GET /api/state`` at the start and the
+Starts the server (``python -m mpclab.app.server``, by :mod:`mpclab.app.launcher`) on free
+loopback ports, waits until it answers, reads ``GET /api/state`` at the start and the
 end of the window and prints JSON: steps, late steps (start slipped by more than one 10 ms
 period), max lag, simulated vs wall time, and with ``--browser`` the plot updates per second
 each page managed (``window.__mpclab``), with ``--browsers N`` per page and their mean. Note
@@ -19,12 +20,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import socket
-import subprocess
-import sys
 import time
 import urllib.request
-from pathlib import Path
+
+from .launcher import ServerProcess
 
 CHROMIUM_ARGS = [
     "--no-sandbox",
@@ -38,42 +37,14 @@ CHROMIUM_ARGS = [
 ]
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _get(base: str, path: str) -> dict:
     with urllib.request.urlopen(base + path, timeout=30) as r:
         return json.load(r)
 
 
 def measure(duration_s: float, browser: bool, tall: bool, chromium: str, browsers: int = 1) -> dict:
-    port, viser_port = _free_port(), _free_port()
-    base = f"http://127.0.0.1:{port}"
-    root = Path(__file__).resolve().parent.parent
-    server = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "mpclab.app.server",
-            "--port",
-            str(port),
-            "--viser-port",
-            str(viser_port),
-        ],
-        cwd=root,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    try:
-        for _ in range(1200):
-            try:
-                _get(base, "/api/state")
-                break
-            except OSError:
-                time.sleep(0.25)
+    with ServerProcess() as server:
+        base = server.base
         pages = []
         pw = chrome = None
         if browser:
@@ -136,9 +107,6 @@ def measure(duration_s: float, browser: bool, tall: bool, chromium: str, browser
             chrome.close()
             pw.stop()
         return out
-    finally:
-        server.terminate()
-        server.wait(15)
 
 
 def main(argv=None) -> int:

@@ -4,8 +4,9 @@
     .venv/bin/python scripts/capacity.py --mode nmpc --sessions 4 8 12
     .venv/bin/python scripts/capacity.py --mode race --sessions 2 4 6
 
-Starts a real ``mpclab serve`` on loopback (free ports, ``MPCLAB_MAX_SESSIONS`` raised to
-the largest count asked for), then for each count N: opens N sessions in ``--mode`` (one
+Starts a real server on loopback (``python -m mpclab.app.server``, what ``mpclab serve``
+runs, by :mod:`mpclab.app.launcher`: free ports, ``MPCLAB_MAX_SESSIONS`` raised to the
+largest count asked for), then for each count N: opens N sessions in ``--mode`` (one
 controller, or ``race``: the three at once), polls each one's state as the page does (every
 150 ms, ``since`` the last sample, with the live Table 3 every 2 s), gives each a new target
 every ``--move-every`` s (the standard scenario's target and a second pose, alternating, so
@@ -25,16 +26,10 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import os
-import sys
-import tempfile
 import time
-from pathlib import Path
 
 import httpx
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from soak import Server as _SoakServer  # the same loopback server starter
+from mpclab.app.launcher import ServerProcess
 
 POLL_S = 0.15  # the classroom page's poll period
 TABLE_EVERY_S = 2.0  # and how often it asks for the live Table 3
@@ -43,14 +38,6 @@ TARGETS = (  # m and deg, as POST .../target takes them
     {"x": 0.35, "y": -0.15, "z": 0.45, "roll": 170.0, "pitch": 20.0, "yaw": -160.0},
 )
 MAX_SESSIONS = 64
-
-
-class Server(_SoakServer):
-    """``mpclab serve`` with the session cap raised."""
-
-    def __init__(self, max_sessions: int):
-        os.environ["MPCLAB_MAX_SESSIONS"] = str(max_sessions)
-        super().__init__(None, Path(tempfile.mkdtemp(prefix="mpclab-capacity-")))
 
 
 async def _session(client: httpx.AsyncClient, mode: str) -> str:
@@ -153,10 +140,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--sessions: 1 to {MAX_SESSIONS}")
     if not (a.warmup >= 0 and a.window > 0 and a.move_every > 0):
         p.error("--warmup >= 0, --window > 0, --move-every > 0")
-    server = Server(max(a.sessions))
     results = []
-    try:
-        server.wait_ready()
+    with ServerProcess(env={"MPCLAB_MAX_SESSIONS": str(max(a.sessions))}) as server:
         for n in a.sessions:
             r = asyncio.run(measure(server.base, a.mode, n, a.warmup, a.window, a.move_every))
             r["real_time"] = bool(
@@ -174,8 +159,6 @@ def main(argv: list[str] | None = None) -> int:
                     f"{r['resyncs']}: {'real time' if r['real_time'] else 'NOT real time'}",
                     flush=True,
                 )
-    finally:
-        server.stop()
     held = [r["sessions"] for r in results if r["real_time"]]
     if a.json:
         print(json.dumps({"results": results, "held": max(held) if held else 0}, indent=1))

@@ -6,8 +6,9 @@ count and time, and the script stops by itself.
     .venv/bin/python scripts/soak.py --clients 20 --minutes 1 --cycles 200
     .venv/bin/python scripts/soak.py --url http://127.0.0.1:8000 --minutes 2   # a running one
 
-Without ``--url`` it starts a real ``mpclab serve`` (a subprocess on loopback, free ports)
-and stops it at the end. Phases:
+Without ``--url`` it starts a real server (``python -m mpclab.app.server``, what ``mpclab
+serve`` runs: a subprocess on loopback, free ports, by :mod:`mpclab.app.launcher`) and stops
+it at the end. Phases:
 
 1. hold: ``--clients`` WebSocket clients on ``/api/stream`` for ``--minutes``; one of them
    (``--slow``) has a 4 KiB receive buffer and reads one message per ``--slow-period`` s, so
@@ -18,14 +19,14 @@ and stops it at the end. Phases:
    that never read during the hold: the server must drop them.
 
 It reports the live loop's steps, late steps (a step whose start slipped by more than one
-period) and max lag (``GET /api/state`` ``loop``), the server's RSS (``/proc/<pid>/status``
-VmRSS) before, after the hold and after the cycles, threads, asyncio tasks, open files and
-stream clients (``GET /api/health``), and the clients dropped. Exit status 0 when the checks
-pass (``--max-late-fraction``, ``--max-rss-growth-mb``, ``--max-cycle-rss-growth-mb``, no
-residue after the cycles), 1 otherwise. Note ``max lag`` is the loop's lifetime maximum
-(the server keeps no windowed one): "before -> after" shows whether the soak raised it.
-``--json`` prints the result as JSON. Not part of ``make test``: a short run is
-(tests/test_soak.py).
+period) and max lag (``GET /api/state`` ``loop``), the server's RSS (psutil; for an attached
+server ``/api/health``'s) before, after the hold and after the cycles, threads, asyncio
+tasks, open files and stream clients (``GET /api/health``), and the clients dropped. Exit
+status 0 when the checks pass (``--max-late-fraction``, ``--max-rss-growth-mb``,
+``--max-cycle-rss-growth-mb``, no residue after the cycles), 1 otherwise. Note ``max lag``
+is the loop's lifetime maximum (the server keeps no windowed one): "before -> after" shows
+whether the soak raised it. ``--json`` prints the result as JSON. Not part of ``make
+test``: a short run is (tests/test_soak.py).
 """
 
 from __future__ import annotations
@@ -35,20 +36,15 @@ import asyncio
 import contextlib
 import ipaddress
 import json
-import os
 import socket
-import subprocess
-import sys
-import tempfile
-import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from urllib.parse import urlsplit
 
 import httpx
+import psutil
+from mpclab.app.launcher import ServerProcess
 from websockets.asyncio.client import connect
 
-ROOT = Path(__file__).resolve().parent.parent
 MAX_MINUTES = 24 * 60  # a bound on --minutes
 MAX_CYCLES = 100_000  # and on --cycles
 CYCLE_PARALLEL = 4  # connect/leave cycles at once
@@ -66,81 +62,12 @@ def _loopback_url(url: str) -> str:
     return f"http://{parts.hostname}:{parts.port}"
 
 
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def rss_kb(pid: int) -> int | None:
+    """The resident set size of process pid [kB]; None when it cannot be read."""
     try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1])
-    except (OSError, ValueError):
+        return psutil.Process(pid).memory_info().rss // 1024
+    except psutil.Error:
         return None
-    return None
-
-
-class Server:
-    """A real ``mpclab serve`` on loopback (or an attached one)."""
-
-    def __init__(self, url: str | None = None, log_dir: Path | None = None):
-        self.proc: subprocess.Popen | None = None
-        self._log = None
-        if url is not None:
-            self.base = _loopback_url(url)
-            return
-        port, viser_port = free_port(), free_port()
-        self.base = f"http://127.0.0.1:{port}"
-        log_dir = log_dir or Path(tempfile.mkdtemp(prefix="mpclab-soak-"))
-        self.log_path = log_dir / "server.log"
-        self._log = open(self.log_path, "w")  # closed in stop()
-        exe = Path(sys.executable).with_name("mpclab")
-        cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "mpclab.app.cli"]
-        self.proc = subprocess.Popen(
-            [
-                *cmd,
-                "serve",
-                "--host",
-                "127.0.0.1",
-                "--port",
-                str(port),
-                "--viser-port",
-                str(viser_port),
-            ],
-            cwd=ROOT,
-            stdout=self._log,
-            stderr=subprocess.STDOUT,
-            env=dict(os.environ, PYTHONUNBUFFERED="1"),
-        )
-
-    def wait_ready(self, timeout_s: float = 300.0) -> None:
-        deadline = time.monotonic() + timeout_s  # a fresh cache compiles the controller first
-        with httpx.Client(base_url=self.base, timeout=5.0, trust_env=False) as c:
-            while True:
-                if self.proc is not None and self.proc.poll() is not None:
-                    raise RuntimeError(
-                        f"server exited ({self.proc.returncode}): "
-                        f"{self.log_path.read_text()[-2000:]}"
-                    )
-                with contextlib.suppress(httpx.HTTPError):
-                    if c.get("/api/state").status_code == 200:
-                        return
-                if time.monotonic() > deadline:
-                    raise RuntimeError("server did not start in time")
-                time.sleep(0.25)
-
-    def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(15)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        if self._log is not None:
-            self._log.close()
 
 
 @dataclass
@@ -492,13 +419,15 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     if not 0 < a.minutes <= MAX_MINUTES or not 0 <= a.cycles <= MAX_CYCLES:
         p.error(f"--minutes in (0, {MAX_MINUTES}], --cycles in [0, {MAX_CYCLES}]")
-    server = Server(a.url)
-    try:
-        server.wait_ready()
-        pid = server.proc.pid if server.proc is not None else None
+    with contextlib.ExitStack() as stack:
+        if a.url:
+            base, pid = _loopback_url(a.url), None
+        else:  # a real server of its own, stopped at the end
+            server = stack.enter_context(ServerProcess())
+            base, pid = server.base, server.pid
         result = asyncio.run(
             soak(
-                server.base,
+                base,
                 pid,
                 a.clients,
                 a.minutes * 60.0,
@@ -510,8 +439,6 @@ def main(argv: list[str] | None = None) -> int:
                 stalled=a.stalled,
             )
         )
-    finally:
-        server.stop()
     failed = verdict(
         result,
         int(a.max_late_fraction * result["steps"]),
