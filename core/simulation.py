@@ -128,6 +128,38 @@ class RunRecorder:
     def __len__(self):
         return len(self.t)
 
+    _LISTS = (
+        "t",
+        "q",
+        "qd",
+        "u",
+        "y",
+        "target",
+        "solve_time_s",
+        "status",
+        "ok",
+        "fallback",
+        "iterations",
+        "cost",
+        "slack",
+        "mv_at_bound",
+        "rate_at_bound",
+    )
+
+    def trim(self, n: int) -> None:
+        """Drop the first n samples (a bounded recorder for long live runs)."""
+        if n > 0:
+            for name in self._LISTS:
+                del getattr(self, name)[:n]
+
+    def window(self, start: int = 0, stop: int | None = None) -> RunRecorder:
+        """A new recorder holding samples [start:stop] (shallow copies of the lists: the
+        samples' arrays are shared and never written after they are recorded)."""
+        out = RunRecorder()
+        for name in self._LISTS:
+            setattr(out, name, getattr(self, name)[start:stop])
+        return out
+
     def arrays(self) -> dict[str, np.ndarray]:
         def arr(x, shape):
             return np.asarray(x, float) if x else np.zeros(shape)
@@ -196,7 +228,7 @@ class Simulation:
         target[3:] = wrap_angle(target[3:])
         if not np.allclose(target, self.target, atol=1e-12, rtol=0):
             self.target = target
-            self.target_changes.append((self.t, self.steps))
+            self.target_changes.append((self.t, len(self.recorder)))
 
     def set_controller(self, name: str) -> None:
         """Switch controller without restarting: the new one starts from the current
@@ -259,6 +291,33 @@ class Simulation:
         self.wall_time_s = time.perf_counter() - wall0
         return self.recorder
 
+    def move_start(self) -> int:
+        """The recorded sample at which the current move began (the last set-point change)."""
+        start = self.target_changes[-1][1] if self.target_changes else 0
+        return min(start, max(len(self.recorder) - 1, 0))
+
+    def trim_record(self, before_move_s: float, max_s: float) -> int:
+        """Keep the recorder bounded: the current move plus ``before_move_s`` before it, at
+        most ``max_s`` in all. Set-point changes are re-indexed (those trimmed away become
+        one at the new first sample). Returns the samples dropped."""
+        T = self.config.mpc.sample_time_s
+        n = len(self.recorder)
+        keep_from = max(self.move_start() - round(before_move_s / T), n - round(max_s / T))
+        if keep_from <= 0:
+            return 0
+        self.recorder.trim(keep_from)
+        changes = [(t, i - keep_from) for t, i in self.target_changes]
+        before = [c for c in changes if c[1] <= 0]
+        after = [c for c in changes if c[1] > 0]
+        head = [(self.recorder.t[0], 0)] if before and len(self.recorder) else []
+        self.target_changes = head + after
+        return keep_from
+
+    def record_view(self, start: int = 0) -> RecordView:
+        """A detached copy of what a run record is made of, from recorded sample ``start``:
+        cheap to take (shallow list copies), safe to read while this simulation goes on."""
+        return RecordView(self, start)
+
     def diagnostics(self) -> dict:
         """The arm's state as a user should read it: the Jacobian's condition number at the
         current joints and whether that is near a singularity, and whether the current
@@ -270,3 +329,23 @@ class Simulation:
             self._reach_key = key
         out["target"] = self._reach
         return out
+
+
+class RecordView:
+    """What :func:`core.report.make_run_record` reads of a :class:`Simulation`, frozen at
+    one moment over a window of its recorder (see :meth:`Simulation.record_view`)."""
+
+    def __init__(self, sim: Simulation, start: int = 0):
+        start = max(0, min(start, len(sim.recorder)))
+        self.recorder = sim.recorder.window(start)
+        self.config = sim.config
+        self.target = sim.target.copy()
+        self.start_q = (sim.recorder.q[start] if start else sim.start_q).copy()
+        self.target_changes = [(t, max(i - start, 0)) for t, i in sim.target_changes if i >= start]
+        if not self.target_changes or self.target_changes[0][1] != 0:
+            self.target_changes.insert(0, (self.recorder.t[0] if len(self.recorder) else 0.0, 0))
+        self.t = sim.t
+        self.wall_time_s = getattr(sim, "wall_time_s", None)
+        self.robot = sim.robot
+        self.controller = sim.controller
+        self.plant = sim.plant

@@ -1,0 +1,111 @@
+"""The recorder's own verbs: trim, window, the current move's start and a detached view, so
+that the web layer never edits core's lists. Oracles: an untrimmed twin simulation."""
+
+import numpy as np
+import pytest
+from mpclab.core.report import make_run_record
+from mpclab.core.simulation import Simulation, SimulationConfig
+
+T = 0.01
+
+
+def _moves(sim: Simulation, twin: Simulation | None = None, trim=None):
+    """Three set-points at 0, 0.6 and 1.2 s; ``trim`` is called every 20 steps."""
+    targets = [(0.40, 0.20, 0.40, np.pi, 0.0, 2.6), (0.38, 0.10, 0.45, np.pi, 0.0, 2.6)]
+    for k in range(180):
+        if k in (60, 120):
+            for s in (sim, twin):
+                if s is not None:
+                    s.set_target(targets[k // 60 - 1])
+        for s in (sim, twin):
+            if s is not None:
+                s.step()
+        if trim is not None and k % 20 == 19:
+            trim(sim)
+
+
+@pytest.fixture(scope="module")
+def pair():
+    cfg = SimulationConfig(controller="ampc", plant="ideal")
+    sim, twin = Simulation(cfg), Simulation(cfg)
+    _moves(sim, twin, trim=lambda s: s.trim_record(before_move_s=0.2, max_s=1.0))
+    return sim, twin
+
+
+def test_trim_keeps_the_current_move_and_no_more(pair):
+    sim, twin = pair
+    n = len(sim.recorder)
+    # the last move began at 1.2 s = sample 120 of 180; 0.2 s before it stays, 1 s at most
+    assert n == 180 - (120 - round(0.2 / T))
+    assert len(twin.recorder) == 180
+    offset = 180 - n
+    np.testing.assert_array_equal(np.asarray(sim.recorder.t), np.asarray(twin.recorder.t)[offset:])
+    np.testing.assert_array_equal(np.asarray(sim.recorder.y), np.asarray(twin.recorder.y)[offset:])
+
+
+def test_trim_reindexes_the_set_point_changes(pair):
+    sim, twin = pair
+    offset = len(twin.recorder) - len(sim.recorder)
+    t_last, i_last = sim.target_changes[-1]
+    assert (t_last, i_last + offset) == twin.target_changes[-1]
+    assert sim.recorder.t[sim.move_start()] == pytest.approx(1.2)
+    assert sim.move_start() == twin.move_start() - offset
+    assert all(i >= 0 for _, i in sim.target_changes)
+
+
+def test_metrics_of_the_move_agree_with_the_untrimmed_twin(pair):
+    sim, twin = pair
+    a = make_run_record(sim)["metrics"]["channels"]
+    b = make_run_record(twin)["metrics"]["channels"]
+    for ch in ("x", "y", "z"):
+        for key in ("rise_time_s", "overshoot_pct", "final_error_mm"):
+            if b[ch][key] is None:
+                assert a[ch][key] is None, (ch, key)
+            else:
+                assert a[ch][key] == pytest.approx(b[ch][key], rel=1e-12, abs=1e-12), (ch, key)
+
+
+def test_the_cap_trims_even_the_current_move():
+    sim = Simulation(SimulationConfig(controller="ampc", plant="ideal"))
+    for _ in range(100):
+        sim.step()
+    assert sim.trim_record(before_move_s=10.0, max_s=0.3) == 70
+    assert len(sim.recorder) == 30
+    assert sim.target_changes == [(pytest.approx(0.7), 0)]
+
+
+def test_window_is_a_detached_slice():
+    sim = Simulation(SimulationConfig(controller="lmpc", plant="ideal"))
+    for _ in range(30):
+        sim.step()
+    w = sim.recorder.window(10, 20)
+    assert len(w) == 10
+    assert w.t == sim.recorder.t[10:20]
+    sim.recorder.trim(15)
+    assert len(w) == 10 and len(sim.recorder) == 15  # the window kept its samples
+
+
+def test_record_view_equals_the_live_record_and_stays_fixed():
+    sim = Simulation(SimulationConfig(controller="ampc", plant="dynamic"))
+    for _ in range(50):
+        sim.step()
+    view = sim.record_view()
+    expected = make_run_record(sim)
+    for _ in range(25):  # the simulation goes on; the view does not
+        sim.step()
+    got = make_run_record(view)
+    assert got["t"] == expected["t"]
+    assert got["metrics"] == expected["metrics"]
+    assert got["summary"]["steps"] == 50
+
+
+def test_record_view_from_a_later_sample_starts_its_own_history():
+    sim = Simulation(SimulationConfig(controller="ampc", plant="ideal"))
+    for _ in range(40):
+        sim.step()
+    view = sim.record_view(25)
+    rec = make_run_record(view)
+    assert len(rec["t"]) == 15
+    assert rec["t"][0] == pytest.approx(0.25)
+    assert rec["config"]["start_q"] == pytest.approx(list(sim.recorder.q[25]))
+    assert rec["target_history"][0]["sample"] == 0
