@@ -531,18 +531,17 @@ class _Replay:
 
 # --------------------------------------------------------------------------- process
 def process_status(pid: int | str = "self") -> dict:
-    """RSS [kB], threads and open files of a process, from /proc (Linux); {} elsewhere."""
+    """RSS [kB], threads and open file descriptors of a process ("self": this one), by
+    psutil; what cannot be read is left out ({} for a process that is gone)."""
+    import psutil
+
     out: dict[str, int] = {}
     try:
-        with open(f"/proc/{pid}/status") as f:
-            for line in f:
-                key, _, value = line.partition(":")
-                if key == "VmRSS":
-                    out["rss_kb"] = int(value.split()[0])
-                elif key == "Threads":
-                    out["threads"] = int(value.split()[0])
-        out["open_fds"] = len(os.listdir(f"/proc/{pid}/fd"))
-    except (OSError, ValueError, IndexError):
+        proc = psutil.Process(None if pid == "self" else int(pid))
+        out["rss_kb"] = proc.memory_info().rss // 1024
+        out["threads"] = proc.num_threads()
+        out["open_fds"] = proc.num_fds()  # POSIX only
+    except (psutil.Error, ValueError, AttributeError):
         pass
     return out
 
