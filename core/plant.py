@@ -26,6 +26,7 @@ from mpclab.core.dynamics_casadi import (
     STATE_SLICES,
     plant_function,
 )
+from mpclab.core.errors import ConfigError
 from mpclab.core.native import Buffered
 from mpclab.core.robot import Robot
 
@@ -53,7 +54,7 @@ class PIDGains:
         for name in ("kp", "ki", "kd"):
             v = getattr(self, name)
             if len(v) != 6 or not all(np.isfinite(v)) or min(v) < 0:
-                raise ValueError(f"pid.{name}: expected 6 finite values >= 0")
+                raise ConfigError(f"pid.{name}", "expected 6 finite values >= 0")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -75,7 +76,7 @@ class Plant:
     def reset(self, q0, qd0=None) -> None:
         q0 = np.asarray(q0, float)
         if not self.robot.within_limits(q0):
-            raise ValueError("start joints outside the joint ranges")
+            raise ConfigError("start", "joints outside the joint ranges")
         self.q = q0.copy()
         self.qd = np.zeros(6) if qd0 is None else np.asarray(qd0, float).copy()
         self.tau = np.zeros(6)
@@ -242,4 +243,4 @@ def make_plant(kind: str, robot: Robot, gains: PIDGains | None = None) -> Plant:
         return DynamicPlant(robot, gains)
     if kind == "ideal":
         return IdealPlant(robot)
-    raise ValueError(f"unknown plant {kind!r}; choose from {', '.join(PLANT_KINDS)}")
+    raise ConfigError("plant", f"unknown plant {kind!r}; choose from {', '.join(PLANT_KINDS)}")

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from mpclab.core.controllers import CONTROLLER_NAMES, MPCConfig, make_controller
 from mpclab.core.controllers.base import StepRecord
+from mpclab.core.errors import ConfigError
 from mpclab.core.plant import PLANT_KINDS, PIDGains, make_plant
 from mpclab.core.robot import Robot, wrap_angle
 
@@ -37,7 +38,7 @@ class FaultInjection:
         for name in ("fail_every", "nan_state_every"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 0:
-                raise ValueError(f"faults.{name}: must be an integer >= 0")
+                raise ConfigError(f"faults.{name}", "must be an integer >= 0")
 
 
 @dataclass(frozen=True)
@@ -51,14 +52,14 @@ class SimulationConfig:
 
     def __post_init__(self):
         if self.controller not in CONTROLLER_NAMES:
-            raise ValueError(
-                f"controller: unknown {self.controller!r}; one of {', '.join(CONTROLLER_NAMES)}"
+            raise ConfigError(
+                "controller", f"unknown {self.controller!r}; one of {', '.join(CONTROLLER_NAMES)}"
             )
         if self.plant not in PLANT_KINDS:
-            raise ValueError(f"plant: unknown {self.plant!r}; one of {', '.join(PLANT_KINDS)}")
+            raise ConfigError("plant", f"unknown {self.plant!r}; one of {', '.join(PLANT_KINDS)}")
         ratio = self.mpc.sample_time_s / self.plant_dt_s
         if not (self.plant_dt_s > 0 and abs(ratio - round(ratio)) < 1e-9 and ratio >= 1):
-            raise ValueError("plant_dt_s: must divide the sample time")
+            raise ConfigError("plant_dt_s", "must divide the sample time")
 
     def to_dict(self) -> dict:
         return {
@@ -191,7 +192,7 @@ class Simulation:
             np.radians(STANDARD_START_DEG) if start_q is None else start_q, float
         )
         if not self.robot.within_limits(self.start_q):
-            raise ValueError("start: joints outside the joint ranges")
+            raise ConfigError("start", "joints outside the joint ranges")
         self.target = np.array(STANDARD_TARGET if target is None else target, float)
         self.target[3:] = wrap_angle(self.target[3:])
         self._build()
@@ -212,7 +213,7 @@ class Simulation:
         if start_q is not None:
             q = np.asarray(start_q, float)
             if not self.robot.within_limits(q):
-                raise ValueError("start: joints outside the joint ranges")
+                raise ConfigError("start", "joints outside the joint ranges")
             self.start_q = q.copy()
         self.t = 0.0
         self.steps = 0
@@ -224,7 +225,7 @@ class Simulation:
     def set_target(self, target) -> None:
         target = np.array(target, float)
         if target.shape != (6,) or not np.all(np.isfinite(target)):
-            raise ValueError("target: expected 6 finite values")
+            raise ConfigError("target", "expected 6 finite values")
         target[3:] = wrap_angle(target[3:])
         if not np.allclose(target, self.target, atol=1e-12, rtol=0):
             self.target = target
@@ -281,7 +282,7 @@ class Simulation:
 
     def run(self, duration_s: float, progress=None) -> RunRecorder:
         if not (math.isfinite(duration_s) and duration_s > 0):
-            raise ValueError("duration: must be a finite number > 0 s")
+            raise ConfigError("duration", "must be a finite number > 0 s")
         n = round(duration_s / self.config.mpc.sample_time_s)
         wall0 = time.perf_counter()
         for i in range(n):

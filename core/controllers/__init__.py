@@ -7,6 +7,7 @@ from mpclab.core.controllers.base import MPCController, StepRecord
 from mpclab.core.controllers.config import MPCConfig
 from mpclab.core.controllers.lmpc import LinearMPC
 from mpclab.core.controllers.nmpc import NonlinearMPC
+from mpclab.core.errors import ConfigError
 from mpclab.core.robot import Robot
 
 #: Every controller MPC Lab offers, in the paper's order. One line per controller.
@@ -24,8 +25,8 @@ def make_controller(name: str, robot: Robot, config: MPCConfig | None = None) ->
     try:
         cls = REGISTRY[name]
     except KeyError:
-        raise ValueError(
-            f"unknown controller {name!r}; choose from {', '.join(CONTROLLER_NAMES)}"
+        raise ConfigError(
+            "controller", f"unknown controller {name!r}; choose from {', '.join(CONTROLLER_NAMES)}"
         ) from None
     return cls(robot, config)
 

@@ -6,6 +6,7 @@ import math
 from dataclasses import asdict, dataclass, replace
 
 import numpy as np
+from mpclab.core.errors import ConfigError
 
 DEG = math.pi / 180.0
 
@@ -64,7 +65,8 @@ class MPCConfig:
     def __post_init__(self):
         errors = validate_config(self)
         if errors:
-            raise ValueError("; ".join(errors))
+            first, *others = errors
+            raise ConfigError(first.field, first.message, tuple(others))
 
     # -- derived -----------------------------------------------------------------
     def mv_limit(self, velocity_limits: np.ndarray) -> np.ndarray:
@@ -86,36 +88,36 @@ def _finite(values) -> bool:
     return all(isinstance(v, (int, float)) and math.isfinite(v) for v in values)
 
 
-def validate_config(c: MPCConfig) -> list[str]:
-    """Human-readable problems with a configuration; empty when it is valid."""
-    errs: list[str] = []
+def validate_config(c: MPCConfig) -> list[ConfigError]:
+    """The problems with a configuration, one per field; empty when it is valid."""
+    errs: list[ConfigError] = []
 
     def six(name, values, positive=False, nonneg=False):
         if values is None:
             return
         if len(values) != 6:
-            errs.append(f"{name}: expected 6 values, got {len(values)}")
+            errs.append(ConfigError(name, f"expected 6 values, got {len(values)}"))
             return
         if not _finite(values):
-            errs.append(f"{name}: values must be finite numbers")
+            errs.append(ConfigError(name, "values must be finite numbers"))
             return
         if positive and min(values) <= 0:
-            errs.append(f"{name}: values must be > 0")
+            errs.append(ConfigError(name, "values must be > 0"))
         if nonneg and min(values) < 0:
-            errs.append(f"{name}: values must be >= 0")
+            errs.append(ConfigError(name, "values must be >= 0"))
 
     if not (
         isinstance(c.sample_time_s, (int, float))
         and math.isfinite(c.sample_time_s)
         and 1e-4 <= c.sample_time_s <= 1.0
     ):
-        errs.append("sample_time_s: must be in [0.0001, 1] s")
+        errs.append(ConfigError("sample_time_s", "must be in [0.0001, 1] s"))
     if not isinstance(c.prediction_horizon, int) or not 1 <= c.prediction_horizon <= 100:
-        errs.append("prediction_horizon: must be an integer in [1, 100]")
+        errs.append(ConfigError("prediction_horizon", "must be an integer in [1, 100]"))
     if not isinstance(c.control_horizon, int) or not 1 <= c.control_horizon <= 100:
-        errs.append("control_horizon: must be an integer in [1, 100]")
+        errs.append(ConfigError("control_horizon", "must be an integer in [1, 100]"))
     elif isinstance(c.prediction_horizon, int) and c.control_horizon > c.prediction_horizon:
-        errs.append("control_horizon: must be <= prediction_horizon")
+        errs.append(ConfigError("control_horizon", "must be <= prediction_horizon"))
     six("output_weights", c.output_weights, nonneg=True)
     six("mv_weights", c.mv_weights, nonneg=True)
     six("mv_rate_weights", c.mv_rate_weights, nonneg=True)
@@ -125,21 +127,21 @@ def validate_config(c: MPCConfig) -> list[str]:
     six("output_max", c.output_max)
     six("linearization_q", c.linearization_q)
     if not errs and any(lo >= hi for lo, hi in zip(c.output_min, c.output_max, strict=True)):
-        errs.append("output_min: each must be < output_max")
+        errs.append(ConfigError("output_min", "each must be < output_max"))
     if not (isinstance(c.ecr, (int, float)) and math.isfinite(c.ecr) and c.ecr >= 0):
-        errs.append("ecr: must be a finite number >= 0")
+        errs.append(ConfigError("ecr", "must be a finite number >= 0"))
     if c.rate_bound_reading not in RATE_BOUND_READINGS:
-        errs.append(f"rate_bound_reading: one of {RATE_BOUND_READINGS}")
+        errs.append(ConfigError("rate_bound_reading", f"one of {RATE_BOUND_READINGS}"))
     if c.orientation_error not in ORIENTATION_ERRORS:
-        errs.append(f"orientation_error: one of {ORIENTATION_ERRORS}")
+        errs.append(ConfigError("orientation_error", f"one of {ORIENTATION_ERRORS}"))
     if c.qp_solver not in QP_SOLVERS:
-        errs.append(f"qp_solver: one of {QP_SOLVERS}")
+        errs.append(ConfigError("qp_solver", f"one of {QP_SOLVERS}"))
     if c.nmpc_method not in NMPC_METHODS:
-        errs.append(f"nmpc_method: one of {NMPC_METHODS}")
+        errs.append(ConfigError("nmpc_method", f"one of {NMPC_METHODS}"))
     if not isinstance(c.nmpc_max_iterations, int) or not 1 <= c.nmpc_max_iterations <= 100:
-        errs.append("nmpc_max_iterations: must be an integer in [1, 100]")
+        errs.append(ConfigError("nmpc_max_iterations", "must be an integer in [1, 100]"))
     if not (isinstance(c.solve_time_limit_s, (int, float)) and 1e-4 <= c.solve_time_limit_s <= 10):
-        errs.append("solve_time_limit_s: must be in [0.0001, 10] s")
+        errs.append(ConfigError("solve_time_limit_s", "must be in [0.0001, 10] s"))
     if not isinstance(c.max_consecutive_failures, int) or c.max_consecutive_failures < 1:
-        errs.append("max_consecutive_failures: must be an integer >= 1")
+        errs.append(ConfigError("max_consecutive_failures", "must be an integer >= 1"))
     return errs

@@ -29,6 +29,7 @@ from typing import Any, ClassVar
 import numpy as np
 import scipy.sparse as sp
 from mpclab.core.controllers.config import MPCConfig
+from mpclab.core.errors import ConfigError
 
 INF = 1e30  # DAQP treats |bound| >= 1e30 as infinite
 
@@ -307,4 +308,6 @@ def make_backend(name: str, qp: CondensedQP, time_limit_s: float):
     try:
         return BACKENDS[name](qp, time_limit_s)
     except KeyError:
-        raise ValueError(f"unknown QP solver {name!r}; choose from {sorted(BACKENDS)}") from None
+        raise ConfigError(
+            "qp_solver", f"unknown QP solver {name!r}; choose from {sorted(BACKENDS)}"
+        ) from None
