@@ -1,43 +1,67 @@
 """The HTTP and WebSocket API: pydantic schemas at the edge, converted to core's dataclasses.
 
+Every per-session route is defined once (:func:`session_routes`) and served twice: scoped,
+``/api/sessions/{key}/...`` on the session whose id (or, on the read routes, follow token)
+is ``key``; and unscoped, ``/api/...`` on the server's default session (the shared arm that
+scripts and the "join the shared arm" choice use). A follow token on a write route: 403.
+
 Units: SI inside; at this edge positions in m and angles in degrees, as every field name
-says (``roll_deg``, ``mv_max_deg_s``). ``GET /api/state`` reports the simulation in SI
+says (``roll_deg``, ``mv_max_deg_s``). ``GET .../state`` reports the simulation in SI
 (m, rad, rad/s, s) as core does.
 
-Every bad input (NaN, inf, missing fields, wrong types, out of range) is answered 422 with
-``detail: [{field, msg, allowed}]`` and nothing is applied: the new ``SimulationConfig`` is
-built (core validates it) before the live simulation is touched.
+Every bad input (NaN, inf, missing fields, wrong types, out of range) is answered 422 in
+the one error envelope (:mod:`mpclab.app.errors`) and nothing is applied: the new
+``SimulationConfig`` is built (core validates it) before the live session is touched.
 """
-
-from __future__ import annotations
+# no `from __future__ import annotations` here: FastAPI reads the routes' local
+# Annotated dependencies (Reader, Writer) from their evaluated annotations
 
 import asyncio
 import datetime as dt
+import io
 import math
+import zipfile
+from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from fastapi import APIRouter, Query, Request, WebSocket, WebSocketDisconnect
-from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, Response
+from fastapi import APIRouter, Depends, Header, Path, Query, Request, WebSocket, WebSocketDisconnect
+from fastapi.responses import Response
 from mpclab.core.controllers import CONTROLLER_NAMES, MPCConfig
 from mpclab.core.controllers.config import NMPC_METHODS, QP_SOLVERS, RATE_BOUND_READINGS
+from mpclab.core.errors import ConfigError
+from mpclab.core.lessons import lessons, run_variant
 from mpclab.core.plant import PLANT_KINDS, PIDGains
-from mpclab.core.report import COST_TERMS, html_report, to_csv, to_json
+from mpclab.core.report import (
+    COST_TERMS,
+    RunRecordError,
+    html_report,
+    load_run_record,
+    to_csv,
+    to_json,
+)
 from mpclab.core.robot import CHANNELS
 from mpclab.core.simulation import STANDARD_DURATION_S, SimulationConfig
 from pydantic import AliasChoices, BaseModel, ConfigDict, Field
 
-from .session import SPEEDS, clean_json
+from .errors import ApiError, FieldError, field_constraints
+from .sessions import MODES, SPEEDS, SeatsFull, Session, clean_json
 
 DEG = math.pi / 180.0
 STREAM_PERIOD_S = 0.05  # the WebSocket pushes increments at 20 Hz
 STATE_PERIOD_S = 0.25  # and the state (with the metrics) at 4 Hz
+TABLE_EVERY = 4  # and a race's Table 3 with every 4th state (1 Hz)
 STREAM_CHUNK = 100  # samples per message at most (a catch-up goes in several)
+LABEL_MAX = 40
+LABEL_PATTERN = r"^[\w .,'()\-]*$"
+UPLOAD_MAX_BYTES = 32 * 1024 * 1024  # a run record for replay
+REPLAY_EVERY = 4  # replay frames: one per 4 samples (25 Hz)
 
 ControllerName = Literal["lmpc", "ampc", "nmpc"]
+ModeName = Literal["race", "lmpc", "ampc", "nmpc"]
 PlantKind = Literal["dynamic", "ideal"]
 assert set(ControllerName.__args__) == set(CONTROLLER_NAMES)  # one list, checked
+assert set(ModeName.__args__) == set(MODES)
 assert set(PlantKind.__args__) == set(PLANT_KINDS)
 
 _EDGE = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
@@ -178,151 +202,28 @@ class SceneIn(BaseModel):
     show_prediction: bool | None = None
 
 
+class SessionIn(BaseModel):
+    """A new session: what the student calls it, and a race or one controller."""
+
+    model_config = _EDGE
+    label: str = Field("", max_length=LABEL_MAX, pattern=LABEL_PATTERN, description="a name")
+    mode: ModeName = Field("ampc", description="race (all three) or one controller")
+
+
+class LabelIn(BaseModel):
+    model_config = _EDGE
+    label: str = Field(max_length=LABEL_MAX, pattern=LABEL_PATTERN, description="a name")
+
+
+class ModeIn(BaseModel):
+    model_config = _EDGE
+    mode: ModeName = Field(description="race (all three controllers) or one controller")
+
+
 assert set(SpeedIn.model_fields["mode"].annotation.__args__) == set(SPEEDS)
 
-BODY_MODELS: dict[str, type[BaseModel]] = {
-    "/api/target": TargetIn,
-    "/api/controller": ControllerIn,
-    "/api/config": ConfigIn,
-    "/api/speed": SpeedIn,
-    "/api/preset": PresetIn,
-    "/api/reset": ResetIn,
-    "/api/compare": CompareIn,
-    "/api/scene": SceneIn,
-}
 
-
-# --------------------------------------------------------------------------- errors
-class FieldError(Exception):
-    """A 422 about one field: its dotted name, what is wrong, what is allowed."""
-
-    def __init__(self, field: str, msg: str, allowed: str | None = None):
-        super().__init__(f"{field}: {msg}")
-        self.field, self.msg, self.allowed = field, msg, allowed
-
-
-def _json_safe(x):
-    if isinstance(x, float) and not math.isfinite(x):
-        return str(x)  # "nan", "inf": never a bare NaN in JSON
-    if isinstance(x, dict):
-        return {str(k): _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, (str, int, bool)) or x is None:
-        return x
-    return repr(x)
-
-
-def _schema_node(schema: dict, defs: dict, path: list) -> dict | None:
-    """The JSON-schema node of a field path (names and list indices)."""
-    node = schema
-    for key in path:
-        node = _resolve(node, defs)
-        if node is None:
-            return None
-        if isinstance(key, int):
-            node = node.get("items")
-        else:
-            props = node.get("properties", {})
-            node = props.get(key)
-        if node is None:
-            return None
-    return _resolve(node, defs)
-
-
-def _resolve(node, defs):
-    if node is None:
-        return None
-    if "$ref" in node:
-        return defs.get(node["$ref"].split("/")[-1])
-    for key in ("anyOf", "oneOf"):
-        if key in node:
-            options = [_resolve(o, defs) for o in node[key]]
-            options = [o for o in options if o and o.get("type") != "null"]
-            if len(options) == 1:
-                return options[0]
-    return node
-
-
-def _allowed_text(node: dict | None) -> str | None:
-    if not node:
-        return None
-    if "enum" in node:
-        return "one of " + ", ".join(str(v) for v in node["enum"])
-    if "const" in node:
-        return f"exactly {node['const']}"
-    kind = node.get("type")
-    lo = node.get("minimum", node.get("exclusiveMinimum"))
-    hi = node.get("maximum", node.get("exclusiveMaximum"))
-    if kind in ("number", "integer"):
-        what = "an integer" if kind == "integer" else "a finite number"
-        if lo is None and hi is None:
-            return what
-        left = "(" if "exclusiveMinimum" in node else "["
-        right = ")" if "exclusiveMaximum" in node else "]"
-        return f"{what} in {left}{_g(lo)}, {_g(hi)}{right}"
-    if kind == "array":
-        n = node.get("minItems")
-        inner = _allowed_text(node.get("items") or {})
-        return f"a list of {n} values, each {inner}" if n is not None else "a list"
-    if kind == "boolean":
-        return "true or false"
-    if kind == "object":
-        return "an object with fields " + ", ".join(node.get("properties", {}))
-    return kind
-
-
-def _g(v):
-    return "..." if v is None else f"{v:g}"
-
-
-def _field_name(loc) -> tuple[str, list]:
-    path = [p for p in loc if p != "body"]
-    text = ""
-    for p in path:
-        text += f"[{p}]" if isinstance(p, int) else (("." if text else "") + str(p))
-    return text or "body", path
-
-
-async def validation_error_handler(request: Request, exc: RequestValidationError):
-    model = BODY_MODELS.get(request.url.path)
-    schema = model.model_json_schema() if model else None
-    details = []
-    for err in exc.errors():
-        loc = list(err.get("loc", ()))
-        name, path = _field_name(loc)
-        allowed = None
-        if schema is not None and loc and loc[0] == "body":
-            allowed = _allowed_text(_schema_node(schema, schema.get("$defs", {}), path))
-        elif loc and loc[0] == "query":
-            allowed = _QUERY_ALLOWED.get(name.replace("query.", ""))
-        details.append(
-            _json_safe(
-                {
-                    "field": name,
-                    "loc": loc,
-                    "msg": err.get("msg"),
-                    "type": err.get("type"),
-                    "input": err.get("input"),
-                    "allowed": allowed,
-                }
-            )
-        )
-    return JSONResponse(status_code=422, content={"detail": details})
-
-
-async def field_error_handler(request: Request, exc: FieldError):
-    return JSONResponse(
-        status_code=422,
-        content={
-            "detail": [_json_safe({"field": exc.field, "msg": exc.msg, "allowed": exc.allowed})]
-        },
-    )
-
-
-_QUERY_ALLOWED = {"format": "one of html, json, csv", "source": "one of run, compare"}
-
-#: core's field names (ValueError "name: ...") -> the API's
+#: core's field names (ConfigError.field) -> the API's
 _CORE_TO_API = {
     "output_min": "mpc.position_min_m",
     "output_max": "mpc.position_max_m",
@@ -340,25 +241,19 @@ _CORE_TO_API = {
 }
 
 
-def core_error(exc: ValueError) -> FieldError:
-    """A core ValueError ("field: message; other: message") as a 422 on its field."""
-    text = str(exc)
-    first = text.split(";")[0]
-    name, _, msg = first.partition(":")
-    name = name.strip()
-    if not msg:
-        return FieldError("body", text)
+def core_error(exc: ValueError) -> ApiError:
+    """Core's ConfigError (field, message) as a 422 on the API's name of that field."""
+    if not isinstance(exc, ConfigError):
+        return FieldError("body", str(exc))
+    name = exc.field
     api = _CORE_TO_API.get(
         name,
         f"mpc.{name}"
         if name in MPCConfigIn.model_fields or name in MPCConfig.__dataclass_fields__
         else name,
     )
-    allowed = _CROSS_FIELD_ALLOWED.get(api)
-    if allowed is None:
-        schema = ConfigIn.model_json_schema()
-        allowed = _allowed_text(_schema_node(schema, schema.get("$defs", {}), api.split(".")))
-    return FieldError(api, text, allowed)
+    allowed = _CROSS_FIELD_ALLOWED.get(api) or field_constraints(ConfigIn, api.split("."))
+    return FieldError(api, f"{exc.field}: {exc.message}", allowed)
 
 
 _CROSS_FIELD_ALLOWED = {
@@ -526,90 +421,116 @@ def target_from(body: TargetIn, mpc: MPCConfig) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- routes
-def make_router(ctx) -> APIRouter:
-    """Routes over a server context ``ctx`` (``.session``, ``.scene``, ``.comparison``,
-    ``.viser_port()``, ``.viewers()``)."""
-    router = APIRouter(prefix="/api")
-    session = ctx.session
+@dataclass
+class SessionRef:
+    """The session a request acts on, and the caller's role in it."""
 
-    def state() -> dict:
-        s = session.snapshot()
-        s["target_deg"] = s["target"][:3] + [math.degrees(v) for v in s["target"][3:]]
+    session: Session
+    role: str  # "leader" (may write) or "follower" (read-only)
+
+
+def state_of(ctx, session: Session, role: str = "leader") -> dict:
+    """A session's state at the edge: SI as core keeps it, plus degrees where named."""
+    s = session.snapshot()
+    s["role"] = role
+    if role != "leader":
+        s.pop("follow_token", None)
+    s["target_deg"] = s["target"][:3] + [math.degrees(v) for v in s["target"][3:]]
+    if s.get("y") is not None:
         s["y_deg"] = s["y"][:3] + [math.degrees(v) for v in s["y"][3:]]
-        s["units"] = {
-            "t": "s",
-            "q": "rad",
-            "qd": "rad/s",
-            "u": "rad/s",
-            "y": "m, rad (URDF rpy)",
-            "target": "m, rad",
-            "target_deg": "m, deg",
-            "y_deg": "m, deg",
-        }
-        s["viewers"] = ctx.viewers()
-        s["compare"] = ctx.comparison.brief()
-        return s
+    s["units"] = {
+        "t": "s",
+        "q": "rad",
+        "qd": "rad/s",
+        "u": "rad/s",
+        "y": "m, rad (URDF rpy)",
+        "target": "m, rad",
+        "target_deg": "m, deg",
+        "y_deg": "m, deg",
+    }
+    s["viewers"] = ctx.viewers()
+    s["compare"] = ctx.comparison_of(session).brief()
+    return s
 
-    router.state_fn = state  # the WebSocket reuses it
 
-    @router.get("/state", summary="The live simulation now (SI: m, rad, rad/s, s)")
-    def get_state() -> dict:
-        return state()
+def session_routes(ctx, resolve) -> APIRouter:
+    """Every route that acts on one session, over a dependency ``resolve`` that gives the
+    :class:`SessionRef` (scoped by path, or the default session)."""
+    router = APIRouter()
 
-    @router.get("/info", summary="Ports, channels, joint limits, the standard scenario")
-    def get_info() -> dict:
-        robot = session.robot
-        return clean_json(
-            {
-                "viser_port": ctx.viser_port(),
-                "channels": list(CHANNELS),
-                "controllers": list(CONTROLLER_NAMES),
-                "plants": list(PLANT_KINDS),
-                "cost_terms": list(COST_TERMS),
-                "joint_speed_limit_deg_s": np.degrees(robot.limits.velocity),
-                "sample_time_s": session.sim.config.mpc.sample_time_s,
-            }
-        )
+    def writer(ref: SessionRef = Depends(resolve)) -> Session:
+        if ref.role != "leader":
+            raise ApiError(
+                403, "session", "this link follows a session read-only: it cannot change it"
+            )
+        return ref.session
+
+    Reader = Annotated[SessionRef, Depends(resolve)]
+    Writer = Annotated[Session, Depends(writer)]
+    build = Depends(ctx.builds.slot)
+
+    def config_of(session: Session) -> dict:
+        return config_out(session.config, session.primary.sim.robot)
+
+    @router.get("/state", summary="The live session now (SI: m, rad, rad/s, s)")
+    def get_state(ref: Reader) -> dict:
+        return state_of(ctx, ref.session, ref.role)
 
     @router.post("/target", summary="Set the target: x, y, z [m], roll, pitch, yaw [deg]")
-    def post_target(body: TargetIn) -> dict:
-        pose = target_from(body, session.sim.config.mpc)
-        session.set_target(pose)
-        return state()
+    def post_target(body: TargetIn, session: Writer) -> dict:
+        session.set_target(target_from(body, session.config.mpc))
+        return state_of(ctx, session)
 
-    @router.post("/controller", summary="Switch the controller live (bumpless)")
-    def post_controller(body: ControllerIn) -> dict:
+    @router.post(
+        "/controller", summary="Switch the controller live (bumpless)", dependencies=[build]
+    )
+    def post_controller(body: ControllerIn, session: Writer) -> dict:
         try:
             session.set_controller(body.name)
         except ValueError as exc:
             raise core_error(exc) from None
-        return config_out(session.sim.config, session.robot)
+        return config_of(session)
+
+    @router.post(
+        "/mode", summary="race (all three controllers) or one controller", dependencies=[build]
+    )
+    def post_mode(body: ModeIn, session: Writer) -> dict:
+        session.set_mode(body.mode)
+        return state_of(ctx, session)
 
     @router.get("/config", summary="The configuration (degrees at this edge)")
-    def get_config() -> dict:
-        return config_out(session.sim.config, session.robot)
+    def get_config(ref: Reader) -> dict:
+        return config_of(ref.session)
 
-    @router.put("/config", summary="Change the configuration live; fields left out stay")
-    def put_config(body: ConfigIn) -> dict:
-        new = merged_config(session.sim.config, body, session.robot)
+    @router.put(
+        "/config",
+        summary="Change the configuration live; fields left out stay",
+        dependencies=[build],
+    )
+    def put_config(body: ConfigIn, session: Writer) -> dict:
+        new = merged_config(session.config, body, session.primary.sim.robot)
         try:
             session.configure(new)
         except ValueError as exc:
             raise core_error(exc) from None
-        return config_out(session.sim.config, session.robot)
+        return config_of(session)
 
-    @router.post("/pause", summary="Pause the live simulation")
-    def post_pause() -> dict:
+    @router.post("/pause", summary="Pause the live session")
+    def post_pause(session: Writer) -> dict:
         session.set_paused(True)
-        return state()
+        return state_of(ctx, session)
 
-    @router.post("/resume", summary="Resume the live simulation")
-    def post_resume() -> dict:
+    @router.post("/resume", summary="Resume the live session")
+    def post_resume(session: Writer) -> dict:
         session.set_paused(False)
-        return state()
+        return state_of(ctx, session)
 
-    @router.post("/reset", summary="Back to t = 0 at the start joints")
-    def post_reset(body: ResetIn | None = None) -> dict:
+    @router.post(
+        "/reset",
+        summary="Back to t = 0 at the start joints; counters restart",
+        dependencies=[build],
+    )
+    def post_reset(session: Writer, body: ResetIn | None = None) -> dict:
         start = None
         if body is not None and body.start_deg is not None:
             start = np.radians(body.start_deg)
@@ -617,99 +538,179 @@ def make_router(ctx) -> APIRouter:
             session.reset(start_q=start)
         except ValueError as exc:
             raise core_error(exc) from None
-        return state()
+        return state_of(ctx, session)
 
     @router.post("/speed", summary="realtime, or as fast as possible")
-    def post_speed(body: SpeedIn) -> dict:
+    def post_speed(body: SpeedIn, session: Writer) -> dict:
         session.set_speed(body.mode)
-        return state()
+        return state_of(ctx, session)
 
-    @router.post("/preset", summary="paper (Tables 1-2) or standard (the standard scenario)")
-    def post_preset(body: PresetIn) -> dict:
+    @router.post(
+        "/preset",
+        summary="paper (Tables 1-2) or standard (the standard scenario)",
+        dependencies=[build],
+    )
+    def post_preset(body: PresetIn, session: Writer) -> dict:
         session.load_preset(body.name)
-        return config_out(session.sim.config, session.robot)
+        return config_of(session)
 
-    @router.get("/scene", summary="What the 3D view shows")
-    def get_scene() -> dict:
-        return ctx.scene.visibility() if ctx.scene else {}
+    @router.put("/label", summary="The session's name, as the teacher's list shows it")
+    def put_label(body: LabelIn, session: Writer) -> dict:
+        session.set_label(body.label.strip())
+        return {"label": session.label}
+
+    @router.get("/scene", summary="What this session's 3D view shows")
+    def get_scene(ref: Reader) -> dict:
+        return ctx.scene_visibility(ref.session)
 
     @router.put("/scene", summary="Show or hide the soft bounds box, trail, predicted path")
-    def put_scene(body: SceneIn) -> dict:
-        if ctx.scene is not None:
-            ctx.scene.set_visibility(
-                bounds=body.show_bounds, trail=body.show_trail, prediction=body.show_prediction
-            )
-            return ctx.scene.visibility()
-        return {}
+    def put_scene(body: SceneIn, ref: Reader) -> dict:
+        # a viewing choice, not a change of the session: followers may make it too
+        return ctx.set_scene_visibility(
+            ref.session,
+            bounds=body.show_bounds,
+            trail=body.show_trail,
+            prediction=body.show_prediction,
+        )
+
+    @router.get("/table", summary="Table 3 of a race's current move (null: too short yet)")
+    def get_table(ref: Reader) -> dict:
+        return {"table": ref.session.table() if len(ref.session.lanes) > 1 else None}
 
     @router.post(
         "/compare",
         status_code=202,
         summary="Run LMPC, AMPC and NMPC on the current move in the background",
+        dependencies=[ctx.rate_limits.limit("compare", "6/minute")],
     )
-    def post_compare(body: CompareIn | None = None) -> dict:
+    def post_compare(session: Writer, body: CompareIn | None = None) -> dict:
         duration = body.duration_s if body is not None else STANDARD_DURATION_S
-        start_q, target, cfg = session.move_start()
+        start_q, target, cfg = session.current_move()
+        comparison = ctx.comparison_of(session)
         try:
-            ctx.comparison.start(cfg, start_q, target, duration)
+            ctx.start_comparison(comparison, cfg, start_q, target, duration)
         except RuntimeError as exc:
-            return JSONResponse(status_code=409, content={"detail": str(exc)})
-        return ctx.comparison.summary()
+            raise ApiError(409, "compare", str(exc)) from None
+        return comparison.summary()
 
     @router.get("/compare", summary="Progress, and when done Table 3 and the responses")
-    def get_compare() -> dict:
-        return ctx.comparison.summary()
+    def get_compare(ref: Reader) -> dict:
+        return ctx.comparison_of(ref.session).summary()
 
-    @router.get("/report", summary="Download the run (or comparison) as html, json or csv")
+    @router.get(
+        "/report",
+        summary="Download the run (or comparison) as html, json or csv",
+        dependencies=[ctx.rate_limits.limit("report", "30/minute")],
+    )
     def get_report(
+        ref: Reader,
         format: Literal["html", "json", "csv"] = Query("html"),
         source: Literal["run", "compare"] = Query("run"),
     ) -> Response:
-        stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+        session = ref.session
         if source == "compare":
-            records = ctx.comparison.records
+            records = ctx.comparison_of(session).records
             if not records:
                 raise FieldError(
                     "source",
                     "no comparison has finished yet",
-                    "run (or compare after POST /api/compare)",
+                    "run (or compare after POST compare)",
                 )
-            title = "MPC Lab comparison"
         else:
-            rec = session.recorded_run()
-            records = {rec["controller"]: rec}
-            title = "MPC Lab run"
-        name = f"mpclab-{source}-{stamp}"
-        if format == "html":
-            body, media = html_report(records, title=title), "text/html"
-        elif format == "json":
-            body = to_json(records if source == "compare" else next(iter(records.values())))
-            media = "application/json"
-        else:
-            parts = []
-            for ctrl, rec in records.items():
-                lines = to_csv(rec).splitlines()
-                if source == "compare":
-                    lines = ["controller," + lines[0]] + [f"{ctrl},{ln}" for ln in lines[1:]]
-                parts.append("\n".join(lines) if not parts else "\n".join(lines[1:]))
-            body, media = "\n".join(parts) + "\n", "text/csv"
+            records = session.records()
+        body, media, name = report_body(session, records, format, source)
         return Response(
             content=body,
             media_type=media,
             headers={"Content-Disposition": f'attachment; filename="{name}.{format}"'},
         )
 
+    @router.post("/runs", summary="Keep the current move as a run to replay")
+    def post_run(session: Writer) -> dict:
+        run = session.save_run()
+        if run is None:
+            raise FieldError("runs", "the current move is too short to keep (20 samples at least)")
+        return {"id": run["id"], "label": run["label"]}
+
+    @router.get("/runs/{run_id}", summary="A kept run, decimated for replay (joints in rad)")
+    def get_run(ref: Reader, run_id: int = Path(ge=1)) -> dict:
+        run = ref.session.run(run_id)
+        if run is None:
+            raise ApiError(404, "run_id", f"no run {run_id} in this session")
+        return replay_of(run)
+
+    @router.post(
+        "/replay",
+        summary="Upload a run record (JSON, as `mpclab run --out` writes) to replay",
+        openapi_extra={"x-max-body-bytes": UPLOAD_MAX_BYTES},
+        dependencies=[ctx.rate_limits.limit("upload", "10/minute")],
+    )
+    async def post_replay(request: Request, session: Writer) -> dict:
+        raw = await request.body()
+        try:
+            record = await asyncio.to_thread(load_run_record, raw)
+        except RunRecordError as exc:
+            raise FieldError("body", str(exc), "a run record (schema mpclab.run/1)") from None
+        q = np.asarray(record["q"], float)
+        lanes = {
+            record.get("controller", "run"): {
+                "t": np.asarray(record["t"], float),
+                "q": q,
+                "y": np.asarray(record["y"], float),
+                "target": np.asarray(record["target"], float),
+            }
+        }
+        run = session.add_run(f"uploaded {record.get('controller', 'run')}", lanes)
+        return {"id": run["id"], "label": run["label"], "samples": len(q)}
+
+    @router.post("/lessons/{lesson_id}/start", summary="Start a guided lesson live")
+    def start_lesson(lesson_id: str, session: Writer) -> dict:
+        session.start_lesson(lesson_by_id(lesson_id))
+        return state_of(ctx, session)
+
+    @router.post(
+        "/lessons/{lesson_id}/variants",
+        summary="Run the lesson's variants and keep them as runs to replay",
+        dependencies=[ctx.rate_limits.limit("lesson variants", "6/minute")],
+    )
+    async def lesson_variants(lesson_id: str, session: Writer) -> dict:
+        lesson = lesson_by_id(lesson_id)
+        records = await asyncio.to_thread(
+            lambda: {v.label: run_variant(lesson, v) for v in lesson.variants}
+        )
+        ok, text = lesson.check(records)
+        ids = []
+        for label, rec in records.items():
+            lanes = {
+                rec["controller"]: {
+                    "t": np.asarray(rec["t"], float),
+                    "q": np.asarray(rec["q"], float),
+                    "y": np.asarray(rec["y"], float),
+                    "target": np.asarray(rec["target"], float),
+                }
+            }
+            run = session.add_run(
+                f"{lesson.id}: {label}",
+                lanes,
+                {"check": {"ok": ok, "text": text}, "answer": lesson.answer},
+            )
+            ids.append({"id": run["id"], "label": run["label"]})
+        return {"runs": ids, "check": {"ok": ok, "text": text}, "answer": lesson.answer}
+
     @router.websocket("/stream")
-    async def stream(ws: WebSocket, decimate: int = 2):
+    async def stream(ws: WebSocket, ref: Reader, decimate: int = 2):
         """Live increments: ``samples`` messages at 20 Hz (every ``decimate``-th control
-        sample: t [s], y [m, rad], target, u [rad/s], cost, solve_time_s), ``state`` at 4 Hz,
-        ``config`` whenever it changes."""
+        sample: t [s], y [m, rad], target, u [rad/s], cost, solve_time_s; per lane in
+        ``lanes``), ``state`` at 4 Hz, ``config`` whenever it changes, ``table`` (a race's
+        Table 3) at 1 Hz."""
+        session = ref.session
         await ws.accept()
         decimate = max(1, min(int(decimate), 50))
         seq = max(session.seq - 1000, 0)
         epoch = None
         config_version = None
         last_state = 0.0
+        states = 0
         loop = asyncio.get_running_loop()
         try:
             while True:
@@ -721,35 +722,288 @@ def make_router(ctx) -> APIRouter:
                 # in chunks: a catch-up (or a slow client's backlog) encoded in one piece
                 # holds the GIL for >10 ms and makes the live loop late
                 for k in range(0, len(items), STREAM_CHUNK):
-                    part = items[k : k + STREAM_CHUNK]
-                    await ws.send_json(
-                        clean_json(
-                            {
-                                "type": "samples",
-                                "epoch": ep,
-                                "seq": part[-1][0],
-                                "t": [it[1] for it in part],
-                                "y": [it[2] for it in part],
-                                "target": [it[3] for it in part],
-                                "u": [it[4] for it in part],
-                                "cost": [it[5] for it in part],
-                                "solve_time_s": [it[6] for it in part],
-                            }
-                        )
-                    )
+                    await ws.send_json(samples_message(ep, items[k : k + STREAM_CHUNK]))
                     await asyncio.sleep(0)
                 now = loop.time()
                 if now - last_state >= STATE_PERIOD_S:
                     last_state = now
-                    st = state()
+                    session.touch()
+                    st = state_of(ctx, session, ref.role)
                     await ws.send_json({"type": "state", **st})
                     if st["config_version"] != config_version:
                         config_version = st["config_version"]
                         await ws.send_json(
-                            {"type": "config", **config_out(session.sim.config, session.robot)}
+                            {
+                                "type": "config",
+                                **config_out(session.config, session.primary.sim.robot),
+                            }
                         )
+                    states += 1
+                    if len(session.lanes) > 1 and states % TABLE_EVERY == 0:
+                        table = await asyncio.to_thread(session.table)
+                        await ws.send_json({"type": "table", "table": table})
                 await asyncio.sleep(STREAM_PERIOD_S)
         except (WebSocketDisconnect, RuntimeError):
             return
+
+    return router
+
+
+def samples_message(epoch: int, part: list) -> dict:
+    """A stream message of samples: top-level fields are the first (primary) lane's."""
+    names = list(part[0][2]) if part else []
+    lanes = {
+        name: {
+            "y": [it[2][name][0] for it in part],
+            "target": [it[2][name][1] for it in part],
+            "u": [it[2][name][2] for it in part],
+            "cost": [it[2][name][3] for it in part],
+            "solve_time_s": [it[2][name][4] for it in part],
+            "iterations": [it[2][name][5] for it in part],
+            "slack": [it[2][name][6] for it in part],
+            "mv_at_bound": [it[2][name][7] for it in part],
+            "rate_at_bound": [it[2][name][8] for it in part],
+            "fallback": [it[2][name][9] for it in part],  # 0 none, 1 shifted, 2 decelerate
+        }
+        for name in names
+    }
+    first = lanes[names[0]] if names else {}
+    return clean_json(
+        {
+            "type": "samples",
+            "epoch": epoch,
+            "seq": part[-1][0] if part else 0,
+            "t": [it[1] for it in part],
+            **first,
+            "lanes": lanes,
+        }
+    )
+
+
+def lesson_by_id(lesson_id: str):
+    known = {item.id: item for item in lessons()}
+    lesson = known.get(lesson_id)
+    if lesson is None:
+        raise ApiError(404, "lesson_id", f"no lesson {lesson_id!r}", "one of " + ", ".join(known))
+    return lesson
+
+
+def replay_of(run: dict) -> dict:
+    """A kept run, decimated for replay: per lane t [s], q [rad] (6), y, target."""
+    lanes = {}
+    for name, lane in run["lanes"].items():
+        n = len(lane["t"])
+        idx = np.unique(np.r_[np.arange(0, n, REPLAY_EVERY), n - 1]) if n else np.zeros(0, int)
+        lanes[name] = {
+            "t": lane["t"][idx],
+            "q": lane["q"][idx],
+            "y": lane["y"][idx],
+            "target": lane["target"] if lane["target"].ndim == 1 else lane["target"][-1],
+        }
+    return clean_json(
+        {
+            "id": run["id"],
+            "label": run["label"],
+            "lanes": lanes,
+            "check": run.get("check"),
+            "answer": run.get("answer"),
+        }
+    )
+
+
+def report_body(session: Session, records: dict, format: str, source: str) -> tuple[Any, str, str]:
+    """(body, media type, file name without extension) of a session's report."""
+    stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    label = session.label or session.id[:6]
+    safe = "".join(c if c.isalnum() or c in "-_" else "-" for c in label)[:40]
+    name = f"mpclab-{safe}-{source}-{stamp}"
+    title = f"MPC Lab {'comparison' if source == 'compare' or len(records) > 1 else 'run'}: {label}"
+    if format == "html":
+        return html_report(records, title=title), "text/html", name
+    if format == "json":
+        body = to_json(records if len(records) > 1 else next(iter(records.values())))
+        return body, "application/json", name
+    parts = []
+    for ctrl, rec in records.items():
+        lines = to_csv(rec).splitlines()
+        if len(records) > 1:
+            lines = ["controller," + lines[0]] + [f"{ctrl},{ln}" for ln in lines[1:]]
+        parts.append("\n".join(lines) if not parts else "\n".join(lines[1:]))
+    return "\n".join(parts) + "\n", "text/csv", name
+
+
+def make_router(ctx) -> APIRouter:
+    """The whole API over a server context ``ctx`` (``.sessions``, ``.teacher_token``,
+    ``.rate_limits``, ``.builds``, comparisons, scene visibility, ``.viewers()``)."""
+    manager = ctx.sessions
+    router = APIRouter(prefix="/api")
+
+    def default_ref() -> SessionRef:
+        return SessionRef(manager.default_session(), "leader")
+
+    def scoped_ref(
+        key: str = Path(min_length=1, max_length=64, description="session id or follow token"),
+    ) -> SessionRef:
+        try:
+            session, role = manager.lookup(key)
+        except KeyError:
+            raise ApiError(
+                404,
+                "session",
+                "no such session (it may have been closed after being idle): reload the page "
+                "for a new one",
+            ) from None
+        return SessionRef(session, role)
+
+    def is_teacher(request: Request) -> bool:
+        token = request.headers.get("x-teacher-token") or request.query_params.get("token")
+        return ctx.is_teacher_token(token)
+
+    def teacher(
+        token: str | None = Query(None, description="the teacher token `mpclab serve` printed"),
+        x_teacher_token: str | None = Header(None),
+    ) -> None:
+        if not ctx.is_teacher_token(x_teacher_token or token):
+            raise ApiError(
+                403, "token", "the teacher's view needs the token `mpclab serve` printed"
+            )
+
+    @router.post(
+        "/sessions",
+        status_code=201,
+        summary="A session of your own: {id, follow_token}",
+        dependencies=[ctx.rate_limits.limit("new session", "20/minute", exempt=is_teacher)],
+    )
+    def create_session(request: Request, body: SessionIn | None = None) -> dict:
+        body = body or SessionIn()
+        owner = request.client.host if request.client else ""
+        try:
+            session = manager.create(
+                owner=owner, exempt=is_teacher(request), mode=body.mode, label=body.label.strip()
+            )
+        except SeatsFull as exc:
+            raise ApiError(
+                429 if exc.per_client else 503, "session", str(exc), headers={"Retry-After": "10"}
+            ) from None
+        return {
+            "id": session.id,
+            "follow_token": session.follow_token,
+            "label": session.label,
+            "mode": session.mode,
+        }
+
+    @router.get(
+        "/sessions",
+        summary="Every live session (the teacher's view; token)",
+        dependencies=[Depends(teacher)],
+    )
+    def list_sessions() -> dict:
+        return {
+            "server": manager.server_state(),
+            "sessions": [s.summary() for s in manager.sessions()],
+        }
+
+    @router.get("/sessions/{key}", summary="A session: your role in it, its label and mode")
+    def session_info(ref: SessionRef = Depends(scoped_ref)) -> dict:
+        s = ref.session
+        out = {
+            "id": s.id if ref.role == "leader" else None,
+            "role": ref.role,
+            "label": s.label,
+            "mode": s.mode,
+        }
+        if ref.role == "leader":
+            out["follow_token"] = s.follow_token
+        return out
+
+    @router.delete("/sessions/{key}", summary="Close a session (its seat is freed)")
+    def close_session(ref: SessionRef = Depends(scoped_ref)) -> dict:
+        if ref.role != "leader":
+            raise ApiError(403, "session", "a follower cannot close the session it follows")
+        manager.remove(ref.session.id)
+        return {"closed": True}
+
+    router.include_router(session_routes(ctx, scoped_ref), prefix="/sessions/{key}")
+    router.include_router(session_routes(ctx, default_ref))
+
+    @router.get("/server", summary="Seats used and allowed, and the scheduler's counters")
+    def get_server() -> dict:
+        return clean_json(manager.server_state())
+
+    @router.get("/info", summary="Ports, channels, controllers, joint limits, sample time")
+    def get_info() -> dict:
+        from mpclab.core.robot import Robot
+
+        robot = Robot(manager.model)
+        return clean_json(
+            {
+                "viser_port": ctx.viser_port(),
+                "channels": list(CHANNELS),
+                "controllers": list(CONTROLLER_NAMES),
+                "modes": list(MODES),
+                "plants": list(PLANT_KINDS),
+                "cost_terms": list(COST_TERMS),
+                "joint_speed_limit_deg_s": np.degrees(robot.limits.velocity),
+                "sample_time_s": MPCConfig().sample_time_s,
+                "seats_allowed": manager.max_sessions,
+            }
+        )
+
+    @router.get("/lessons", summary="The guided lessons")
+    def list_lessons() -> list[dict]:
+        return [clean_json(lesson.to_dict()) for lesson in lessons()]
+
+    @router.post(
+        "/teacher/pause-all", summary="Pause every session (token)", dependencies=[Depends(teacher)]
+    )
+    def pause_all() -> dict:
+        sessions = manager.sessions()
+        for s in sessions:
+            s.set_paused(True)
+        return {"paused": len(sessions)}
+
+    @router.post(
+        "/teacher/resume-all",
+        summary="Resume every session (token)",
+        dependencies=[Depends(teacher)],
+    )
+    def resume_all() -> dict:
+        sessions = manager.sessions()
+        for s in sessions:
+            s.set_paused(False)
+        return {"resumed": len(sessions)}
+
+    @router.post(
+        "/teacher/reset-all",
+        summary="Reset every session to t = 0 (token)",
+        dependencies=[Depends(teacher)],
+    )
+    def reset_all() -> dict:
+        sessions = manager.sessions()
+        for s in sessions:
+            s.reset()
+        return {"reset": len(sessions)}
+
+    @router.get(
+        "/teacher/reports.zip",
+        summary="Every session's HTML report in one zip (token)",
+        dependencies=[Depends(teacher), ctx.rate_limits.limit("reports zip", "6/minute")],
+    )
+    async def reports_zip() -> Response:
+        def build() -> bytes:
+            buf = io.BytesIO()
+            with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
+                for s in manager.sessions():
+                    body, _, name = report_body(s, s.records(), "html", "run")
+                    zf.writestr(f"{name}.html", body)
+            return buf.getvalue()
+
+        data = await asyncio.to_thread(build)
+        stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+        return Response(
+            content=data,
+            media_type="application/zip",
+            headers={"Content-Disposition": f'attachment; filename="mpclab-reports-{stamp}.zip"'},
+        )
 
     return router

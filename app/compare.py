@@ -51,13 +51,8 @@ class Comparison:
         self.error: str | None = None
         self.records: dict | None = None
         self.move: dict | None = None
-        self.started_wall: float | None = None
         self.wall_time_s: float | None = None
         self._process = None
-
-    @property
-    def running(self) -> bool:
-        return self.status == "running"
 
     def start(
         self, config: SimulationConfig, start_q, target, duration_s: float, names=CONTROLLER_NAMES
@@ -67,7 +62,6 @@ class Comparison:
                 raise RuntimeError("a comparison is already running")
             self.status, self.progress, self.current, self.error = "running", 0.0, None, None
             self.records = None
-            self.started_wall = time.time()
             self.move = {
                 "start_q": np.asarray(start_q, float).tolist(),
                 "target": np.asarray(target, float).tolist(),

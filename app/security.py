@@ -1,40 +1,31 @@
-"""The web server's guards: one ASGI middleware in front of every route, and ``/api/health``.
+"""The web server's guards, declared where the routes are, and ``/api/health``.
 
-What it enforces (each answer is JSON ``{"detail": "..."}`` saying what and why):
-
-* **Host** (DNS rebinding): when the server is bound to loopback, a request whose ``Host``
-  header names anything but a loopback address or ``localhost`` is refused (400). A wider
+* **Host** (DNS rebinding): Starlette's ``TrustedHostMiddleware``. Bound to loopback, the
+  server answers requests for 127.0.0.1, [::1] or localhost only (400 otherwise); a wider
   bind (``--host 0.0.0.0``, asked for explicitly and warned about) accepts any Host.
-* **Origin**: a WebSocket handshake whose ``Origin`` is not the page's own origin (the
-  scheme://host:port the client used, i.e. its ``Host`` header) is refused (403). So is a
-  state-changing request (POST, PUT, PATCH, DELETE) from a foreign origin (a cross-site form
-  or fetch). A handshake or request *without* ``Origin`` is accepted: browsers always send
-  ``Origin`` on WebSocket handshakes and on cross-origin POSTs, so refusing a foreign one is
-  the protection, and tools (tests, curl, the soak script) send none. ``Origin: null``
-  (sandboxed frames, file:// pages) counts as foreign.
-* **Body size**: every request body is capped at :data:`MAX_BODY_BYTES` (413), chunked
-  bodies without ``Content-Length`` included: the body is read (up to the cap) before the
-  route sees it. Replay uploads of run records (:data:`BODY_LIMITS`) may be larger.
-* **Expensive calls** (:data:`RATE_RULES`: ``POST /api/compare``, ``GET /api/report``, the
-  classroom's lesson variants and replay uploads) are rate limited per client address by a
-  token bucket (429 with ``Retry-After``); only a call that succeeds pays its token, so a
-  422 or a 409 costs nothing. At most one comparison runs server-wide (the route answers
-  409 for a second one).
-* **Controller builds**: a configuration change may compile a new controller (minutes the
-  first time for new horizons) and waits for the one before it; at most
+* **Origin** (:class:`Guard`, one ASGI middleware): a WebSocket handshake whose ``Origin`` is
+  not the page's own origin (the scheme://host:port the client used, i.e. its ``Host``
+  header) is refused (403). So is a state-changing request (POST, PUT, PATCH, DELETE) from a
+  foreign origin (a cross-site form or fetch). A request *without* ``Origin`` is accepted:
+  browsers always send it on WebSocket handshakes and on cross-origin POSTs, and tools
+  (tests, curl, the scripts) send none. ``Origin: null`` counts as foreign.
+* **Body size** (:class:`Guard`): every request body is capped at :data:`MAX_BODY_BYTES`
+  (413), chunked bodies included. A route that takes more declares it where it is defined,
+  ``openapi_extra={"x-max-body-bytes": N}``; :func:`install` reads the declarations off the
+  app's routes, so renaming a route keeps its limit.
+* **Rate limits**: the ``limits`` package (moving window per client address), attached to
+  the routes they guard as a FastAPI dependency (:meth:`RateLimits.limit`): 429 with
+  ``Retry-After``.
+* **Controller builds**: a configuration change may compile a new controller; at most
   :data:`BUILD_PER_CLIENT` such changes per client and :data:`BUILD_MAX` server-wide are in
-  flight (429 with ``Retry-After`` beyond), so one tab cannot tie up the server's worker
-  threads.
-* **Live stream** (every WebSocket route; ``/api/stream`` is the one): at most
-  :data:`MAX_STREAM_CLIENTS` clients (503 beyond). Nothing queues for a slow client without
-  bound: the OS socket buffer takes what it can (at most ``net.ipv4.tcp_wmem``'s max),
-  then a send waits while uvicorn's write buffer is full (its flow control), and the route
-  coalesces what accumulated meanwhile into its next message (at most 1000 samples). A
-  client that takes no data for :data:`SEND_TIMEOUT_S` is dropped (the page reconnects
-  and catches up).
+  flight (:meth:`Builds.slot`, a dependency of the routes that build; 429 beyond).
+* **Live stream** (every WebSocket route): at most :data:`MAX_STREAM_CLIENTS` clients (503
+  beyond; the slot is taken at the handshake, so a burst cannot overshoot the cap). A client
+  that takes no data for :data:`SEND_TIMEOUT_S` is dropped (the page reconnects).
 
+Every refusal is the API's one error envelope (:mod:`mpclab.app.errors`).
 ``GET /api/health`` reports the process (pid, RSS, threads, asyncio tasks, open files), the
-stream (clients, peak, total, dropped) and what was refused; ``scripts/soak.py`` reads it.
+stream and what was refused; ``scripts/soak.py`` reads it.
 """
 
 from __future__ import annotations
@@ -48,10 +39,16 @@ import os
 import re
 import threading
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from urllib.parse import urlsplit
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Depends, Request
+from limits import RateLimitItem, parse
+from limits.storage import MemoryStorage
+from limits.strategies import MovingWindowRateLimiter
+from starlette.middleware.trustedhost import TrustedHostMiddleware
+
+from .errors import ApiError
 
 MAX_BODY_BYTES = 64 * 1024  # B: the largest request body (a full ConfigIn is ~2 KB)
 MAX_WS_MESSAGE_BYTES = 64 * 1024  # B: the largest WebSocket message a client may send
@@ -61,46 +58,8 @@ SEND_TIMEOUT_S = 5.0  # s a stream client may take no data before it is dropped
 DISCONNECT_GRACE_S = 0.05  # s a WebSocket route has to end by itself once its client left
 BUILD_PER_CLIENT = 2  # configuration changes in flight per client address
 BUILD_MAX = 8  # and server-wide (uvicorn's worker threads: 40)
-BUILD_ROUTES = frozenset(
-    {
-        ("PUT", "/api/config"),
-        ("POST", "/api/controller"),
-        ("POST", "/api/preset"),
-        ("POST", "/api/reset"),
-    }
-)
 UNSAFE_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
-MAX_BUCKETS = 4096  # client addresses remembered by the rate limiter
-
-
-@dataclass(frozen=True)
-class RateRule:
-    """A token bucket per client address for the requests of ``method`` whose path matches
-    ``path`` (a regular expression, whole path): ``burst`` calls at once, then one every
-    ``1 / per_s`` s."""
-
-    method: str
-    path: str
-    burst: int
-    per_s: float
-
-    def matches(self, method: str, path: str) -> bool:
-        return method == self.method and re.fullmatch(self.path, path) is not None
-
-
-_KEY = r"[^/]+"
-#: The expensive calls: each runs simulations or builds a large document.
-RATE_RULES: tuple[RateRule, ...] = (
-    RateRule("POST", "/api/compare", burst=4, per_s=1 / 15),  # 4 at once, then 1 / 15 s
-    RateRule("GET", "/api/report", burst=10, per_s=0.5),  # 10 at once, then 1 / 2 s
-    RateRule("POST", f"/api/classroom/sessions/{_KEY}/lessons/{_KEY}/variants", burst=4, per_s=0.1),
-    RateRule("POST", f"/api/classroom/sessions/{_KEY}/replay", burst=4, per_s=0.1),
-)
-#: Routes that take a bigger body than MAX_BODY_BYTES: (method, path regex, bytes).
-BODY_LIMITS: tuple[tuple[str, str, int], ...] = (
-    # a run record for replay: ~0.8 kB per sample, the recorder keeps at most 300 s (30000)
-    ("POST", f"/api/classroom/sessions/{_KEY}/replay", 32 * 1024 * 1024),
-)
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1", "[::1]")
 
 
 @dataclass
@@ -111,17 +70,17 @@ class GuardStats:
     stream_peak: int = 0
     stream_total: int = 0  # handshakes accepted
     stream_dropped: int = 0  # clients dropped for taking no data for SEND_TIMEOUT_S
-    refused_host: int = 0
     refused_origin: int = 0
     refused_full: int = 0  # stream handshakes refused at MAX_STREAM_CLIENTS
     too_large: int = 0  # 413
-    rate_limited: int = 0  # 429 by a token bucket
+    rate_limited: int = 0  # 429 by a rate limit
     busy: int = 0  # 429: too many configuration changes in flight
 
 
 @dataclass
 class Settings:
-    """The guards' limits (defaults above); ``allowed_host`` None accepts any Host."""
+    """The guards' limits (defaults above). ``body_limits``: (methods, path regex, bytes) of
+    the routes that declared a larger body (filled by :func:`install`)."""
 
     loopback_only: bool = True
     max_body_bytes: int = MAX_BODY_BYTES
@@ -129,17 +88,13 @@ class Settings:
     send_timeout_s: float = SEND_TIMEOUT_S
     build_per_client: int = BUILD_PER_CLIENT
     build_max: int = BUILD_MAX
-    rate_rules: tuple[RateRule, ...] = RATE_RULES
-    body_limits: tuple[tuple[str, str, int], ...] = BODY_LIMITS
+    body_limits: list[tuple[frozenset, re.Pattern, int]] = field(default_factory=list)
 
     def body_limit(self, method: str, path: str) -> int:
-        for m, pattern, limit in self.body_limits:
-            if m == method and re.fullmatch(pattern, path):
+        for methods, pattern, limit in self.body_limits:
+            if method in methods and pattern.match(path):
                 return limit
         return self.max_body_bytes
-
-    def rate_rule(self, method: str, path: str) -> RateRule | None:
-        return next((r for r in self.rate_rules if r.matches(method, path)), None)
 
 
 # --------------------------------------------------------------------------- pieces
@@ -187,52 +142,81 @@ def same_origin(origin: str, host_header: str, scheme: str) -> bool:
     return o.hostname.lower() == host and (o_port or default) == (port or default)
 
 
-class TokenBuckets:
-    """Token buckets per key, thread safe, with a bounded number of keys. A call is let
-    through while its bucket holds a token (:meth:`wait` is 0) and pays for it with
-    :meth:`charge` once it succeeded, so rejected calls (422, 409) cost nothing."""
+class RateLimits:
+    """Rate limits per client address, by the ``limits`` package (moving window, in memory).
 
-    def __init__(self, max_keys: int = MAX_BUCKETS):
-        self.max_keys = max_keys
+    ``Depends(rate_limits.limit("compare", "4/minute"))`` on a route guards it: past the
+    rate the route is answered 429 with ``Retry-After`` and does not run."""
+
+    def __init__(self, stats: GuardStats | None = None):
+        self.limiter = MovingWindowRateLimiter(MemoryStorage())
+        self.stats = stats or GuardStats()
+        self.rules: dict[str, RateLimitItem] = {}
+
+    def limit(self, name: str, rate: str, exempt=None):
+        """A FastAPI dependency; ``exempt(request) -> bool`` lets some requests through (the
+        teacher's)."""
+        item = parse(rate)
+        self.rules[name] = item
+
+        def check(request: Request) -> None:
+            if exempt is not None and exempt(request):
+                return
+            client = request.client.host if request.client else "?"
+            if self.limiter.hit(item, name, client):
+                return
+            self.stats.rate_limited += 1
+            reset = self.limiter.get_window_stats(item, name, client).reset_time
+            retry = max(1, math.ceil(reset - time.time()))
+            raise ApiError(
+                429,
+                "body",
+                f"too many {name} requests from this client: at most {item}; retry in {retry} s",
+                headers={"Retry-After": str(retry)},
+            )
+
+        return Depends(check)
+
+    def describe(self) -> dict:
+        return {name: str(item) for name, item in self.rules.items()}
+
+
+class Builds:
+    """Configuration changes in flight (each may build a controller), per client and for
+    the server: ``Depends(builds.slot)`` on the routes that build."""
+
+    def __init__(self, settings: Settings, stats: GuardStats):
+        self.settings, self.stats = settings, stats
         self._lock = threading.Lock()
-        self._buckets: dict[tuple, tuple[float, float]] = {}  # key -> (tokens, at)
+        self._per_client: dict[str, int] = {}
+        self._total = 0
 
-    def _refill(self, key: tuple, rule: RateRule, now: float) -> float:
-        tokens, at = self._buckets.get(key, (float(rule.burst), now))
-        tokens = min(float(rule.burst), tokens + (now - at) * rule.per_s)
-        self._buckets[key] = (tokens, now)
-        if len(self._buckets) > self.max_keys:
-            self._prune(now, rule)
-        return tokens
-
-    def wait(self, key: tuple, rule: RateRule, now: float | None = None) -> float:
-        """0.0 when a token is there, else the seconds until one is."""
-        now = time.monotonic() if now is None else now
+    def slot(self, request: Request):
+        client = request.client.host if request.client else "?"
+        s = self.settings
         with self._lock:
-            tokens = self._refill(key, rule, now)
-            return 0.0 if tokens >= 1.0 else (1.0 - tokens) / rule.per_s
-
-    def charge(self, key: tuple, rule: RateRule, now: float | None = None) -> None:
-        """Pay a token (concurrent calls may take the bucket below zero: a longer wait)."""
-        now = time.monotonic() if now is None else now
-        with self._lock:
-            tokens = self._refill(key, rule, now)
-            self._buckets[key] = (tokens - 1.0, now)
-
-    def take(self, key: tuple, rule: RateRule, now: float | None = None) -> float:
-        """wait() and, when 0, charge() at once."""
-        wait = self.wait(key, rule, now)
-        if wait == 0.0:
-            self.charge(key, rule, now)
-        return wait
-
-    def _prune(self, now: float, rule: RateRule) -> None:
-        # Full buckets carry no information: forget them; then the oldest, if still too many.
-        full_after = rule.burst / rule.per_s
-        for key in [k for k, (_, at) in self._buckets.items() if now - at > full_after]:
-            del self._buckets[key]
-        while len(self._buckets) > self.max_keys:
-            del self._buckets[next(iter(self._buckets))]
+            mine = self._per_client.get(client, 0)
+            if mine >= s.build_per_client or self._total >= s.build_max:
+                self.stats.busy += 1
+                raise ApiError(
+                    429,
+                    "body",
+                    "a configuration change is still being applied (building a controller for "
+                    "new horizons takes a while the first time); retry when it is done",
+                    headers={"Retry-After": "2"},
+                )
+            self._per_client[client] = mine + 1
+            self._total += 1
+        try:
+            yield
+        finally:
+            with self._lock:
+                n = self._per_client.get(client, 1) - 1
+                if n > 0:
+                    self._per_client[client] = n
+                else:
+                    self._per_client.pop(client, None)
+                self._total -= 1
 
 
 class SlowClient(OSError):
@@ -247,8 +231,12 @@ def _headers(scope) -> dict[str, str]:
     return out
 
 
+def _envelope_bytes(detail: str) -> bytes:
+    return json.dumps({"detail": [{"field": "request", "msg": detail}]}).encode()
+
+
 async def _respond(send, status: int, detail: str, headers: dict | None = None) -> None:
-    body = json.dumps({"detail": detail}).encode()
+    body = _envelope_bytes(detail)
     hdrs = [
         (b"content-type", b"application/json"),
         (b"content-length", str(len(body)).encode()),
@@ -262,7 +250,7 @@ async def _refuse_handshake(scope, send, status: int, detail: str) -> None:
     """Refuse a WebSocket handshake with an HTTP status (403 when the server cannot send
     a response body on a handshake)."""
     if "websocket.http.response" in scope.get("extensions", {}):
-        body = json.dumps({"detail": detail}).encode()
+        body = _envelope_bytes(detail)
         await send(
             {
                 "type": "websocket.http.response.start",
@@ -277,17 +265,12 @@ async def _refuse_handshake(scope, send, status: int, detail: str) -> None:
 
 # --------------------------------------------------------------------------- middleware
 class Guard:
-    """The ASGI middleware: Host, Origin, body size, rate and build limits, the stream's
-    client cap and send timeout."""
+    """The ASGI middleware: Origin, body size, the stream's client cap and send timeout."""
 
     def __init__(self, app, settings: Settings | None = None, stats: GuardStats | None = None):
         self.app = app
         self.settings = settings or Settings()
         self.stats = stats or GuardStats()
-        self.buckets = TokenBuckets()
-        self._builds: dict[str, int] = {}
-        self._builds_total = 0
-        self._lock = threading.Lock()
 
     async def __call__(self, scope, receive, send):
         kind = scope["type"]
@@ -297,20 +280,6 @@ class Guard:
             await self._websocket(scope, receive, send)
         else:
             await self.app(scope, receive, send)
-
-    # ------------------------------------------------------------------ checks
-    def _host_refused(self, headers: dict) -> str | None:
-        host = headers.get("host")
-        if not self.settings.loopback_only or host is None:
-            return None
-        name, _ = split_host(host)
-        if is_loopback_name(name):
-            return None
-        self.stats.refused_host += 1
-        return (
-            f"Host {host!r} refused: this server listens on loopback only and answers "
-            "requests for 127.0.0.1, [::1] or localhost"
-        )
 
     def _origin_refused(self, headers: dict, scheme: str) -> str | None:
         origin = headers.get("origin")
@@ -323,9 +292,6 @@ class Guard:
     async def _http(self, scope, receive, send):
         headers = _headers(scope)
         method, path = scope.get("method", "GET"), scope.get("path", "")
-        refused = self._host_refused(headers)
-        if refused:
-            return await _respond(send, 400, refused)
         if method in UNSAFE_METHODS:
             refused = self._origin_refused(headers, scope.get("scheme", "http"))
             if refused:
@@ -339,57 +305,10 @@ class Guard:
                 return await _respond(send, 400, "Content-Length is not a number")
             if too_large:
                 return await self._too_large(send, limit)
-        client = (scope.get("client") or ("?", 0))[0]
-        rule = self.settings.rate_rule(method, path)
-        if rule is not None:
-            bucket = (rule.method, rule.path, client)
-            wait = self.buckets.wait(bucket, rule)
-            if wait > 0:
-                self.stats.rate_limited += 1
-                retry = max(1, math.ceil(wait))
-                every = 1 / rule.per_s
-                return await _respond(
-                    send,
-                    429,
-                    (
-                        f"too many {method} {path} from this client: at most {rule.burst} at once, "
-                        f"then one every {every:g} s; retry in {retry} s"
-                    ),
-                    {"Retry-After": retry},
-                )
         body = await self._read_body(receive, limit)
         if body is None:
             return await self._too_large(send, limit)
-        replay = _Replay(body, receive)
-        build = (method, path) in BUILD_ROUTES
-        if build and not self._enter_build(client):
-            self.stats.busy += 1
-            return await _respond(
-                send,
-                429,
-                (
-                    "a configuration change is still being applied (building a controller for new "
-                    "horizons can take minutes the first time); retry when it is done"
-                ),
-                {"Retry-After": 2},
-            )
-        if rule is not None:
-            send = self._charging(send, bucket, rule)
-        try:
-            await self.app(scope, replay, send)
-        finally:
-            if build:
-                self._leave_build(client)
-
-    def _charging(self, send, bucket: tuple, rule: RateRule):
-        """send, paying the client's token when the response is a success (< 400)."""
-
-        async def charging_send(message):
-            if message["type"] == "http.response.start" and message["status"] < 400:
-                self.buckets.charge(bucket, rule)
-            await send(message)
-
-        return charging_send
+        await self.app(scope, _Replay(body, receive), send)
 
     async def _too_large(self, send, limit: int):
         self.stats.too_large += 1
@@ -414,35 +333,14 @@ class Guard:
                 break
         return b"".join(chunks)
 
-    def _enter_build(self, client: str) -> bool:
-        s = self.settings
-        with self._lock:
-            mine = self._builds.get(client, 0)
-            if mine >= s.build_per_client or self._builds_total >= s.build_max:
-                return False
-            self._builds[client] = mine + 1
-            self._builds_total += 1
-            return True
-
-    def _leave_build(self, client: str) -> None:
-        with self._lock:
-            n = self._builds.get(client, 1) - 1
-            if n > 0:
-                self._builds[client] = n
-            else:
-                self._builds.pop(client, None)
-            self._builds_total -= 1
-
     # ------------------------------------------------------------------ websocket
     async def _websocket(self, scope, receive, send):
         headers = _headers(scope)
-        refused = self._host_refused(headers)
-        if refused:
-            return await _refuse_handshake(scope, send, 400, refused)
         refused = self._origin_refused(headers, scope.get("scheme", "ws"))
         if refused:
             return await _refuse_handshake(scope, send, 403, refused)
         stats = self.stats
+        # the slot is taken here, before any await: concurrent handshakes cannot overshoot
         if stats.stream_clients >= self.settings.max_stream_clients:
             stats.refused_full += 1
             return await _refuse_handshake(
@@ -454,11 +352,12 @@ class Guard:
                     "a tab and reload"
                 ),
             )
+        stats.stream_clients += 1
+        stats.stream_total += 1
+        stats.stream_peak = max(stats.stream_peak, stats.stream_clients)
         timeout = self.settings.send_timeout_s
-        accepted = False
 
         async def guarded_send(message):
-            nonlocal accepted
             if message["type"] == "websocket.send":
                 try:
                     async with asyncio.timeout(timeout):
@@ -467,18 +366,12 @@ class Guard:
                     stats.stream_dropped += 1
                     raise SlowClient(f"client took no data for {timeout:g} s") from None
                 return
-            if message["type"] == "websocket.accept" and not accepted:
-                accepted = True
-                stats.stream_clients += 1
-                stats.stream_total += 1
-                stats.stream_peak = max(stats.stream_peak, stats.stream_clients)
             await send(message)
 
         try:
             await self._run_until_gone(scope, receive, guarded_send)
         finally:
-            if accepted:
-                stats.stream_clients -= 1
+            stats.stream_clients -= 1
 
     async def _run_until_gone(self, scope, receive, send) -> None:
         """Run a WebSocket route, and end it as soon as its client is gone. A route that
@@ -557,7 +450,7 @@ def health_router(ctx, guard_stats: GuardStats, settings: Settings) -> APIRouter
             "python_threads": threading.active_count(),
             "asyncio_tasks": len(asyncio.all_tasks()),
             "viewers": ctx.viewers(),
-            "loop": ctx.session.loop.to_dict(),
+            "loop": ctx.sessions.scheduler.stats.to_dict(),
             "guards": asdict(guard_stats),
             "limits": {
                 "max_body_bytes": settings.max_body_bytes,
@@ -566,23 +459,34 @@ def health_router(ctx, guard_stats: GuardStats, settings: Settings) -> APIRouter
                 "build_per_client": settings.build_per_client,
                 "build_max": settings.build_max,
                 "loopback_only": settings.loopback_only,
-                "rate": {
-                    f"{r.method} {r.path}": {"burst": r.burst, "every_s": 1 / r.per_s}
-                    for r in settings.rate_rules
-                },
+                "rate": ctx.rate_limits.describe(),
             },
         }
 
     return router
 
 
+def declared_body_limits(app) -> list[tuple[frozenset, re.Pattern, int]]:
+    """(methods, path regex, bytes) of every route that declares
+    ``openapi_extra={"x-max-body-bytes": N}``."""
+    out = []
+    for route in app.routes:
+        extra = getattr(route, "openapi_extra", None) or {}
+        if "x-max-body-bytes" in extra:
+            out.append((frozenset(route.methods), route.path_regex, int(extra["x-max-body-bytes"])))
+    return out
+
+
 def install(app, ctx, settings: Settings | None = None) -> GuardStats:
-    """Put the guards in front of ``app`` and add ``/api/health``. Loopback-only Host
-    checking follows the bind address ``ctx.host``."""
+    """Put the guards in front of ``app`` (after its routes are added) and add
+    ``/api/health``. Loopback-only Host checking follows the bind address ``ctx.host``."""
     if settings is None:
         settings = Settings(loopback_only=is_loopback_name(ctx.host))
-    stats = GuardStats()
+    stats = ctx.guard_stats
     app.include_router(health_router(ctx, stats, settings))
+    settings.body_limits = declared_body_limits(app)
     app.add_middleware(Guard, settings=settings, stats=stats)
+    if settings.loopback_only:
+        app.add_middleware(TrustedHostMiddleware, allowed_hosts=list(LOOPBACK_HOSTS))
     app.state.guard_stats = stats
     return stats

@@ -10,21 +10,30 @@ from __future__ import annotations
 import contextlib
 import ipaddress
 import logging
+import os
+import secrets
 import socket
+import threading
 from pathlib import Path
 
 from fastapi import FastAPI
-from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 
 from . import static_dir
-from .api import FieldError, field_error_handler, make_router, validation_error_handler
-from .classroom import make_router as make_classroom_router
+from .api import make_router
 from .compare import Comparison
-from .security import MAX_CONNECTIONS, MAX_WS_MESSAGE_BYTES
+from .errors import ApiError, install_handlers
+from .security import (
+    MAX_CONNECTIONS,
+    MAX_WS_MESSAGE_BYTES,
+    Builds,
+    GuardStats,
+    RateLimits,
+    Settings,
+)
 from .security import install as install_guards
-from .session import LiveSession
+from .sessions import SessionManager
 
 log = logging.getLogger("mpclab.server")
 
@@ -56,68 +65,104 @@ def is_loopback(host: str) -> bool:
         return False
 
 
-class ServerContext:
-    """What the routes reach: the session, the scene, the comparison, the Viser server."""
+MAX_COMPARISONS = 2  # comparisons running at once, server-wide (each in its own process)
 
-    def __init__(self, session: LiveSession, host: str, viser_port: int | None):
-        self.session = session
+
+class ServerContext:
+    """What the routes reach: the sessions, the 3D scene server, the comparisons, the guards
+    and the teacher's token."""
+
+    def __init__(
+        self,
+        host: str,
+        viser_port: int | None,
+        sessions: SessionManager | None = None,
+        teacher_token: str | None = None,
+    ):
         self.host = host
         self.requested_viser_port = viser_port
-        self.viser = None
-        self.scene = None
-        self.updater = None
-        self.comparison = Comparison()
-
-    def viser_port(self) -> int | None:
-        return self.viser.get_port() if self.viser is not None else None
-
-    def viewers(self) -> int:
-        return len(self.viser.get_clients()) if self.viser is not None else 0
-
-    def start(self) -> None:
-        from .scene import Scene, SceneUpdater
-
-        if self.requested_viser_port is not None:
-            import viser
-
-            self.viser = viser.ViserServer(
-                host=self.host, port=self.requested_viser_port, label="MPC Lab", verbose=False
-            )
-            self.scene = Scene(self.viser, self._target_from_gizmo)
-        self.session.start()
-        self.updater = SceneUpdater(self.session, self.scene)
-        self.updater.start()
-        log.info(
-            "MPC Lab: simulation running (%s), 3D view on port %s",
-            self.session.sim.config.controller,
-            self.viser_port(),
+        self.sessions = sessions if sessions is not None else SessionManager()
+        self.teacher_token = (
+            teacher_token or os.environ.get("MPCLAB_TEACHER_TOKEN") or secrets.token_urlsafe(16)
         )
+        self.scene = None
+        self.guard_stats = GuardStats()
+        self.rate_limits = RateLimits(self.guard_stats)
+        self.builds = Builds(Settings(), self.guard_stats)
+        self._comparisons: dict[str, Comparison] = {}
+        self._comparisons_lock = threading.Lock()
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        self.sessions.default_session()
+        self.sessions.start()
+        if self.requested_viser_port is not None:
+            from .scene import SceneServer
+
+            self.scene = SceneServer(self.sessions, self.host, self.requested_viser_port)
+        log.info("MPC Lab: scheduler running, 3D view on port %s", self.viser_port())
 
     def stop(self) -> None:
-        if self.updater is not None:
-            self.updater.stop()
-        self.session.stop()
-        self.comparison.stop()
-        if self.viser is not None:
-            self.viser.stop()
+        self.sessions.stop()
+        with self._comparisons_lock:
+            comparisons = list(self._comparisons.values())
+        for c in comparisons:
+            c.stop()
+        if self.scene is not None:
+            self.scene.stop()
 
-    def _target_from_gizmo(self, pose) -> bool:
-        """A gizmo drag: accepted when the position is inside the soft output bounds."""
-        mpc = self.session.sim.config.mpc
-        for i in range(3):
-            if not mpc.output_min[i] <= pose[i] <= mpc.output_max[i]:
-                return False
-        self.session.set_target(pose)
-        return True
+    # ------------------------------------------------------------------ reading
+    def viser_port(self) -> int | None:
+        return self.scene.port if self.scene is not None else None
+
+    def viewers(self) -> int:
+        """Browsers connected: 3D views and live streams."""
+        scene = self.scene.clients() if self.scene is not None else 0
+        return scene + self.guard_stats.stream_clients
+
+    def is_teacher_token(self, token: str | None) -> bool:
+        return bool(token) and secrets.compare_digest(str(token), self.teacher_token)
+
+    def scene_visibility(self, session) -> dict:
+        return self.scene.visibility(session.id) if self.scene is not None else {}
+
+    def set_scene_visibility(self, session, **kwargs) -> dict:
+        if self.scene is None:
+            return {}
+        self.scene.set_visibility(session.id, **kwargs)
+        return self.scene.visibility(session.id)
+
+    # ------------------------------------------------------------------ comparisons
+    def comparison_of(self, session) -> Comparison:
+        with self._comparisons_lock:
+            live = {s.id for s in self.sessions.sessions()}
+            for sid in [k for k in self._comparisons if k not in live]:
+                self._comparisons.pop(sid).stop()
+            if session.id not in self._comparisons:
+                self._comparisons[session.id] = Comparison()
+            return self._comparisons[session.id]
+
+    def start_comparison(self, comparison: Comparison, *args) -> None:
+        """Start a comparison unless MAX_COMPARISONS already run (RuntimeError)."""
+        with self._comparisons_lock:
+            running = sum(c.status == "running" for c in self._comparisons.values())
+            if running >= MAX_COMPARISONS and comparison.status != "running":
+                raise RuntimeError(
+                    f"{running} comparisons are running on this server (at most "
+                    f"{MAX_COMPARISONS}): try again in a few seconds"
+                )
+            comparison.start(*args)
 
 
 def create_app(
-    session: LiveSession | None = None, host: str = "127.0.0.1", viser_port: int | None = 8081
+    host: str = "127.0.0.1",
+    viser_port: int | None = 8081,
+    sessions: SessionManager | None = None,
+    teacher_token: str | None = None,
 ) -> FastAPI:
     """The FastAPI app. ``viser_port=None``: no 3D view (API-only tests); 0: any free port.
-    The session, the Viser server and the threads start with the app's lifespan."""
-    session = session if session is not None else LiveSession()
-    ctx = ServerContext(session, host, viser_port)
+    The scheduler, the Viser server and the threads start with the app's lifespan."""
+    ctx = ServerContext(host, viser_port, sessions, teacher_token)
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -133,22 +178,27 @@ def create_app(
         redoc_url=None,
         title="MPC Lab",
         description="A live ABB IRB120 arm under Linear, Adaptive and Nonlinear MPC over "
-        "joint-speed PID loops. SI units inside; degrees at the edges, as every "
-        "field name says. Bad input is answered 422 with the field and the "
+        "joint-speed PID loops, a session per browser tab. SI units inside; degrees at the "
+        "edges, as every field name says. Bad input is answered 422 with the field and the "
         "allowed range, and nothing is applied.",
         version="0.1.0",
         lifespan=lifespan,
     )
     app.state.ctx = ctx
-    app.add_exception_handler(RequestValidationError, validation_error_handler)
-    app.add_exception_handler(FieldError, field_error_handler)
+    install_handlers(app)
     app.include_router(make_router(ctx))
-    app.include_router(make_classroom_router())
-    install_guards(app, ctx)  # Host/Origin checks, body cap, rate limits: app/security.py
 
     @app.get("/", include_in_schema=False)
     def index():
         return FileResponse(static_dir() / "index.html", headers={"Cache-Control": "no-cache"})
+
+    @app.get("/teacher", include_in_schema=False)
+    def teacher_page(token: str | None = None):
+        if not ctx.is_teacher_token(token):
+            raise ApiError(
+                403, "token", "the teacher's view needs the token `mpclab serve` printed"
+            )
+        return FileResponse(static_dir() / "teacher.html", headers={"Cache-Control": "no-cache"})
 
     @app.get("/vendor/plotly.min.js", include_in_schema=False)
     def plotly_js():
@@ -178,6 +228,7 @@ def create_app(
             )
 
     app.mount("/static", StaticFiles(directory=static_dir()), name="static")
+    install_guards(app, ctx)  # Origin, body caps, Host (TrustedHostMiddleware): security.py
     return app
 
 
@@ -223,6 +274,14 @@ def serve(host: str = "127.0.0.1", port: int = 8000, viser_port: int = 8081) -> 
     app = create_app(host=host, viser_port=viser_port)
     shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
     log.info("MPC Lab dashboard: http://%s:%s  (API docs: /docs)", shown, port)
+    token = app.state.ctx.teacher_token
+    log.info(
+        "Teacher's view (keep this link to yourself): http://%s:%s/teacher?token=%s",
+        shown,
+        port,
+        token,
+    )
+    print(f"Teacher's view: http://{shown}:{port}/teacher?token={token}", flush=True)
     try:
         uvicorn.run(
             app,

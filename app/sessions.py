@@ -1,0 +1,1145 @@
+"""ONE session engine for every page, and ONE scheduler that steps every live session.
+
+A :class:`Session` is one lab: a single controller, or a race of the three controllers on
+the same target (one :class:`Lane` per controller, in lockstep). It owns its simulations;
+request handlers change it only through its methods, which take its lock, build and
+validate the new value first (core raises ``ConfigError`` / ``ValueError`` naming the
+field) and only then apply it, so a rejected change touches nothing. Readers get copies
+(snapshots), never live objects.
+
+The :class:`Scheduler` is one thread for the whole server. Each live session keeps its own
+real-time schedule: control step k of a session starts at ``t0 + k T`` on the wall clock.
+A step that starts more than one period T behind its schedule is *late*; a slip of more
+than :data:`RESYNC_S` re-anchors that session's schedule instead of running a burst of
+catch-up steps (a *resync*). Both are counted per session and for the server. Sessions
+set to run "as fast as possible" get the time left over by the real-time ones.
+
+Memory stays bounded in long runs: each lane's recorder keeps the current move plus
+:data:`RECORD_BEFORE_MOVE_S` before it, at most :data:`RECORD_MAX_S` in all (core's
+``Simulation.trim_record``); the metrics use their own buffer of the current move; the
+live stream and the saved runs are bounded deques.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import itertools
+import logging
+import math
+import os
+import secrets
+import threading
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+from mpclab.core.controllers import CONTROLLER_NAMES, MPCConfig, make_controller
+from mpclab.core.metrics import run_metrics
+from mpclab.core.plant import PIDGains
+from mpclab.core.report import COST_TERMS, make_run_record, table3_rows
+from mpclab.core.robot import Robot, default_model
+from mpclab.core.simulation import (
+    STANDARD_START_DEG,
+    STANDARD_TARGET,
+    Simulation,
+    SimulationConfig,
+)
+
+log = logging.getLogger("mpclab.sessions")
+
+SPEEDS = ("realtime", "fast")
+MODES = ("race", *CONTROLLER_NAMES)  # a race of all three, or one controller
+RESYNC_S = 0.5  # s of lag after which a session's real-time schedule is re-anchored
+RECORD_BEFORE_MOVE_S = 30.0  # s of history kept before the current move
+RECORD_MAX_S = 300.0  # s: a lane's recorder never holds more than this
+TRIM_EVERY = 500  # steps between recorder trims
+MOVE_MAX_LEN = 60_000  # samples of one move kept for its metrics (10 min)
+STREAM_KEEP = 4000  # streamed samples kept per session (40 s at 100 Hz)
+FAST_BATCH = 20  # steps of a "fast" session per turn of the scheduler
+METRICS_PERIOD_S = 0.25  # s between metric computations of a watched session (4 Hz)
+TABLE_PERIOD_S = 1.0  # s between Table 3 computations of a race
+RUNS_KEEP = 6  # saved runs kept per session
+LOOP_NICE = -10  # scheduling priority asked for the loop thread (Linux; needs privilege)
+FALLBACK_CODES = {None: 0, "shifted": 1, "decelerate": 2}
+FALLBACK_NAMES = {0: None, 1: "shifted", 2: "decelerate"}
+
+
+def _env_number(name: str, default: float) -> float:
+    try:
+        return float(os.environ.get(name, default))
+    except ValueError:
+        return default
+
+
+#: Sessions held in real time on the project's 2-core machine (scripts/capacity.py).
+DEFAULT_MAX_SESSIONS = 40
+
+
+def clean_json(x):
+    """JSON-safe copy: numpy to lists, non-finite floats to None (the one JSON cleaner)."""
+    if isinstance(x, dict):
+        return {str(k): clean_json(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple, collections.deque)):
+        return [clean_json(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return clean_json(x.tolist())
+    if isinstance(x, (bool, np.bool_)):
+        return bool(x)
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        v = float(x)
+        return v if math.isfinite(v) else None
+    return x
+
+
+@dataclass
+class LoopStats:
+    """Wall-clock timing of the real-time loop (a session's, or the whole server's)."""
+
+    steps: int = 0  # control steps run (every lane of a race counts once)
+    late_steps: int = 0  # steps whose start slipped by more than one sample period
+    max_lag_s: float = 0.0  # largest slip of a step start behind its schedule
+    resyncs: int = 0  # times a schedule was re-anchored after a slip > RESYNC_S
+    last_step_wall_s: float = 0.0  # wall time of the latest step (controllers + plants)
+    deadline_misses: int = 0  # steps whose wall time exceeded the sample period
+
+    def count(self, lag: float, period: float) -> None:
+        self.steps += 1
+        if lag > period:
+            self.late_steps += 1
+        if lag > self.max_lag_s:
+            self.max_lag_s = lag
+
+    def to_dict(self) -> dict:
+        return {
+            "steps": self.steps,
+            "late_steps": self.late_steps,
+            "late_fraction": self.late_steps / self.steps if self.steps else 0.0,
+            "max_lag_s": self.max_lag_s,
+            "resyncs": self.resyncs,
+            "last_step_wall_s": self.last_step_wall_s,
+            "deadline_misses": self.deadline_misses,
+        }
+
+
+class MoveBuffer:
+    """Growing numpy arrays of the current move (the samples since the last set-point
+    change), for cheap metrics. Amortised O(1) append; bounded by ``max_len``."""
+
+    _FIELDS = (
+        "t",
+        "y",
+        "target",
+        "solve_time_s",
+        "ok",
+        "fallback",
+        "slack",
+        "mv_at_bound",
+        "rate_at_bound",
+    )
+
+    def __init__(self, capacity: int = 1024, max_len: int = MOVE_MAX_LEN):
+        self.max_len = max_len
+        self.n = 0
+        self.t = np.zeros(capacity)
+        self.y = np.zeros((capacity, 6))
+        self.target = np.zeros((capacity, 6))
+        self.solve_time_s = np.zeros(capacity)
+        self.ok = np.zeros(capacity, bool)
+        self.fallback = np.zeros(capacity, np.int8)
+        self.slack = np.zeros(capacity)
+        self.mv_at_bound = np.zeros(capacity, np.int16)
+        self.rate_at_bound = np.zeros(capacity, np.int16)
+
+    def clear(self) -> None:
+        self.n = 0
+
+    def _grow(self) -> None:
+        cap = len(self.t)
+        if cap >= self.max_len:  # keep the most recent half: metrics of the move's tail
+            half = cap // 2
+            for name in self._FIELDS:
+                arr = getattr(self, name)
+                arr[: cap - half] = arr[half:]
+            self.n = cap - half
+            return
+        for name in self._FIELDS:
+            arr = getattr(self, name)
+            new = np.zeros((min(cap * 2, self.max_len), *arr.shape[1:]), arr.dtype)
+            new[:cap] = arr
+            setattr(self, name, new)
+
+    def add(self, sample) -> None:
+        if self.n >= len(self.t):
+            self._grow()
+        i, r = self.n, sample.record
+        self.t[i] = sample.t
+        self.y[i] = sample.y
+        self.target[i] = sample.target
+        self.solve_time_s[i] = r.solve_time_s
+        self.ok[i] = r.ok
+        self.fallback[i] = FALLBACK_CODES.get(r.fallback, 1)
+        self.slack[i] = r.slack
+        self.mv_at_bound[i] = r.mv_at_bound
+        self.rate_at_bound[i] = r.rate_at_bound
+        self.n += 1
+
+    def copy(self) -> dict[str, np.ndarray]:
+        return {name: getattr(self, name)[: self.n].copy() for name in self._FIELDS}
+
+
+class Lane:
+    """One closed loop of a session (its controller, plant and recorder), with the buffer
+    of its current move and its latest sample."""
+
+    def __init__(self, name: str, sim: Simulation):
+        self.name = name
+        self.sim = sim
+        self.move = MoveBuffer()
+        self.move_changes = len(sim.target_changes)
+        self.latest = None  # the latest Sample
+        self.metrics: dict | None = None
+
+    def step(self):
+        sim = self.sim
+        if len(sim.target_changes) != self.move_changes:
+            self.move.clear()
+            self.move_changes = len(sim.target_changes)
+        sample = sim.step()
+        self.latest = sample
+        self.move.add(sample)
+        if sim.steps % TRIM_EVERY == 0:
+            sim.trim_record(RECORD_BEFORE_MOVE_S, RECORD_MAX_S)
+            self.move_changes = len(sim.target_changes)
+        return sample
+
+    def clear(self) -> None:
+        self.move.clear()
+        self.move_changes = len(self.sim.target_changes)
+        self.latest = None
+        self.metrics = None
+
+
+class Session:
+    """One lab: its arm(s), its controller(s), its schedule, its stream and its runs.
+
+    ``mode`` is a controller name (one lane) or ``"race"`` (one lane per controller, on
+    the same target and configuration). ``follow_token`` opens it read-only.
+    """
+
+    def __init__(
+        self,
+        session_id: str,
+        follow_token: str,
+        *,
+        mode: str = "ampc",
+        config: SimulationConfig | None = None,
+        start_q=None,
+        target=None,
+        label: str = "",
+        owner: str = "",
+        shared: bool = False,
+        model=None,
+    ):
+        if mode not in MODES:
+            raise ValueError(f"mode: one of {', '.join(MODES)}")
+        self.id = session_id
+        self.follow_token = follow_token
+        self.label = label
+        self.owner = owner  # the address that created it (per-client seat caps)
+        self.shared = shared  # the default session that unscoped routes act on
+        self.model = model if model is not None else default_model()
+        self.lock = threading.RLock()
+        self.created_wall = time.time()
+        self.last_seen = time.monotonic()
+        self.mode = mode
+        base = config if config is not None else SimulationConfig()
+        if mode != "race":
+            base = replace(base, controller=mode)
+        self.lanes: dict[str, Lane] = self._new_lanes(
+            mode,
+            base,
+            np.radians(STANDARD_START_DEG) if start_q is None else start_q,
+            STANDARD_TARGET if target is None else target,
+        )
+        self.paused = False
+        self.idle_paused = False
+        self.speed = "realtime"
+        self.loop = LoopStats()
+        self.epoch = 0  # bumped on reset and mode change: viewers clear their plots
+        self.config_version = 0  # bumped on every applied configuration change
+        self.seq = 0  # sample counter of the stream
+        self._stream: collections.deque = collections.deque(maxlen=STREAM_KEEP)
+        self._metrics_time = 0.0
+        self._table = None
+        self._table_time = 0.0
+        self._diagnostics: dict | None = None
+        self._diag_robot = Robot(self.model)
+        self._reach_key = None
+        self._reach: dict | None = None
+        self._build_robot = Robot(self.model)  # a workspace of its own for prebuilds
+        self._build_lock = threading.Lock()
+        self.runs: collections.deque = collections.deque(maxlen=RUNS_KEEP)
+        self._run_ids = itertools.count(1)
+        self.lesson: dict | None = None  # {id, schedule, end_s, done}
+        # the scheduler's bookkeeping for this session (touched by its thread only)
+        self.resync = True
+        self.t0 = 0.0
+        self.k = 0
+
+    # ------------------------------------------------------------------ lanes
+    def _new_lanes(self, mode: str, config: SimulationConfig, start_q, target) -> dict:
+        names = CONTROLLER_NAMES if mode == "race" else (mode,)
+        return {
+            name: Lane(
+                name,
+                Simulation(
+                    replace(config, controller=name),
+                    robot=Robot(self.model),
+                    start_q=start_q,
+                    target=target,
+                ),
+            )
+            for name in names
+        }
+
+    @property
+    def primary(self) -> Lane:
+        """The lane whose state the single-controller fields show (the first one)."""
+        return next(iter(self.lanes.values()))
+
+    @property
+    def config(self) -> SimulationConfig:
+        return self.primary.sim.config
+
+    @property
+    def sample_time_s(self) -> float:
+        return self.primary.sim.config.mpc.sample_time_s
+
+    @property
+    def live(self) -> bool:
+        """Stepped by the scheduler now (not paused by the user or for being idle)."""
+        return not (self.paused or self.idle_paused)
+
+    # ------------------------------------------------------------------ stepping
+    def step(self) -> None:
+        """One control period of every lane (the scheduler calls it; so may tests)."""
+        with self.lock:
+            w0 = time.perf_counter()
+            samples = {name: lane.step() for name, lane in self.lanes.items()}
+            wall = time.perf_counter() - w0
+            self.loop.last_step_wall_s = wall
+            if wall > self.sample_time_s:
+                self.loop.deadline_misses += 1
+            self.seq += 1
+            first = next(iter(samples.values()))
+            self._stream.append(
+                (
+                    self.seq,
+                    first.t,
+                    {
+                        name: (
+                            s.y,
+                            s.target,
+                            s.u,
+                            tuple(s.record.cost.get(k, 0.0) for k in COST_TERMS),
+                            s.record.solve_time_s,
+                            s.record.iterations,
+                            s.record.slack,
+                            s.record.mv_at_bound,
+                            s.record.rate_at_bound,
+                            FALLBACK_CODES.get(s.record.fallback, 1),
+                        )
+                        for name, s in samples.items()
+                    },
+                )
+            )
+            if self.lesson is not None:
+                self._advance_lesson_locked(first.t)
+
+    def step_now(self, n: int = 1) -> None:
+        """Advance n control periods at once (tests and tools)."""
+        for _ in range(n):
+            self.step()
+
+    def touch(self) -> None:
+        """A viewer was seen: an idle-paused session goes on."""
+        self.last_seen = time.monotonic()
+        if self.idle_paused:
+            with self.lock:
+                self.idle_paused = False
+                self.resync = True
+
+    # ------------------------------------------------------------------ changes
+    def set_target(self, pose, *, from_lesson: bool = False) -> None:
+        """Set the target pose (6,) [m, rad] of every lane (validated by the caller)."""
+        pose = np.asarray(pose, float)
+        if pose.shape != (6,) or not np.all(np.isfinite(pose)):
+            raise ValueError("target: expected 6 finite values")
+        with self.lock:
+            if not from_lesson:
+                self.lesson = None
+            for lane in self.lanes.values():
+                lane.sim.set_target(pose)
+            self._table = None
+
+    def prebuild(self, config: SimulationConfig) -> None:
+        """Build the controllers of a configuration once, outside the session's lock, so that
+        a first use of new horizons (core compiles its QP function and caches it) never
+        stalls the loop; the build under the lock then reuses the compiled function.
+        Raises ValueError (core's ConfigError) for an invalid configuration."""
+        names = CONTROLLER_NAMES if self.mode == "race" else (config.controller,)
+        with self._build_lock:
+            for name in names:
+                make_controller(name, self._build_robot, config.mpc)
+
+    def configure(self, config: SimulationConfig, prebuilt: bool = False) -> None:
+        """Apply a validated configuration to every lane (each keeps its own controller in a
+        race); a ValueError leaves everything as it was."""
+        if config.mpc.sample_time_s != self.sample_time_s:
+            raise ValueError(f"sample_time_s: fixed at {self.sample_time_s:g} s in the live lab")
+        if self.mode != "race":
+            self.mode_check(config.controller)
+        if not prebuilt:
+            self.prebuild(config)
+        with self.lock:
+            configs = {
+                name: (config if self.mode != "race" else replace(config, controller=name))
+                for name in self.lanes
+            }
+            if self.mode != "race":  # the single lane may switch controller
+                (name,) = self.lanes
+                lane = self.lanes.pop(name)
+                lane.name = config.controller
+                self.lanes = {config.controller: lane}
+                configs = {config.controller: config}
+            for name, lane in self.lanes.items():
+                lane.sim.configure(configs[name])
+            if self.mode != "race":
+                self.mode = config.controller
+            self.config_version += 1
+            self._table = None
+
+    @staticmethod
+    def mode_check(name: str) -> None:
+        if name not in CONTROLLER_NAMES:
+            raise ValueError(f"controller: unknown {name!r}; one of {', '.join(CONTROLLER_NAMES)}")
+
+    def set_controller(self, name: str) -> None:
+        """Switch the controller (bumpless); in a race, leave the race for that one."""
+        self.mode_check(name)
+        if self.mode == "race":
+            self.set_mode(name)
+        else:
+            self.configure(replace(self.config, controller=name))
+
+    def set_mode(self, mode: str) -> None:
+        """A race of all three, or one controller: from the current joints and target."""
+        if mode not in MODES:
+            raise ValueError(f"mode: one of {', '.join(MODES)}")
+        if mode == self.mode:
+            return
+        with self.lock:
+            first = self.primary.sim
+            cfg = first.config if mode == "race" else replace(first.config, controller=mode)
+            q, target = first.plant.q.copy(), first.target.copy()
+        lanes = self._new_lanes(mode, cfg, q, target)  # built unlocked: the loop goes on
+        with self.lock:
+            self.lanes, self.mode = lanes, mode
+            self._after_reset_locked()
+
+    def set_paused(self, paused: bool) -> None:
+        with self.lock:
+            self.paused = bool(paused)
+            self.resync = True
+
+    def set_speed(self, speed: str) -> None:
+        if speed not in SPEEDS:
+            raise ValueError(f"speed: one of {', '.join(SPEEDS)}")
+        with self.lock:
+            self.speed = speed
+            self.resync = True
+
+    def set_label(self, label: str) -> None:
+        with self.lock:
+            self.label = label
+
+    def reset(self, start_q=None, target=None, config: SimulationConfig | None = None) -> None:
+        """Back to t = 0 at start_q (default: the current start) with an optional new target
+        and configuration (all validated before anything changes). Counters restart."""
+        if config is not None:
+            self.prebuild(config)
+        robot = self.primary.sim.robot
+        if start_q is not None and not robot.within_limits(start_q):
+            raise ValueError("start: joints outside the joint ranges")
+        if target is not None:
+            target = np.asarray(target, float)
+            if target.shape != (6,) or not np.all(np.isfinite(target)):
+                raise ValueError("target: expected 6 finite values")
+        with self.lock:
+            if config is not None:
+                self.configure(config, prebuilt=True)
+            for lane in self.lanes.values():
+                if target is not None:
+                    lane.sim.set_target(target)
+                lane.sim.reset(start_q)
+            self._after_reset_locked()
+
+    def _after_reset_locked(self) -> None:
+        for lane in self.lanes.values():
+            lane.clear()
+        self._stream.clear()
+        self._table = None
+        self.loop = LoopStats()
+        self.epoch += 1
+        self.resync = True
+
+    def load_preset(self, name: str) -> None:
+        """``paper``: the paper's Tables 1-2 (MPCConfig(), PIDGains()), keeping controller,
+        plant and move; ``standard``: the standard scenario (ready pose, standard target,
+        paper defaults, the session's controller on the dynamic plant), from t = 0."""
+        cfg = self.config
+        if name == "paper":
+            self.configure(replace(cfg, mpc=MPCConfig(), pid=PIDGains()))
+        elif name == "standard":
+            self.reset(
+                start_q=np.radians(STANDARD_START_DEG),
+                target=STANDARD_TARGET,
+                config=SimulationConfig(controller=cfg.controller),
+            )
+        else:
+            raise ValueError("name: one of paper, standard")
+
+    # ------------------------------------------------------------------ lessons
+    def start_lesson(self, lesson) -> None:
+        """The lesson's preset, start and first target, from t = 0; its later targets are
+        set on schedule by the loop; when its duration is over it saves a run."""
+        cfg = lesson.simulation_config()
+        targets = lesson.targets_si()
+        self.reset(config=cfg, start_q=lesson.start_q(), target=targets[0][1])
+        with self.lock:
+            self.lesson = {
+                "id": lesson.id,
+                "title": lesson.title,
+                "schedule": list(targets[1:]),
+                "end_s": lesson.duration_s,
+                "done": False,
+            }
+
+    def _advance_lesson_locked(self, t: float) -> None:
+        lesson = self.lesson
+        while lesson["schedule"] and lesson["schedule"][0][0] <= t + 1e-9:
+            _, pose = lesson["schedule"].pop(0)
+            for lane in self.lanes.values():
+                lane.sim.set_target(pose)
+        if not lesson["done"] and t >= lesson["end_s"]:
+            lesson["done"] = True
+            self._save_run_locked(f"lesson {lesson['id']} (live)", whole=True)
+
+    def lesson_state(self) -> dict | None:
+        lesson = self.lesson
+        if lesson is None:
+            return None
+        t = self.primary.sim.t
+        return {
+            "id": lesson["id"],
+            "title": lesson["title"],
+            "end_s": lesson["end_s"],
+            "progress": min(1.0, t / lesson["end_s"]) if lesson["end_s"] > 0 else 1.0,
+            "done": lesson["done"],
+            "status": "finished" if lesson["done"] else "running",
+        }
+
+    # ------------------------------------------------------------------ runs (replay)
+    def _save_run_locked(self, label: str, whole: bool = False) -> dict | None:
+        lanes = {}
+        for name, lane in self.lanes.items():
+            window = lane.sim.recorder.window(0 if whole else lane.sim.move_start())
+            if len(window) < 20:
+                return None
+            arrays = window.arrays()
+            lanes[name] = {
+                "t": arrays["t"],
+                "q": arrays["q"],
+                "y": arrays["y"],
+                "target": arrays["target"][-1],
+            }
+        return self.add_run(label, lanes)
+
+    def save_run(self, label: str | None = None) -> dict | None:
+        """Keep the current move of every lane as a run to replay (None: too short)."""
+        with self.lock:
+            t = self.primary.sim.target
+            return self._save_run_locked(label or f"move to ({t[0]:.2f}, {t[1]:.2f}, {t[2]:.2f})")
+
+    def add_run(self, label: str, lanes: dict, extra: dict | None = None) -> dict:
+        """Store a run: per lane ``t`` (N,), ``q`` (N, 6), ``y`` (N, 6) as numpy arrays."""
+        run = {
+            "id": next(self._run_ids),
+            "label": label,
+            "lanes": {
+                name: {k: np.asarray(v, float) for k, v in lane.items()}
+                for name, lane in lanes.items()
+            },
+            "time": time.time(),
+            **(extra or {}),
+        }
+        with self.lock:
+            self.runs.append(run)
+        return run
+
+    def run(self, run_id: int) -> dict | None:
+        with self.lock:
+            return next((r for r in self.runs if r["id"] == run_id), None)
+
+    # ------------------------------------------------------------------ reading
+    def stream_since(self, seq: int, limit: int = 1000) -> tuple[int, int, list]:
+        """Stream samples with a sequence number > seq: (epoch, last seq, samples)."""
+        with self.lock:
+            epoch = self.epoch
+            if not self._stream or self._stream[-1][0] <= seq:
+                return epoch, seq if self._stream else 0, []
+            first = self._stream[0][0]
+            start = max(0, seq - first + 1)
+            items = list(itertools.islice(self._stream, start, None))
+        if len(items) > limit:
+            items = items[-limit:]
+        return epoch, items[-1][0], items
+
+    def record(self, lane: str | None = None, extra: dict | None = None) -> dict:
+        """The run record of a lane (default: the primary one), as core writes it."""
+        with self.lock:
+            chosen = self.lanes.get(lane) if lane else self.primary
+            if chosen is None:
+                raise ValueError(f"lane: one of {', '.join(self.lanes)}")
+            view = chosen.sim.record_view()  # a detached copy: the record is built unlocked
+        return make_run_record(view, extra=extra)
+
+    def current_move(self) -> tuple[np.ndarray, np.ndarray, SimulationConfig]:
+        """(joints at the current move's start (6,) rad, target (6,) m and rad, config):
+        what a comparison of the three controllers on this move starts from."""
+        with self.lock:
+            sim = self.primary.sim
+            rec = sim.recorder
+            i = sim.move_start()
+            q = rec.q[i].copy() if len(rec) else sim.plant.q.copy()
+            return q, sim.target.copy(), sim.config
+
+    def records(self) -> dict[str, dict]:
+        return {name: self.record(name) for name in self.lanes}
+
+    def snapshot(self) -> dict:
+        """The current state, JSON-safe (SI units: m, rad, rad/s, s); the single-controller
+        fields are the primary lane's, ``lanes`` has every lane's pose and last step."""
+        with self.lock:
+            lanes = {}
+            for name, lane in self.lanes.items():
+                sim = lane.sim
+                latest = lane.latest
+                q = sim.plant.q.copy()
+                entry = {
+                    "controller": name,
+                    "q": q,
+                    "qd": sim.plant.qd.copy(),
+                    "y": latest.y.copy() if latest is not None else None,
+                    "u": latest.u.copy() if latest is not None else np.zeros(6),
+                    "metrics": lane.metrics,
+                    "last_step": None,
+                }
+                if latest is not None:
+                    r = latest.record
+                    entry["last_step"] = {
+                        "status": r.status,
+                        "ok": r.ok,
+                        "fallback": r.fallback,
+                        "iterations": r.iterations,
+                        "solve_time_s": r.solve_time_s,
+                        "cost": dict(r.cost),
+                        "slack": r.slack,
+                        "mv_at_bound": r.mv_at_bound,
+                        "rate_at_bound": r.rate_at_bound,
+                        "predicted": r.predicted_outputs,  # (p, 6) y(k+1..k+p), m and rad
+                    }
+                lanes[name] = entry
+            first = self.primary
+            sim = first.sim
+            out = {
+                "id": self.id,
+                "label": self.label,
+                "mode": self.mode,
+                "t": sim.t,
+                "epoch": self.epoch,
+                "seq": self.seq,
+                "controller": sim.config.controller,
+                "plant": sim.config.plant,
+                "paused": self.paused,
+                "idle_paused": self.idle_paused,
+                "speed": self.speed,
+                "target": sim.target.copy(),
+                "move_start_s": float(sim.target_changes[-1][0]),
+                "config_version": self.config_version,
+                "loop": self.loop.to_dict(),
+                "diagnostics": self._diagnostics,
+                "lesson": self.lesson_state(),
+                "runs": [{"id": r["id"], "label": r["label"]} for r in self.runs],
+                "idle_s": time.monotonic() - self.last_seen,
+                "lanes": lanes,
+            }
+            primary = lanes[next(iter(lanes))]
+            for key in ("q", "qd", "u", "metrics", "last_step"):
+                out[key] = primary[key]
+            for name, entry in lanes.items():
+                if entry["y"] is None:
+                    entry["y"] = self.lanes[name].sim.robot.pose(entry["q"])
+            out["y"] = primary["y"]
+        return clean_json(out)
+
+    def scene_state(self) -> dict:
+        """What the 3D view draws: per lane the joints and the predicted tool positions
+        (p, 6), and the target and soft output bounds (m, rad)."""
+        with self.lock:
+            sim = self.primary.sim
+            return {
+                "epoch": self.epoch,
+                "t": sim.t,
+                "mode": self.mode,
+                "target": sim.target.copy(),
+                "output_min": np.array(sim.config.mpc.output_min),
+                "output_max": np.array(sim.config.mpc.output_max),
+                "lanes": {
+                    name: {
+                        "q": lane.sim.plant.q.copy(),
+                        "predicted": (
+                            lane.latest.record.predicted_outputs.copy()
+                            if lane.latest is not None
+                            else None
+                        ),
+                    }
+                    for name, lane in self.lanes.items()
+                },
+            }
+
+    def summary(self) -> dict:
+        """One row of the teacher's list (JSON-safe)."""
+        with self.lock:
+            sim = self.primary.sim
+            latest = self.primary.latest
+            error_mm = None
+            if latest is not None:
+                error_mm = float(np.linalg.norm(sim.target[:3] - latest.y[:3]) * 1000.0)
+            loop = self.loop
+            return clean_json(
+                {
+                    "id": self.id,
+                    "follow_token": self.follow_token,
+                    "label": self.label,
+                    "mode": self.mode,
+                    "controller": sim.config.controller,
+                    "target": sim.target.copy(),
+                    "error_mm": error_mm,
+                    "t": sim.t,
+                    "paused": self.paused,
+                    "idle_paused": self.idle_paused,
+                    "lesson": self.lesson_state(),
+                    "late_steps": loop.late_steps,
+                    "steps": loop.steps,
+                    "resyncs": loop.resyncs,
+                    "idle_s": time.monotonic() - self.last_seen,
+                    "shared": self.shared,
+                }
+            )
+
+    # ------------------------------------------------------------------ metrics
+    def update_diagnostics(self) -> dict:
+        """The arm's state as the user should read it (outside the loop's lock, on a robot
+        workspace of its own): the Jacobian's condition number and "near singular" at the
+        current joints; whether the target can be reached (IK, once per target)."""
+        with self.lock:
+            sim = self.primary.sim
+            q = sim.plant.q.copy()
+            target = sim.target.copy()
+        d = self._diag_robot.singularity(q)
+        key = tuple(np.round(target, 9))
+        if key != self._reach_key:
+            self._reach = self._diag_robot.reach(target, q)
+            self._reach_key = key
+        d["target"] = self._reach
+        self._diagnostics = clean_json(d)
+        return self._diagnostics
+
+    def update_metrics(self, force: bool = False) -> None:
+        """Recompute every lane's metrics of the current move, at most every
+        METRICS_PERIOD_S (off the loop: only a copy of the move is taken under the lock)."""
+        now = time.perf_counter()
+        if not force and now - self._metrics_time < METRICS_PERIOD_S:
+            return
+        self._metrics_time = now
+        self.update_diagnostics()
+        T = self.sample_time_s
+        with self.lock:
+            moves = {
+                name: lane.move.copy() for name, lane in self.lanes.items() if lane.move.n >= 2
+            }
+        for name, data in moves.items():
+            fallback = np.array(
+                [FALLBACK_NAMES.get(int(c), "shifted") for c in data["fallback"]], dtype=object
+            )
+            m = run_metrics(
+                data["t"],
+                data["y"],
+                data["target"],
+                data["solve_time_s"],
+                T,
+                ok=data["ok"],
+                fallback=fallback,
+                slack=data["slack"],
+                mv_at_bound=data["mv_at_bound"],
+                rate_at_bound=data["rate_at_bound"],
+                start=0,
+            )
+            m["samples"] = len(data["t"])
+            with self.lock:
+                lane = self.lanes.get(name)
+                if lane is not None:
+                    lane.metrics = clean_json(m)
+
+    def table(self) -> list[dict] | None:
+        """The live Table 3 of the lanes over the current move (a race's comparison),
+        recomputed at most every TABLE_PERIOD_S, off the loop."""
+        now = time.monotonic()
+        if self._table is not None and now - self._table_time < TABLE_PERIOD_S:
+            return self._table
+        with self.lock:
+            lanes = {name: lane for name, lane in self.lanes.items() if lane.move.n >= 2}
+            if len(lanes) != len(self.lanes):
+                return None
+            moves = {name: lane.move.copy() for name, lane in lanes.items()}
+        T = self.sample_time_s
+        records = {}
+        for name, data in moves.items():
+            fallback = np.array(
+                [FALLBACK_NAMES.get(int(c), "shifted") for c in data["fallback"]], dtype=object
+            )
+            records[name] = {
+                "metrics": run_metrics(
+                    data["t"],
+                    data["y"],
+                    data["target"],
+                    data["solve_time_s"],
+                    T,
+                    ok=data["ok"],
+                    fallback=fallback,
+                    slack=data["slack"],
+                    mv_at_bound=data["mv_at_bound"],
+                    rate_at_bound=data["rate_at_bound"],
+                    start=0,
+                )
+            }
+        self._table, self._table_time = clean_json(table3_rows(records)), now
+        return self._table
+
+
+class Scheduler:
+    """One thread that steps every live session on its own 100 Hz schedule.
+
+    Real-time sessions come first, in the order of their due times; sessions set to "fast"
+    share the time left until the next due step. Late steps and resyncs are counted for
+    each session (``session.loop``) and for the server (``self.stats``).
+    """
+
+    def __init__(self, period_s: float = 0.01):
+        self.period_s = period_s
+        self.stats = LoopStats()
+        self._sessions: dict[str, Session] = {}
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._wake = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.busy_s = 0.0  # wall time spent stepping sessions
+
+    def add(self, session: Session) -> None:
+        with self._lock:
+            self._sessions[session.id] = session
+            session.resync = True
+        self._wake.set()
+
+    def remove(self, session: Session) -> None:
+        with self._lock:
+            self._sessions.pop(session.id, None)
+
+    def sessions(self) -> list[Session]:
+        with self._lock:
+            return list(self._sessions.values())
+
+    def start(self) -> None:
+        if self._thread is not None:
+            return
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="mpclab-scheduler", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout: float = 2.0) -> None:
+        self._stop.set()
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
+
+    def _run(self) -> None:
+        # Ask the OS to run this thread ahead of other processes (a browser rendering in
+        # software on the same machine); allowed for root, quietly refused otherwise.
+        with contextlib.suppress(OSError, AttributeError):
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), LOOP_NICE)
+        while not self._stop.is_set():
+            try:
+                delay = self.turn()
+            except Exception:  # a broken session must not stop the others
+                log.exception("scheduler turn failed")
+                delay = self.period_s
+            if delay > 0:
+                self._wake.wait(delay)
+                self._wake.clear()
+
+    def turn(self) -> float:
+        """Step every session that is due; return the time until the next due step."""
+        T = self.period_s
+        now = time.perf_counter()
+        realtime, fast = [], []
+        for s in self.sessions():
+            if not s.live:
+                s.resync = True
+                continue
+            (fast if s.speed == "fast" else realtime).append(s)
+        due = []
+        for s in realtime:
+            if s.resync:
+                s.t0, s.k, s.resync = now, 0, False
+            due.append((s.t0 + s.k * T, s))
+        due.sort(key=lambda d: d[0])
+        next_due = math.inf
+        for when, s in due:
+            start = time.perf_counter()
+            if when > start:
+                next_due = min(next_due, when)
+                continue
+            lag = start - when
+            if lag > RESYNC_S:
+                s.loop.resyncs += 1
+                self.stats.resyncs += 1
+                s.t0, s.k, lag = start, 0, 0.0
+            if not s.lock.acquire(blocking=False):
+                # a handler holds this session (a change being applied): the others go on;
+                # this one is stepped at the next turn, late if it must be
+                next_due = min(next_due, start + 0.0005)
+                continue
+            try:
+                s.loop.count(lag, T)
+                self.stats.count(lag, T)
+                s.step()
+            finally:
+                s.lock.release()
+            s.k += 1
+            self.busy_s += time.perf_counter() - start
+            next_due = min(next_due, s.t0 + s.k * T)
+        if fast:
+            budget_end = min(next_due, time.perf_counter() + T)
+            for s in fast:
+                if time.perf_counter() >= budget_end:
+                    break
+                start = time.perf_counter()
+                if not s.lock.acquire(blocking=False):
+                    continue
+                try:
+                    for _ in range(FAST_BATCH):
+                        s.step()
+                        s.loop.steps += 1
+                finally:
+                    s.lock.release()
+                self.busy_s += time.perf_counter() - start
+            return 0.0005  # let handlers take the locks, then go on
+        if next_due is math.inf:
+            return 0.05
+        return max(0.0, next_due - time.perf_counter())
+
+
+class SeatsFull(Exception):
+    """No seat left (server-wide or for one client): the message says which."""
+
+    def __init__(self, message: str, *, per_client: bool = False):
+        super().__init__(message)
+        self.per_client = per_client
+
+
+class SessionManager:
+    """Every session of the server: creation under the seat caps, lookup by id or follow
+    token, the default (shared) session of the unscoped routes, idle pause and clean-up,
+    and the one scheduler."""
+
+    def __init__(
+        self,
+        max_sessions: int | None = None,
+        max_per_client: int | None = None,
+        idle_pause_s: float | None = None,
+        idle_reap_s: float | None = None,
+        model=None,
+    ):
+        self.max_sessions = int(
+            max_sessions
+            if max_sessions is not None
+            else _env_number("MPCLAB_MAX_SESSIONS", DEFAULT_MAX_SESSIONS)
+        )
+        self.max_per_client = int(
+            max_per_client
+            if max_per_client is not None
+            else _env_number("MPCLAB_MAX_SESSIONS_PER_CLIENT", 4)
+        )
+        self.idle_pause_s = (
+            idle_pause_s if idle_pause_s is not None else _env_number("MPCLAB_IDLE_PAUSE_S", 60.0)
+        )
+        self.idle_reap_s = (
+            idle_reap_s if idle_reap_s is not None else _env_number("MPCLAB_IDLE_REAP_S", 300.0)
+        )
+        self.model = model if model is not None else default_model()
+        self.scheduler = Scheduler()
+        self._sessions: dict[str, Session] = {}
+        self._followers: dict[str, str] = {}
+        self._lock = threading.Lock()
+        self.default: Session | None = None
+        self.reaped = 0
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        """Start the scheduler, the idle reaper and the metrics thread (which refreshes the
+        metrics and diagnostics of every live session at METRICS_PERIOD_S, off the loop)."""
+        self.scheduler.start()
+        if not self._threads:
+            for target, name in ((self._reap_loop, "reaper"), (self._metrics_loop, "metrics")):
+                thread = threading.Thread(target=target, name=f"mpclab-{name}", daemon=True)
+                thread.start()
+                self._threads.append(thread)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self.scheduler.stop()
+        for thread in self._threads:
+            thread.join(2.0)
+
+    def _metrics_loop(self) -> None:
+        while not self._stop.wait(METRICS_PERIOD_S):
+            for s in self.sessions():
+                if not s.live:
+                    continue
+                try:
+                    s.update_metrics()
+                except Exception:  # keep the others going: log and go on
+                    log.exception("metrics of session %s failed", s.id[:6])
+
+    def default_session(self, **kwargs) -> Session:
+        """The shared session of the unscoped routes (created on first use; it does not
+        take a seat and is never reaped)."""
+        with self._lock:
+            if self.default is None:
+                self.default = self._new(shared=True, label="shared arm", **kwargs)
+                self._followers[self.default.follow_token] = self.default.id
+                self._sessions[self.default.id] = self.default
+                self.scheduler.add(self.default)
+            return self.default
+
+    def _new(self, **kwargs) -> Session:
+        return Session(
+            secrets.token_urlsafe(12), secrets.token_urlsafe(12), model=self.model, **kwargs
+        )
+
+    def seats_used(self) -> int:
+        with self._lock:
+            return sum(1 for s in self._sessions.values() if not s.shared)
+
+    def create(self, owner: str = "", exempt: bool = False, **kwargs) -> Session:
+        """A new session with a seat of its own. Raises SeatsFull past the server's cap or
+        the owner's (``exempt``: the teacher's requests, which have no per-client cap)."""
+        session = self._new(owner=owner, **kwargs)  # built outside the lock (~ms)
+        with self._lock:
+            seats = [s for s in self._sessions.values() if not s.shared]
+            if len(seats) >= self.max_sessions:
+                raise SeatsFull(
+                    f"The classroom is full: {len(seats)} of {self.max_sessions} seats are in "
+                    f"use. Try again when a session ends (idle ones are closed after "
+                    f"{self.idle_reap_s:g} s), or follow a share link."
+                )
+            mine = sum(1 for s in seats if s.owner == owner)
+            if not exempt and owner and mine >= self.max_per_client:
+                raise SeatsFull(
+                    f"This address already holds {mine} sessions, the most one client may "
+                    "open: close a tab, or follow a share link.",
+                    per_client=True,
+                )
+            self._sessions[session.id] = session
+            self._followers[session.follow_token] = session.id
+        self.scheduler.add(session)
+        return session
+
+    def lookup(self, key: str) -> tuple[Session, str]:
+        """The session of an id ("leader") or of a follow token ("follower"); KeyError."""
+        with self._lock:
+            s = self._sessions.get(key)
+            role = "leader"
+            if s is None and key in self._followers:
+                s, role = self._sessions.get(self._followers[key]), "follower"
+        if s is None:
+            raise KeyError(key)
+        s.touch()
+        return s, role
+
+    def get(self, key: str) -> Session | None:
+        try:
+            return self.lookup(key)[0]
+        except KeyError:
+            return None
+
+    def sessions(self) -> list[Session]:
+        with self._lock:
+            return list(self._sessions.values())
+
+    def remove(self, session_id: str) -> None:
+        with self._lock:
+            s = self._sessions.get(session_id)
+            if s is None or s.shared:
+                return
+            del self._sessions[session_id]
+            self._followers.pop(s.follow_token, None)
+        self.scheduler.remove(s)
+
+    def _reap_loop(self) -> None:
+        while not self._stop.wait(1.0):
+            self.reap()
+
+    def reap(self) -> None:
+        now = time.monotonic()
+        for s in self.sessions():
+            if s.shared:
+                continue
+            idle = now - s.last_seen
+            if idle > self.idle_reap_s:
+                self.remove(s.id)
+                self.reaped += 1
+            elif idle > self.idle_pause_s and not s.idle_paused:
+                s.idle_paused = True
+
+    def server_state(self) -> dict:
+        """Seats used and allowed, and the scheduler's counters."""
+        stats = self.scheduler.stats.to_dict()
+        return {
+            "seats_used": self.seats_used(),
+            "seats_allowed": self.max_sessions,
+            "seats_per_client": self.max_per_client,
+            "sessions_live": sum(1 for s in self.sessions() if s.live),
+            "reaped": self.reaped,
+            **{
+                k: stats[k]
+                for k in ("steps", "late_steps", "late_fraction", "resyncs", "max_lag_s")
+            },
+        }
