@@ -52,7 +52,8 @@ from .errors import ApiError
 
 MAX_BODY_BYTES = 64 * 1024  # B: the largest request body (a full ConfigIn is ~2 KB)
 MAX_WS_MESSAGE_BYTES = 64 * 1024  # B: the largest WebSocket message a client may send
-MAX_CONNECTIONS = 256  # uvicorn's limit_concurrency: connections + tasks (503 beyond)
+MAX_IN_FLIGHT = 128  # HTTP requests being answered at once (503 beyond); idle sockets free
+BODY_TIMEOUT_S = 30.0  # s a client has to send a request body (408 beyond)
 MAX_STREAM_CLIENTS = 64  # live stream WebSocket clients at once (503 beyond)
 SEND_TIMEOUT_S = 5.0  # s a stream client may take no data before it is dropped
 DISCONNECT_GRACE_S = 0.05  # s a WebSocket route has to end by itself once its client left
@@ -271,6 +272,7 @@ class Guard:
         self.app = app
         self.settings = settings or Settings()
         self.stats = stats or GuardStats()
+        self._in_flight = 0  # requests being answered (one event loop: no lock needed)
 
     async def __call__(self, scope, receive, send):
         kind = scope["type"]
@@ -290,6 +292,21 @@ class Guard:
 
     # ------------------------------------------------------------------ http
     async def _http(self, scope, receive, send):
+        if self._in_flight >= MAX_IN_FLIGHT:
+            self.stats.busy += 1
+            return await _respond(
+                send,
+                503,
+                "the server is answering too many requests at once; retry",
+                {"Retry-After": 1},
+            )
+        self._in_flight += 1
+        try:
+            await self._http_guarded(scope, receive, send)
+        finally:
+            self._in_flight -= 1
+
+    async def _http_guarded(self, scope, receive, send):
         headers = _headers(scope)
         method, path = scope.get("method", "GET"), scope.get("path", "")
         if method in UNSAFE_METHODS:
@@ -305,7 +322,16 @@ class Guard:
                 return await _respond(send, 400, "Content-Length is not a number")
             if too_large:
                 return await self._too_large(send, limit)
-        body = await self._read_body(receive, limit)
+        try:
+            async with asyncio.timeout(BODY_TIMEOUT_S):
+                body = await self._read_body(receive, limit)
+        except TimeoutError:
+            return await _respond(
+                send,
+                408,
+                f"the request body did not arrive within {BODY_TIMEOUT_S:g} s",
+                {"Connection": "close"},
+            )
         if body is None:
             return await self._too_large(send, limit)
         await self.app(scope, _Replay(body, receive), send)

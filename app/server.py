@@ -13,6 +13,7 @@ import logging
 import os
 import secrets
 import socket
+import sys
 import threading
 from pathlib import Path
 
@@ -24,8 +25,8 @@ from . import static_dir
 from .api import make_router
 from .compare import Comparison
 from .errors import ApiError, install_handlers
+from .http_guard import GuardedH11Protocol
 from .security import (
-    MAX_CONNECTIONS,
     MAX_WS_MESSAGE_BYTES,
     Builds,
     GuardStats,
@@ -65,6 +66,8 @@ def is_loopback(host: str) -> bool:
         return False
 
 
+GRACEFUL_SHUTDOWN_S = 2.0  # s open connections get on SIGTERM before they are closed
+SWITCH_INTERVAL_S = 0.0005  # the GIL is handed over this often: the loop thread waits less
 MAX_COMPARISONS = 2  # comparisons running at once, server-wide (each in its own process)
 
 
@@ -248,6 +251,7 @@ def serve(host: str = "127.0.0.1", port: int = 8000, viser_port: int = 8081) -> 
     import uvicorn
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     for name, value in (("--port", port), ("--viser-port", viser_port)):
         if not 0 <= value <= 65535:
             log.error("%s: %s is not a port (0-65535)", name, value)
@@ -288,8 +292,9 @@ def serve(host: str = "127.0.0.1", port: int = 8000, viser_port: int = 8081) -> 
             host=host,
             port=port,
             log_level="info",
+            http=GuardedH11Protocol,  # a deadline for the request head: app/http_guard.py
             ws_max_size=MAX_WS_MESSAGE_BYTES,
-            limit_concurrency=MAX_CONNECTIONS,
+            timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S,
         )
     except SystemExit as exc:  # uvicorn exits on a bind failure
         return int(exc.code or 0)

@@ -1120,10 +1120,8 @@ class SessionManager:
     def reap(self) -> None:
         now = time.monotonic()
         for s in self.sessions():
-            if s.shared:
-                continue
             idle = now - s.last_seen
-            if idle > self.idle_reap_s:
+            if idle > self.idle_reap_s and not s.shared:  # the shared arm only pauses
                 self.remove(s.id)
                 self.reaped += 1
             elif idle > self.idle_pause_s and not s.idle_paused:
