@@ -19,6 +19,7 @@ the one error envelope (:mod:`mpclab.app.errors`) and nothing is applied: the ne
 import asyncio
 import datetime as dt
 import io
+import json
 import math
 import zipfile
 from dataclasses import dataclass
@@ -34,9 +35,9 @@ from mpclab.core.lessons import lessons, run_variant
 from mpclab.core.plant import PLANT_KINDS, PIDGains
 from mpclab.core.report import (
     COST_TERMS,
+    MAX_REPLAY_SAMPLES,
     RunRecordError,
     html_report,
-    load_run_record,
     to_csv,
     to_json,
 )
@@ -46,6 +47,7 @@ from pydantic import AliasChoices, BaseModel, ConfigDict, Field
 
 from .errors import ApiError, FieldError, field_constraints
 from .sessions import MODES, SPEEDS, SeatsFull, Session, clean_json
+from .workers import UPLOAD_DEADLINE_S, parse_replay
 
 DEG = math.pi / 180.0
 STREAM_PERIOD_S = 0.05  # the WebSocket pushes increments at 20 Hz
@@ -55,7 +57,7 @@ STREAM_CHUNK = 100  # samples per message at most (a catch-up goes in several)
 LABEL_MAX = 40
 LABEL_PATTERN = r"^[\w .,'()\-]*$"
 UPLOAD_MAX_BYTES = 32 * 1024 * 1024  # a run record for replay
-REPLAY_EVERY = 4  # replay frames: one per 4 samples (25 Hz)
+REPLAY_FRAMES = 2000  # a replay is served decimated to at most this many frames
 
 ControllerName = Literal["lmpc", "ampc", "nmpc"]
 ModeName = Literal["race", "lmpc", "ampc", "nmpc"]
@@ -633,11 +635,17 @@ def session_routes(ctx, resolve) -> APIRouter:
         return {"id": run["id"], "label": run["label"]}
 
     @router.get("/runs/{run_id}", summary="A kept run, decimated for replay (joints in rad)")
-    def get_run(ref: Reader, run_id: int = Path(ge=1)) -> dict:
+    async def get_run(
+        ref: Reader,
+        run_id: int = Path(ge=1),
+        start: int = Query(0, ge=0, description="first sample"),
+        frames: int = Query(REPLAY_FRAMES, ge=2, le=REPLAY_FRAMES, description="at most"),
+    ) -> Response:
         run = ref.session.run(run_id)
         if run is None:
             raise ApiError(404, "run_id", f"no run {run_id} in this session")
-        return replay_of(run)
+        body = await asyncio.to_thread(lambda: json.dumps(replay_of(run, start, frames)))
+        return Response(content=body, media_type="application/json")
 
     @router.post(
         "/replay",
@@ -647,21 +655,25 @@ def session_routes(ctx, resolve) -> APIRouter:
     )
     async def post_replay(request: Request, session: Writer) -> dict:
         raw = await request.body()
-        try:
-            record = await asyncio.to_thread(load_run_record, raw)
+        try:  # in a worker process: json of 30 MB would hold the GIL here for seconds
+            lanes = await ctx.workers.run(UPLOAD_DEADLINE_S, parse_replay, raw, MAX_REPLAY_SAMPLES)
         except RunRecordError as exc:
-            raise FieldError("body", str(exc), "a run record (schema mpclab.run/1)") from None
-        q = np.asarray(record["q"], float)
-        lanes = {
-            record.get("controller", "run"): {
-                "t": np.asarray(record["t"], float),
-                "q": q,
-                "y": np.asarray(record["y"], float),
-                "target": np.asarray(record["target"], float),
-            }
+            raise FieldError(
+                exc.field, exc.message, "a run record (schema mpclab.run/1) or a comparison"
+            ) from None
+        except TimeoutError:
+            raise ApiError(
+                422, "body", f"the file could not be read within {UPLOAD_DEADLINE_S:g} s"
+            ) from None
+        names = ", ".join(lanes)
+        run = session.add_run(f"uploaded ({names})", lanes)
+        ctx.sessions.bound_runs()
+        return {
+            "id": run["id"],
+            "label": run["label"],
+            "samples": int(sum(len(lane["t"]) for lane in lanes.values())),
+            "lanes": list(lanes),
         }
-        run = session.add_run(f"uploaded {record.get('controller', 'run')}", lanes)
-        return {"id": run["id"], "label": run["label"], "samples": len(q)}
 
     @router.post("/lessons/{lesson_id}/start", summary="Start a guided lesson live")
     def start_lesson(lesson_id: str, session: Writer) -> dict:
@@ -788,17 +800,23 @@ def lesson_by_id(lesson_id: str):
     return lesson
 
 
-def replay_of(run: dict) -> dict:
-    """A kept run, decimated for replay: per lane t [s], q [rad] (6), y, target."""
+def replay_of(run: dict, start: int = 0, frames: int = REPLAY_FRAMES) -> dict:
+    """A kept run for replay: per lane t [s], q [rad] (6), y, target, decimated evenly to at
+    most ``frames`` frames from sample ``start`` (``samples``: the lane's full length)."""
     lanes = {}
     for name, lane in run["lanes"].items():
         n = len(lane["t"])
-        idx = np.unique(np.r_[np.arange(0, n, REPLAY_EVERY), n - 1]) if n else np.zeros(0, int)
+        first = min(max(start, 0), max(n - 1, 0))
+        step = max(1, -(-(n - first) // max(frames, 1)))
+        idx = np.unique(np.r_[np.arange(first, n, step), n - 1]) if n else np.zeros(0, int)
+        target = lane["target"]
         lanes[name] = {
+            "samples": n,
+            "every": step,
             "t": lane["t"][idx],
             "q": lane["q"][idx],
             "y": lane["y"][idx],
-            "target": lane["target"] if lane["target"].ndim == 1 else lane["target"][-1],
+            "target": target if target.ndim == 1 else target[-1],
         }
     return clean_json(
         {

@@ -493,13 +493,15 @@ def health_router(ctx, guard_stats: GuardStats, settings: Settings) -> APIRouter
 
 
 def declared_body_limits(app) -> list[tuple[frozenset, re.Pattern, int]]:
-    """(methods, path regex, bytes) of every route that declares
-    ``openapi_extra={"x-max-body-bytes": N}``."""
+    """(methods, path regex, bytes) of every operation that declares
+    ``openapi_extra={"x-max-body-bytes": N}``, read from the app's OpenAPI description (the
+    one public view of every route, however routers are nested)."""
     out = []
-    for route in app.routes:
-        extra = getattr(route, "openapi_extra", None) or {}
-        if "x-max-body-bytes" in extra:
-            out.append((frozenset(route.methods), route.path_regex, int(extra["x-max-body-bytes"])))
+    for path, operations in app.openapi().get("paths", {}).items():
+        for method, op in operations.items():
+            if isinstance(op, dict) and "x-max-body-bytes" in op:
+                pattern = re.compile("^" + re.sub(r"\\{[^/]+?\\}", "[^/]+", re.escape(path)) + "$")
+                out.append((frozenset({method.upper()}), pattern, int(op["x-max-body-bytes"])))
     return out
 
 

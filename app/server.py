@@ -35,6 +35,7 @@ from .security import (
 )
 from .security import install as install_guards
 from .sessions import SessionManager
+from .workers import Workers
 
 log = logging.getLogger("mpclab.server")
 
@@ -92,6 +93,7 @@ class ServerContext:
         self.guard_stats = GuardStats()
         self.rate_limits = RateLimits(self.guard_stats)
         self.builds = Builds(Settings(), self.guard_stats)
+        self.workers = Workers()  # uploads parsed in a worker process
         self._comparisons: dict[str, Comparison] = {}
         self._comparisons_lock = threading.Lock()
 
@@ -107,6 +109,7 @@ class ServerContext:
 
     def stop(self) -> None:
         self.sessions.stop()
+        self.workers.stop()
         with self._comparisons_lock:
             comparisons = list(self._comparisons.values())
         for c in comparisons:

@@ -60,6 +60,7 @@ FAST_BATCH = 20  # steps of a "fast" session per turn of the scheduler
 METRICS_PERIOD_S = 0.25  # s between metric computations of a watched session (4 Hz)
 TABLE_PERIOD_S = 1.0  # s between Table 3 computations of a race
 RUNS_KEEP = 6  # saved runs kept per session
+MAX_STORED_SAMPLES = 1_500_000  # samples of kept runs on the whole server (~160 MB)
 LOOP_NICE = -10  # scheduling priority asked for the loop thread (Linux; needs privilege)
 FALLBACK_CODES = {None: 0, "shifted": 1, "decelerate": 2}
 FALLBACK_NAMES = {0: None, 1: "shifted", 2: "decelerate"}
@@ -841,6 +842,11 @@ class Session:
         return self._table
 
 
+def run_samples(run: dict) -> int:
+    """Samples a kept run holds (all its lanes)."""
+    return int(sum(len(lane["t"]) for lane in run["lanes"].values()))
+
+
 class Scheduler:
     """One thread that steps every live session on its own 100 Hz schedule.
 
@@ -1126,6 +1132,21 @@ class SessionManager:
                 self.reaped += 1
             elif idle > self.idle_pause_s and not s.idle_paused:
                 s.idle_paused = True
+
+    def bound_runs(self, max_samples: int = MAX_STORED_SAMPLES) -> int:
+        """Drop the oldest kept runs, server-wide, until they hold at most ``max_samples``
+        samples; returns how many went."""
+        dropped = 0
+        while True:
+            runs = [(r["time"], s, r) for s in self.sessions() for r in list(s.runs)]
+            total = sum(run_samples(r) for _, _, r in runs)
+            if total <= max_samples or not runs:
+                return dropped
+            _, session, oldest = min(runs, key=lambda item: item[0])
+            with session.lock:
+                with contextlib.suppress(ValueError):
+                    session.runs.remove(oldest)
+            dropped += 1
 
     def server_state(self) -> dict:
         """Seats used and allowed, and the scheduler's counters."""

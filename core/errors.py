@@ -13,7 +13,10 @@ class ConfigError(ValueError):
         self.field = field
         self.message = message
         self.others = tuple(others)
-        text = f"{field}: {message}"
+        super().__init__(field, message, self.others)  # args as given: it pickles
+
+    def __str__(self) -> str:
+        text = f"{self.field}: {self.message}"
         if self.others:
             text += "; " + "; ".join(str(o) for o in self.others)
-        super().__init__(text)
+        return text

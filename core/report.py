@@ -400,7 +400,19 @@ def html_report(records: dict[str, dict], title: str = "MPC Lab report") -> str:
 
 
 class RunRecordError(ValueError):
-    """A run record file that cannot be loaded; the message names the field."""
+    """A run record file that cannot be loaded: ``field`` names what is wrong in it,
+    ``message`` says what; ``str()`` reads ``"field: message"``."""
+
+    def __init__(self, field: str, message: str):
+        self.field, self.message = field, message
+        super().__init__(field, message)  # args as given: it pickles (worker processes)
+
+    def __str__(self) -> str:
+        return f"{self.field}: {self.message}"
+
+
+#: Samples a replayed record may hold (50 min at 100 Hz); longer files are refused.
+MAX_REPLAY_SAMPLES = 300_000
 
 
 def load_run_record(text: str | bytes) -> dict:
@@ -409,36 +421,83 @@ def load_run_record(text: str | bytes) -> dict:
     try:
         rec = json.loads(text)
     except (ValueError, UnicodeDecodeError) as exc:
-        raise RunRecordError(f"not JSON: {exc}") from None
+        raise RunRecordError("file", f"not JSON: {exc}") from None
+    return check_run_record(rec)
+
+
+def check_run_record(rec, max_samples: int | None = None) -> dict:
+    """A parsed run record, checked (see :func:`load_run_record`); returned as given."""
     if not isinstance(rec, dict):
-        raise RunRecordError("a run record is a JSON object")
+        raise RunRecordError("file", "a run record is a JSON object")
     if rec.get("schema") != SCHEMA:
-        raise RunRecordError(f"schema: expected {SCHEMA!r}, got {rec.get('schema')!r}")
+        raise RunRecordError("schema", f"expected {SCHEMA!r}, got {rec.get('schema')!r}")
     t = rec.get("t")
     if not isinstance(t, list) or not t:
-        raise RunRecordError("t: expected a non-empty list of times [s]")
+        raise RunRecordError("t", "expected a non-empty list of times [s]")
     n = len(t)
+    if max_samples is not None and n > max_samples:
+        raise RunRecordError("t", f"{n} samples; at most {max_samples} can be replayed")
     for key, width in (("q", 6), ("qd", 6), ("u", 6), ("y", 6)):
         value = rec.get(key)
         try:
             arr = np.asarray(value, dtype=float)
         except (TypeError, ValueError):
-            raise RunRecordError(f"{key}: expected [N][{width}] numbers") from None
+            raise RunRecordError(key, f"expected [N][{width}] numbers") from None
         if arr.shape != (n, width):
-            raise RunRecordError(f"{key}: expected shape [{n}][{width}], got {list(arr.shape)}")
+            raise RunRecordError(key, f"expected shape [{n}][{width}], got {list(arr.shape)}")
         if not np.isfinite(arr).all():
-            raise RunRecordError(f"{key}: non-finite values")
+            raise RunRecordError(key, "non-finite values")
     target = rec.get("target")
     try:
         target_arr = np.asarray(target, dtype=float)
     except (TypeError, ValueError):
-        raise RunRecordError("target: expected 6 numbers") from None
+        raise RunRecordError("target", "expected 6 numbers") from None
     if target_arr.shape != (6,) or not np.isfinite(target_arr).all():
-        raise RunRecordError("target: expected 6 finite numbers (m, rad)")
+        raise RunRecordError("target", "expected 6 finite numbers (m, rad)")
     times = np.asarray(t, dtype=float)
     if not np.isfinite(times).all() or np.any(np.diff(times) <= 0):
-        raise RunRecordError("t: times must be finite and increasing")
+        raise RunRecordError("t", "times must be finite and increasing")
     for key in ("solve_time_s", "status"):
         if key in rec and (not isinstance(rec[key], list) or len(rec[key]) != n):
-            raise RunRecordError(f"{key}: expected {n} values")
+            raise RunRecordError(key, f"expected {n} values")
     return rec
+
+
+def load_replay(text: str | bytes, max_samples: int = MAX_REPLAY_SAMPLES) -> dict:
+    """The lanes to replay from a JSON file: one run record (``mpclab run --out``) or a
+    comparison (``{controller: record}``, as ``mpclab compare`` and the page export). Per
+    lane ``t`` (N,) s, ``q`` (N, 6) rad, ``y`` (N, 6) m and rad, ``target`` (6,), as numpy
+    arrays (8 bytes a number: a 280k-sample record keeps ~30 MB, not the ~280 MB of its
+    parsed lists). Raises :class:`RunRecordError` naming the field (``lmpc.q`` in a
+    comparison)."""
+    try:
+        doc = json.loads(text)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise RunRecordError("file", f"not JSON: {exc}") from None
+    if (
+        isinstance(doc, dict)
+        and "schema" not in doc
+        and doc
+        and all(isinstance(v, dict) and "schema" in v for v in doc.values())
+    ):
+        records = doc  # a comparison: one record per controller
+    else:
+        records = {doc.get("controller", "run") if isinstance(doc, dict) else "run": doc}
+    if sum(len(r.get("t", ())) for r in records.values() if isinstance(r, dict)) > max_samples:
+        raise RunRecordError("t", f"more than {max_samples} samples in all")
+    lanes = {}
+    for name, rec in records.items():
+        try:
+            check_run_record(rec, max_samples)
+        except RunRecordError as exc:
+            if len(records) == 1:
+                raise
+            raise RunRecordError(f"{name}.{exc.field}", exc.message) from None
+        lanes[str(name)] = {
+            "t": np.asarray(rec["t"], float),
+            "q": np.asarray(rec["q"], float),
+            "y": np.asarray(rec["y"], float),
+            "target": np.asarray(rec["target"], float),
+        }
+        rec.clear()  # let the parsed lists go as soon as their arrays exist
+    return lanes

@@ -49,3 +49,15 @@ def test_every_problem_found_at_once_is_kept():
     fields = [info.value.field, *(o.field for o in info.value.others)]
     # control_horizon (3) is above the (bad) prediction horizon too
     assert fields == ["prediction_horizon", "control_horizon", "ecr", "qp_solver"]
+
+
+def test_config_errors_cross_process_boundaries():
+    import pickle
+
+    from mpclab.core.report import RunRecordError
+
+    err = ConfigError("ecr", "must be >= 0", (ConfigError("qp_solver", "one of daqp, osqp"),))
+    back = pickle.loads(pickle.dumps(err))
+    assert (back.field, back.message, str(back)) == (err.field, err.message, str(err))
+    rec = pickle.loads(pickle.dumps(RunRecordError("lmpc.q", "non-finite values")))
+    assert (rec.field, str(rec)) == ("lmpc.q", "lmpc.q: non-finite values")

@@ -7,7 +7,13 @@ import numpy as np
 import pytest
 from mpclab.core.lessons import lessons, run_lesson
 from mpclab.core.race import Race
-from mpclab.core.report import RunRecordError, load_run_record, make_run_record, to_json
+from mpclab.core.report import (
+    RunRecordError,
+    load_replay,
+    load_run_record,
+    make_run_record,
+    to_json,
+)
 from mpclab.core.simulation import Simulation, SimulationConfig
 
 
@@ -76,3 +82,39 @@ def test_a_bad_run_record_is_refused_naming_the_field(mutate, field):
 def test_not_json_is_refused():
     with pytest.raises(RunRecordError, match="not JSON"):
         load_run_record("{nope")
+
+
+def _record_json(controller="ampc", duration=0.2):
+    sim = Simulation(SimulationConfig(controller=controller, plant="ideal"))
+    sim.run(duration)
+    return make_run_record(sim)
+
+
+def test_replay_loads_one_record_as_numpy_lanes():
+    rec = _record_json()
+    lanes = load_replay(to_json(rec))
+    assert list(lanes) == ["ampc"]
+    lane = lanes["ampc"]
+    assert lane["q"].dtype == np.float64 and lane["q"].shape == (20, 6)
+    np.testing.assert_array_equal(lane["y"], np.asarray(rec["y"]))
+    np.testing.assert_array_equal(lane["target"], np.asarray(rec["target"]))
+
+
+def test_replay_loads_a_comparison_as_one_lane_per_controller():
+    doc = {name: _record_json(name) for name in ("lmpc", "ampc", "nmpc")}
+    lanes = load_replay(to_json(doc))
+    assert list(lanes) == ["lmpc", "ampc", "nmpc"]
+    bad = json.loads(to_json(doc))
+    bad["nmpc"]["q"] = bad["nmpc"]["q"][:-1]
+    with pytest.raises(RunRecordError) as info:
+        load_replay(json.dumps(bad))
+    assert info.value.field == "nmpc.q"
+    assert str(info.value).count("q:") == 1  # said once, not "schema: schema: ..."
+
+
+def test_replay_refuses_more_samples_than_its_cap():
+    rec = _record_json(duration=0.5)
+    with pytest.raises(RunRecordError) as info:
+        load_replay(to_json(rec), max_samples=49)
+    assert info.value.field == "t"
+    assert len(load_replay(to_json(rec), max_samples=50)["ampc"]["t"]) == 50

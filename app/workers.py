@@ -1,0 +1,100 @@
+"""Heavy work off the loop and off the event loop: worker processes with deadlines.
+
+Parsing a large uploaded run record (json.loads of 30 MB holds the GIL for seconds and
+takes ~300 MB of Python lists) would stall the simulation loop thread and the event loop
+if done in-process, even in a thread. :class:`Workers` runs such jobs in a pool of
+worker processes (``spawn``: no inherited threads or locks), each job with a deadline;
+the server process receives only the compact result (numpy arrays).
+
+A job that overruns its deadline is abandoned and its process pool replaced (the old
+workers are terminated), so a hostile file cannot hold a worker either. The pool is shut
+down, its processes terminated, when the server stops.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures as cf
+import logging
+import multiprocessing as mp
+import threading
+
+log = logging.getLogger("mpclab.workers")
+
+UPLOAD_DEADLINE_S = 60.0  # s a run record may take to parse
+
+
+def _limit_memory(max_bytes: int | None) -> None:
+    """In a worker: cap its address space (a bomb of a file cannot take the machine)."""
+    if max_bytes:
+        import resource
+
+        resource.setrlimit(resource.RLIMIT_AS, (max_bytes, max_bytes))
+
+
+def parse_replay(raw: bytes, max_samples: int) -> dict:
+    """In a worker: the lanes of an uploaded run record or comparison (numpy arrays)."""
+    from mpclab.core.report import load_replay
+
+    return load_replay(raw, max_samples=max_samples)
+
+
+class Workers:
+    """A small pool of worker processes for jobs with deadlines."""
+
+    def __init__(self, processes: int = 1, memory_limit_bytes: int | None = 2 << 30):
+        self.processes = processes
+        self.memory_limit_bytes = memory_limit_bytes
+        self._lock = threading.Lock()
+        self._pool: cf.ProcessPoolExecutor | None = None
+        self.jobs = 0
+        self.timeouts = 0
+
+    def _executor(self) -> cf.ProcessPoolExecutor:
+        with self._lock:
+            if self._pool is None:
+                self._pool = cf.ProcessPoolExecutor(
+                    max_workers=self.processes,
+                    mp_context=mp.get_context("spawn"),
+                    initializer=_limit_memory,
+                    initargs=(self.memory_limit_bytes,),
+                )
+            return self._pool
+
+    async def run(self, deadline_s: float, fn, *args):
+        """``fn(*args)`` in a worker process; TimeoutError past the deadline (the pool is
+        then replaced, its processes terminated)."""
+        pool = self._executor()
+        self.jobs += 1
+        future = asyncio.wrap_future(pool.submit(fn, *args))
+        try:
+            return await asyncio.wait_for(future, deadline_s)
+        except TimeoutError:
+            self.timeouts += 1
+            self._replace(pool)
+            raise
+        except cf.process.BrokenProcessPool:  # a worker died (out of memory): a new pool
+            self._replace(pool)
+            raise MemoryError("the worker process ended while doing this job") from None
+
+    def _replace(self, pool: cf.ProcessPoolExecutor) -> None:
+        with self._lock:
+            if self._pool is pool:
+                self._pool = None
+        _terminate(pool)
+
+    def stop(self) -> None:
+        with self._lock:
+            pool, self._pool = self._pool, None
+        if pool is not None:
+            _terminate(pool)
+
+
+def _terminate(pool: cf.ProcessPoolExecutor) -> None:
+    processes = list(getattr(pool, "_processes", {}).values())  # no public handle
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in processes:
+        if p.is_alive():
+            p.terminate()
+    for p in processes:
+        p.join(2.0)
