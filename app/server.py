@@ -2,7 +2,8 @@
 and the live simulation loop in its own thread.
 
 ``mpclab serve`` calls :func:`serve`. Everything is served locally (Plotly.js from the
-installed plotly package, Viser's client from the viser package): no CDN, works offline.
+installed plotly package, Swagger UI 5 and ReDoc vendored in static/vendor, Viser's client
+from the viser package): no CDN, works offline.
 """
 
 from __future__ import annotations
@@ -45,17 +46,6 @@ def plotly_js_path() -> Path:
     import plotly
 
     return Path(plotly.__file__).resolve().parent / "package_data" / "plotly.min.js"
-
-
-def swagger_assets() -> Path | None:
-    """Swagger UI's files from the swagger-ui-bundle package, for /docs offline; None when
-    that package is missing (then /docs is FastAPI's default, which loads them from a CDN)."""
-    try:
-        import swagger_ui_bundle
-    except ImportError:
-        return None
-    path = Path(swagger_ui_bundle.swagger_ui_path)
-    return path if (path / "swagger-ui-bundle.js").exists() else None
 
 
 def is_loopback(host: str) -> bool:
@@ -178,9 +168,8 @@ def create_app(
         finally:
             ctx.stop()
 
-    assets = swagger_assets()
     app = FastAPI(
-        docs_url=None if assets else "/docs",
+        docs_url=None,  # served below from the vendored Swagger UI 5 and ReDoc: offline
         redoc_url=None,
         title="MPC Lab",
         description="A live ABB IRB120 arm under Linear, Adaptive and Nonlinear MPC over "
@@ -218,20 +207,38 @@ def create_app(
     def index_html():
         return RedirectResponse("/")
 
-    if assets is not None:
-        from fastapi.openapi.docs import get_swagger_ui_html
+    from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 
-        app.mount("/docs-assets", StaticFiles(directory=assets), name="docs-assets")
+    # the docs pages load nothing from outside this server (ReDoc would fetch its logo)
+    offline = {
+        "Content-Security-Policy": "default-src 'self'; img-src 'self' data:; "
+        "style-src 'self' 'unsafe-inline'; script-src 'self' 'unsafe-inline'; "
+        "worker-src 'self' blob:; font-src 'self' data:"
+    }
 
-        @app.get("/docs", include_in_schema=False)
-        def docs():
-            return get_swagger_ui_html(
-                openapi_url=app.openapi_url,
-                title="MPC Lab API",
-                swagger_js_url="/docs-assets/swagger-ui-bundle.js",
-                swagger_css_url="/docs-assets/swagger-ui.css",
-                swagger_favicon_url="/docs-assets/favicon-32x32.png",
-            )
+    @app.get("/docs", include_in_schema=False)
+    def docs():
+        page = get_swagger_ui_html(
+            openapi_url=app.openapi_url,
+            title="MPC Lab API",
+            swagger_js_url="/static/vendor/swagger-ui/swagger-ui-bundle.js",
+            swagger_css_url="/static/vendor/swagger-ui/swagger-ui.css",
+            swagger_favicon_url="/static/vendor/swagger-ui/favicon-32x32.png",
+        )
+        page.headers.update(offline)
+        return page
+
+    @app.get("/redoc", include_in_schema=False)
+    def redoc():
+        page = get_redoc_html(
+            openapi_url=app.openapi_url,
+            title="MPC Lab API",
+            redoc_js_url="/static/vendor/redoc/redoc.standalone.js",
+            redoc_favicon_url="/static/vendor/swagger-ui/favicon-32x32.png",
+            with_google_fonts=False,
+        )
+        page.headers.update(offline)
+        return page
 
     app.mount("/static", StaticFiles(directory=static_dir()), name="static")
     install_guards(app, ctx)  # Origin, body caps, Host (TrustedHostMiddleware): security.py
