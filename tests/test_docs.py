@@ -37,6 +37,7 @@ def test_swagger_ui_renders_every_operation(browser, api_server):
         assert "Unable to render" not in text
         assert shown == operations  # one block per operation, scoped and unscoped
         assert "/api/sessions/{key}/target" in text
+        page.wait_for_load_state("networkidle")
         assert outside == []
     finally:
         context.close()
@@ -48,6 +49,7 @@ def test_redoc_renders_the_operations(browser, api_server):
         page.goto(api_server.base + "/redoc", wait_until="load")
         page.wait_for_selector("[data-section-id^='operation/']", timeout=30000)
         assert page.locator("[data-section-id^='operation/']").count() >= 30
+        page.wait_for_load_state("networkidle")
         assert outside == []
     finally:
         context.close()
