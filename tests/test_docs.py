@@ -1,8 +1,8 @@
 """/docs and /redoc render the API's operations offline, in a real Chromium: the bundled
 Swagger UI 5 reads the OpenAPI 3.1 that FastAPI writes (Swagger UI 4 could not: "Unable
 to render this definition ... not a valid version field"), and ReDoc is there too. Every
-request of the page that leaves loopback is counted (and would fail: the browser resolves
-no outside host)."""
+request of the page that leaves loopback and is not stopped by the page's CSP counts (the
+browser resolves no outside host anyway)."""
 
 import pytest
 
@@ -12,15 +12,18 @@ pytestmark = pytest.mark.browser
 def _offline_page(browser):
     context = browser.new_context(viewport={"width": 1280, "height": 900})
     page = context.new_page()
-    outside = []
-    page.on(
-        "request",
-        lambda r: (
-            outside.append(r.url)
-            if not r.url.startswith(("http://127.0.0.1", "data:", "blob:"))
-            else None
-        ),
-    )
+    outside = []  # requests to anywhere but this server that the page's policy let go
+
+    def seen(request):
+        if not request.url.startswith(("http://127.0.0.1", "data:", "blob:")):
+            outside.append(request.url)
+
+    def failed(request):
+        if request.failure == "csp" and request.url in outside:
+            outside.remove(request.url)  # stopped by the page's own CSP: nothing left
+
+    page.on("request", seen)
+    page.on("requestfailed", failed)
     return context, page, outside
 
 
