@@ -1,0 +1,312 @@
+"""The guard of the Viser port (the 3D view's second web server): Host, Origin, a connection
+cap, a frame-size cap and who may embed it.
+
+Viser offers no hook for its handshake, so the check sits in front of it, inside the
+``websockets`` server viser builds. ``ViserServer(...)`` starts a thread whose event loop
+calls ``websockets.asyncio.server.serve(ws_handler, host, port, max_size=50 MiB,
+process_request=viser_http_server, ...)`` (``viser/infra/_infra.py``). While (and only
+while) :func:`guarded_viser_server` constructs the ``ViserServer``, under a module lock, it
+replaces that ``serve`` by a wrapper that recognises viser's call (its handler is defined in
+``viser.infra._infra``; any other caller in that window passes through untouched) and passes
+it on with
+
+* ``process_request`` wrapped by :meth:`ViserGuard.process_request`, which runs on every
+  request before viser sees it: HTTP requests (viser's client files) and WebSocket
+  handshakes alike;
+* ``max_size`` lowered to :attr:`ViserGuardSettings.max_frame_bytes` (websockets reads a
+  frame's length from its header and closes the connection with 1009 before reading the
+  payload, so an oversized frame never sits in memory);
+* ``create_connection`` set to a ``ServerConnection`` subclass that frees the connection's
+  slot in ``connection_lost`` (asyncio calls it exactly once per accepted socket, whatever
+  ended the connection).
+
+The original ``serve`` is put back in a ``finally``. Afterwards the function checks that
+viser's server was really built through the wrapper and otherwise stops it and raises
+(fail closed): a viser that builds its server differently cannot run unguarded. Pinned:
+``viser==1.1.1``, ``websockets>=16,<17`` (pyproject.toml); tests/test_viser_guard.py
+checks each refusal on a real server.
+
+Why not a proxy in front: it would copy every byte of a 25 Hz stream per client through a
+second event loop and socket pair, and still have to parse the same handshakes; the
+wrapper keeps viser's own server and adds only checks at the handshake.
+
+What is refused, in this order:
+
+* **Host** (DNS rebinding): bound to loopback, a request whose ``Host`` is not a loopback
+  name or address (``localhost``, 127.0.0.0/8, ``[::1]``) is answered 400; a wider bind
+  accepts any Host, as the API port does (:mod:`mpclab.app.security`).
+* **Origin**, on WebSocket handshakes: accepted without ``Origin`` (tools; browsers always
+  send one), or when it is the Viser port's own origin for the host name the client used
+  (the iframe's page: the ``Host`` header's scheme://host:port), or one of the page origins
+  the caller allows (the API port's). ``Origin: null`` and anything else: 403.
+* **Connections**: at most :attr:`ViserGuardSettings.max_connections` at once (503 beyond).
+  The slot is taken in ``process_request``, which runs on the server's one event loop
+  without awaiting, so a burst cannot overshoot the cap.
+
+Every HTTP response (viser's files and the refusals) carries
+``Content-Security-Policy: frame-ancestors <page origins>`` so that only the dashboard's
+page may embed the 3D client.
+"""
+
+from __future__ import annotations
+
+import http
+import logging
+import threading
+from collections.abc import Callable, Iterable
+from dataclasses import asdict, dataclass
+from urllib.parse import urlsplit
+
+import websockets.asyncio.server as ws_server
+from websockets.datastructures import Headers
+from websockets.http11 import Request, Response
+
+from .security import is_loopback_name, same_origin, split_host
+
+log = logging.getLogger("mpclab.viser_guard")
+
+MAX_CONNECTIONS = 96  # Viser connections at once (HTTP requests and WebSockets; 503 beyond)
+MAX_FRAME_BYTES = 1 << 20  # B: the largest frame/message a Viser client may send (1 MiB)
+VISER_HANDLER_MODULE = "viser.infra._infra"  # where viser's ws_handler is defined (1.1.1)
+
+#: A set of page origins ("http://127.0.0.1:8000"), or a callable returning one (read on
+#: every request, so the API port may be known only after the Viser server started).
+PageOrigins = Iterable[str] | Callable[[], Iterable[str]]
+
+_PATCH_LOCK = threading.Lock()
+
+
+@dataclass
+class ViserGuardSettings:
+    """The Viser port's limits. ``loopback_only`` None: follow the bind host."""
+
+    loopback_only: bool | None = None
+    max_connections: int = MAX_CONNECTIONS
+    max_frame_bytes: int = MAX_FRAME_BYTES
+
+
+@dataclass
+class ViserGuardStats:
+    """What the guard saw since the server started."""
+
+    connections: int = 0  # slots held now (open WebSockets and requests in flight)
+    peak: int = 0
+    accepted: int = 0  # requests and handshakes let through to viser
+    refused_host: int = 0  # 400: foreign Host
+    refused_origin: int = 0  # 403: foreign Origin on a handshake
+    refused_full: int = 0  # 503: no slot left
+    closed_too_large: int = 0  # connections closed for a frame over the cap (1009)
+
+
+def loopback_page_origins(port: int) -> frozenset[str]:
+    """The origins a page served on loopback ``port`` may have (127.0.0.1, localhost, [::1])."""
+    return frozenset(f"http://{h}:{port}" for h in ("127.0.0.1", "localhost", "[::1]"))
+
+
+def normalise_origin(origin: str) -> str | None:
+    """``scheme://host[:port]`` in lower case without a default port; None if malformed."""
+    try:
+        parts = urlsplit(origin.strip())
+        port = parts.port
+    except ValueError:
+        return None
+    if parts.scheme not in ("http", "https") or not parts.hostname:
+        return None
+    host = parts.hostname.lower()
+    if ":" in host:
+        host = f"[{host}]"
+    default = 80 if parts.scheme == "http" else 443
+    return f"{parts.scheme}://{host}" + (f":{port}" if port not in (None, default) else "")
+
+
+class ViserGuard:
+    """The checks of :mod:`mpclab.app.viser_guard` for one Viser server bound to ``host``.
+
+    ``page_origins``: the origins of the dashboard's page (the API port), a set or a callable
+    returning one; they may embed the 3D client (frame-ancestors) and open its WebSocket.
+    """
+
+    def __init__(
+        self, host: str, page_origins: PageOrigins, settings: ViserGuardSettings | None = None
+    ):
+        self.settings = settings or ViserGuardSettings()
+        self.loopback_only = (
+            self.settings.loopback_only
+            if self.settings.loopback_only is not None
+            else is_loopback_name(host.strip("[]"))
+        )
+        self._page_origins = page_origins
+        self.stats = ViserGuardStats()
+        self._lock = threading.Lock()
+        self._holders: set[int] = set()  # id() of the connections holding a slot
+        self.installed = 0  # times viser's serve() went through the wrapper
+
+    # ------------------------------------------------------------------ pieces
+    def page_origins(self) -> frozenset[str]:
+        source = self._page_origins
+        origins = source() if callable(source) else source
+        out = set()
+        for origin in origins or ():
+            norm = normalise_origin(origin)
+            if norm is not None:
+                out.add(norm)
+        return frozenset(out)
+
+    def frame_ancestors(self) -> str:
+        """The Content-Security-Policy that lets only the page origins embed the client."""
+        origins = sorted(self.page_origins())
+        return "frame-ancestors " + (" ".join(origins) if origins else "'none'")
+
+    def host_refused(self, headers: Headers) -> str | None:
+        values = headers.get_all("Host")
+        if len(values) != 1:
+            return "exactly one Host header is required"
+        if not self.loopback_only:
+            return None
+        host, port = split_host(values[0])
+        if port == -1 or not is_loopback_name(host):
+            return f"Host {values[0]!r} refused: this server answers loopback names only"
+        return None
+
+    def origin_refused(self, headers: Headers) -> str | None:
+        values = headers.get_all("Origin")
+        if not values:
+            return None  # tools; a browser always sends Origin on a WebSocket handshake
+        if len(values) > 1:
+            return "more than one Origin header"
+        origin = values[0]
+        if origin.strip().lower() != "null":
+            if same_origin(origin, headers.get("Host", ""), "ws"):
+                return None  # the Viser page itself (the iframe), for the host it used
+            norm = normalise_origin(origin)
+            if norm is not None and norm in self.page_origins():
+                return None
+        return f"Origin {origin!r} refused: only the dashboard's page may open the 3D view"
+
+    # ------------------------------------------------------------------ slots
+    def _take_slot(self, connection) -> bool:
+        with self._lock:
+            key = id(connection)
+            if key in self._holders:
+                return True
+            if len(self._holders) >= self.settings.max_connections:
+                self.stats.refused_full += 1
+                return False
+            self._holders.add(key)
+            stats = self.stats
+            stats.connections = len(self._holders)
+            stats.peak = max(stats.peak, stats.connections)
+            return True
+
+    def _release(self, connection) -> None:
+        with self._lock:
+            self._holders.discard(id(connection))
+            self.stats.connections = len(self._holders)
+            sent = getattr(connection.protocol, "close_sent", None)
+            if sent is not None and sent.code == 1009:
+                self.stats.closed_too_large += 1
+
+    def snapshot(self) -> dict:
+        with self._lock:
+            return {
+                **asdict(self.stats),
+                "max_connections": self.settings.max_connections,
+                "max_frame_bytes": self.settings.max_frame_bytes,
+                "loopback_only": self.loopback_only,
+            }
+
+    # ------------------------------------------------------------------ websockets hooks
+    def _refuse(self, status: int, detail: str) -> Response:
+        body = (detail + "\n").encode()
+        headers = Headers(
+            [
+                ("Connection", "close"),
+                ("Content-Type", "text/plain; charset=utf-8"),
+                ("Content-Length", str(len(body))),
+            ]
+        )
+        return self._decorate(Response(status, http.HTTPStatus(status).phrase, headers, body))
+
+    def _decorate(self, response: Response) -> Response:
+        response.headers["Content-Security-Policy"] = self.frame_ancestors()
+        response.headers["X-Content-Type-Options"] = "nosniff"
+        response.headers["Referrer-Policy"] = "no-referrer"  # the URL holds a session key
+        return response
+
+    def process_request(self, inner: Callable | None) -> Callable:
+        """Wrap viser's ``process_request(connection, request)`` with the checks."""
+
+        def guarded(connection, request: Request) -> Response | None:
+            headers = request.headers
+            refused = self.host_refused(headers)
+            if refused:
+                self.stats.refused_host += 1
+                return self._refuse(400, refused)
+            upgrade = "websocket" in headers.get("Upgrade", "").lower()
+            if upgrade:
+                refused = self.origin_refused(headers)
+                if refused:
+                    self.stats.refused_origin += 1
+                    return self._refuse(403, refused)
+            if not self._take_slot(connection):
+                return self._refuse(
+                    503,
+                    f"too many 3D views open (at most {self.settings.max_connections}); "
+                    "close a tab and reload",
+                )
+            self.stats.accepted += 1
+            response = inner(connection, request) if inner is not None else None
+            if response is None:
+                if not upgrade:  # websockets would try a handshake the checks above skipped
+                    return self._refuse(400, "not a WebSocket handshake")
+                return None
+            return self._decorate(response)
+
+        return guarded
+
+    def connection_class(self) -> type:
+        guard = self
+
+        class GuardedConnection(ws_server.ServerConnection):
+            def connection_lost(self, exc) -> None:
+                try:
+                    super().connection_lost(exc)
+                finally:
+                    guard._release(self)
+
+        return GuardedConnection
+
+
+def guarded_viser_server(guard: ViserGuard, **kwargs):
+    """``viser.ViserServer(**kwargs)`` with ``guard`` in front of its port (see the module
+    docstring). Raises RuntimeError, leaving no server running, if viser did not build its
+    server through the guard."""
+    import viser
+
+    original = ws_server.serve
+
+    def serve(handler, *args, **kw):
+        if getattr(handler, "__module__", None) != VISER_HANDLER_MODULE:
+            return original(handler, *args, **kw)
+        if "create_connection" in kw:
+            raise RuntimeError("viser passes its own create_connection: the guard needs review")
+        kw["process_request"] = guard.process_request(kw.get("process_request"))
+        kw["max_size"] = guard.settings.max_frame_bytes
+        kw["create_connection"] = guard.connection_class()
+        guard.installed += 1
+        return original(handler, *args, **kw)
+
+    with _PATCH_LOCK:
+        installed = guard.installed
+        ws_server.serve = serve
+        try:
+            server = viser.ViserServer(**kwargs)
+        finally:
+            ws_server.serve = original
+    if guard.installed == installed:
+        server.stop()
+        raise RuntimeError(
+            f"viser {viser.__version__} did not build its server through "
+            "websockets.asyncio.server.serve: its port would be unguarded (pinned: viser==1.1.1)"
+        )
+    return server
