@@ -9,7 +9,6 @@ from the viser package): no CDN, works offline.
 from __future__ import annotations
 
 import contextlib
-import ipaddress
 import logging
 import os
 import secrets
@@ -33,6 +32,7 @@ from .security import (
     GuardStats,
     RateLimits,
     Settings,
+    is_loopback_name,
 )
 from .security import install as install_guards
 from .sessions import SessionManager
@@ -46,15 +46,6 @@ def plotly_js_path() -> Path:
     import plotly
 
     return Path(plotly.__file__).resolve().parent / "package_data" / "plotly.min.js"
-
-
-def is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 GRACEFUL_SHUTDOWN_S = 2.0  # s open connections get on SIGTERM before they are closed
@@ -72,8 +63,10 @@ class ServerContext:
         viser_port: int | None,
         sessions: SessionManager | None = None,
         teacher_token: str | None = None,
+        api_port: int | None = None,
     ):
         self.host = host
+        self.api_port = api_port  # the page's port: its origins may embed the 3D view
         self.requested_viser_port = viser_port
         self.sessions = sessions if sessions is not None else SessionManager()
         self.teacher_token = (
@@ -93,8 +86,15 @@ class ServerContext:
         self.sessions.start()
         if self.requested_viser_port is not None:
             from .scene import SceneServer
+            from .viser_guard import ViserGuardSettings
 
-            self.scene = SceneServer(self.sessions, self.host, self.requested_viser_port)
+            self.scene = SceneServer(
+                self.sessions,
+                self.host,
+                self.requested_viser_port,
+                allowed_page_origins=self._page_origins,
+                settings=ViserGuardSettings(loopback_only=is_loopback_name(self.host)),
+            )
         log.info("MPC Lab: scheduler running, 3D view on port %s", self.viser_port())
 
     def stop(self) -> None:
@@ -106,6 +106,16 @@ class ServerContext:
             c.stop()
         if self.scene is not None:
             self.scene.stop()
+
+    def _page_origins(self) -> frozenset[str]:
+        """The origins of the page that embeds the 3D view (the API port's)."""
+        from .viser_guard import loopback_page_origins
+
+        if self.api_port is None:
+            return frozenset()
+        if is_loopback_name(self.host):
+            return loopback_page_origins(self.api_port)
+        return frozenset({f"http://{self.host}:{self.api_port}", f"http://*:{self.api_port}"})
 
     # ------------------------------------------------------------------ reading
     def viser_port(self) -> int | None:
@@ -155,10 +165,12 @@ def create_app(
     viser_port: int | None = 8081,
     sessions: SessionManager | None = None,
     teacher_token: str | None = None,
+    api_port: int | None = None,
 ) -> FastAPI:
     """The FastAPI app. ``viser_port=None``: no 3D view (API-only tests); 0: any free port.
-    The scheduler, the Viser server and the threads start with the app's lifespan."""
-    ctx = ServerContext(host, viser_port, sessions, teacher_token)
+    ``api_port``: the port the page is served on (the origins allowed to embed the 3D
+    view). The scheduler, the Viser server and the threads start with the app's lifespan."""
+    ctx = ServerContext(host, viser_port, sessions, teacher_token, api_port)
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -266,7 +278,7 @@ def serve(host: str = "127.0.0.1", port: int = 8000, viser_port: int = 8081) -> 
         if not 0 <= value <= 65535:
             log.error("%s: %s is not a port (0-65535)", name, value)
             return 2
-    if not is_loopback(host):
+    if not is_loopback_name(host):
         log.warning(
             "serving on %s: the dashboard is reachable from other machines and has no "
             "authentication; use --host 127.0.0.1 to keep it on this machine",
@@ -285,7 +297,7 @@ def serve(host: str = "127.0.0.1", port: int = 8000, viser_port: int = 8081) -> 
     from mpclab.core.dynamics_casadi import plant_function
 
     plant_function(default_model(), 10)  # the dynamic plant's 10 ms period
-    app = create_app(host=host, viser_port=viser_port)
+    app = create_app(host=host, viser_port=viser_port, api_port=port)
     shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
     log.info("MPC Lab dashboard: http://%s:%s  (API docs: /docs)", shown, port)
     token = app.state.ctx.teacher_token

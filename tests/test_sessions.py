@@ -1,0 +1,515 @@
+"""The session engine without a server (app/sessions.py): the one scheduler, seats, lookup,
+idle pause and reaping, races, rejected changes touching nothing, bounded recorders whose
+current-move metrics equal those of an untrimmed twin, records built off the lock."""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from mpclab.app import sessions as sessions_module
+from mpclab.app.api import ConfigIn, merged_config
+from mpclab.app.errors import ApiError
+from mpclab.app.security import is_loopback_name as is_loopback
+from mpclab.app.sessions import (
+    RESYNC_S,
+    MoveBuffer,
+    Scheduler,
+    SeatsFull,
+    Session,
+    SessionManager,
+    clean_json,
+)
+from mpclab.core.controllers import CONTROLLER_NAMES, MPCConfig
+from mpclab.core.errors import ConfigError
+from mpclab.core.report import make_run_record, table3_rows
+from mpclab.core.robot import Robot, default_model
+from mpclab.core.simulation import RecordView, Simulation, SimulationConfig
+
+T = 0.01  # s: the live sample time
+MOVE = [0.42, 0.1, 0.45, math.pi, 0.0, math.radians(120)]  # m, rad
+
+
+def new_session(mode: str = "ampc", name: str = "s", **kw) -> Session:
+    return Session(f"{name}-id", f"{name}-follow", mode=mode, **kw)
+
+
+def fingerprint(s: Session) -> dict:
+    """What a rejected change must leave as it was."""
+    with s.lock:
+        return {
+            "mode": s.mode,
+            "lanes": list(s.lanes),
+            "lane_objects": [id(lane) for lane in s.lanes.values()],
+            "configs": [lane.sim.config for lane in s.lanes.values()],
+            "controllers": [id(lane.sim.controller) for lane in s.lanes.values()],
+            "targets": [lane.sim.target.tolist() for lane in s.lanes.values()],
+            "start_q": [lane.sim.start_q.tolist() for lane in s.lanes.values()],
+            "t": [lane.sim.t for lane in s.lanes.values()],
+            "epoch": s.epoch,
+            "config_version": s.config_version,
+            "paused": s.paused,
+            "speed": s.speed,
+            "stream": len(s._stream),
+            "steps": s.loop.steps,
+        }
+
+
+# --------------------------------------------------------------------------- scheduler
+def test_the_scheduler_steps_every_session_and_counts_per_session_and_for_the_server():
+    sched = Scheduler()
+    sessions = [new_session(name=f"s{i}") for i in range(3)]
+    for s in sessions:
+        sched.add(s)
+    sched.start()
+    try:
+        time.sleep(1.0)
+    finally:
+        sched.stop()
+    for s in sessions:
+        # one loop, each session on its own 100 Hz schedule: about 100 steps in 1 s
+        assert 40 <= s.loop.steps <= 110, s.loop
+        assert s.loop.steps == s.primary.sim.steps == s.seq  # every step counted once
+        assert s.loop.late_steps <= s.loop.steps
+    assert sched.stats.steps == sum(s.loop.steps for s in sessions)
+    assert sched.stats.late_steps == sum(s.loop.late_steps for s in sessions)
+    assert sched.stats.resyncs == sum(s.loop.resyncs for s in sessions)
+    assert sched._thread is None  # stopped
+
+
+def test_a_late_step_is_counted_and_a_slip_past_resync_s_reanchors_instead_of_a_burst():
+    sched = Scheduler()
+    s, other = new_session(name="late"), new_session(name="on-time")
+    sched.add(s)
+    sched.add(other)
+    sched.turn()  # both anchored now and stepped once
+    assert s.loop.steps == 1 and s.loop.late_steps == 0 and s.k == 1
+    # step 1 was due 4 periods ago: late, but not past RESYNC_S
+    s.t0 = time.perf_counter() - 5 * T
+    sched.turn()
+    assert s.loop.steps == 2 and s.loop.late_steps == 1 and s.loop.resyncs == 0
+    assert s.loop.max_lag_s >= 4 * T
+    assert sched.stats.late_steps == 1 + other.loop.late_steps
+    # a slip of many RESYNC_S: one resync, one step on the new schedule, no catch-up burst
+    s.t0 = time.perf_counter() - 10 * RESYNC_S
+    sched.turn()
+    assert s.loop.resyncs == 1 and sched.stats.resyncs == 1
+    assert s.loop.steps == 3 and s.loop.late_steps == 1  # the resynced step is on time
+    assert s.loop.max_lag_s < RESYNC_S
+    assert time.perf_counter() - s.t0 < 0.5  # re-anchored at the turn
+    sched.turn()  # the next step of the new schedule is not due yet
+    assert s.loop.steps == 3
+    assert other.loop.resyncs == 0
+    assert sched.stats.steps == s.loop.steps + other.loop.steps
+
+
+def test_a_session_held_by_a_lock_is_skipped_and_the_others_keep_stepping():
+    sched = Scheduler()
+    held, other = new_session(name="held"), new_session(name="other")
+    sched.add(held)
+    sched.add(other)
+    sched.turn()
+    got, release = threading.Event(), threading.Event()
+
+    def hold():  # a handler applying a change, in another thread
+        with held.lock:
+            got.set()
+            release.wait(10)
+
+    thread = threading.Thread(target=hold)
+    thread.start()
+    assert got.wait(5)
+    worst = 0.0
+    try:
+        end = time.perf_counter() + 0.4
+        while time.perf_counter() < end:
+            w0 = time.perf_counter()
+            delay = sched.turn()
+            worst = max(worst, time.perf_counter() - w0)
+            time.sleep(min(delay, T))
+    finally:
+        release.set()
+        thread.join(5)
+    assert held.loop.steps == 1  # skipped, not waited for
+    assert other.loop.steps >= 15, other.loop  # ~40 in 0.4 s
+    assert worst < 0.1, worst  # no turn waited for the held lock
+    sched.turn()
+    assert held.loop.steps == 2  # once free it goes on
+
+
+def test_paused_and_idle_paused_sessions_are_not_stepped_and_resume_without_a_resync():
+    sched = Scheduler()
+    paused, idle, live = (new_session(name=n) for n in ("paused", "idle", "live"))
+    for s in (paused, idle, live):
+        sched.add(s)
+    sched.turn()
+    paused.set_paused(True)
+    idle.idle_paused = True
+    end = time.perf_counter() + 0.15
+    while time.perf_counter() < end:
+        time.sleep(min(sched.turn(), T))
+    assert paused.loop.steps == 1 and idle.loop.steps == 1
+    assert paused.primary.sim.steps == 1 and idle.primary.sim.steps == 1
+    assert live.loop.steps >= 5
+    # paused for long (its old schedule far behind): resuming starts a new schedule
+    paused.t0 = idle.t0 = time.perf_counter() - 100.0
+    paused.set_paused(False)
+    idle.touch()
+    assert paused.live and idle.live
+    sched.turn()
+    for s in (paused, idle):
+        assert s.loop.steps == 2 and s.loop.resyncs == 0 and s.loop.late_steps == 0, s.loop
+    assert sched.stats.resyncs == 0
+
+
+def test_a_fast_session_runs_ahead_of_real_time_and_a_realtime_one_does_not():
+    sched = Scheduler()
+    fast, slow = new_session(name="fast"), new_session(name="slow")
+    fast.set_speed("fast")
+    sched.add(fast)
+    sched.add(slow)
+    end = time.perf_counter() + 0.3
+    while time.perf_counter() < end:
+        time.sleep(min(sched.turn(), T))
+    assert slow.primary.sim.t <= 0.3 + 2 * T
+    assert fast.primary.sim.t > 2 * slow.primary.sim.t, (fast.primary.sim.t, slow.primary.sim.t)
+
+
+# --------------------------------------------------------------------------- race
+def test_a_race_has_three_lanes_in_lockstep_on_one_target_and_counts_one_step():
+    race = new_session("race", name="race")
+    assert tuple(race.lanes) == CONTROLLER_NAMES
+    assert {lane.sim.config.controller for lane in race.lanes.values()} == set(CONTROLLER_NAMES)
+    race.step_now(30)
+    race.set_target(MOVE)
+    race.step_now(20)
+    for lane in race.lanes.values():
+        assert lane.sim.steps == 50 and lane.sim.t == pytest.approx(0.5)
+        assert np.allclose(lane.sim.target, MOVE)
+        assert lane.sim.target_changes[-1] == (pytest.approx(0.3), 30)
+    _, seq, items = race.stream_since(0)
+    assert seq == 50 and [it[0] for it in items] == list(range(1, 51))
+    assert all(set(it[2]) == set(CONTROLLER_NAMES) for it in items)
+    snap = race.snapshot()
+    assert snap["mode"] == "race" and set(snap["lanes"]) == set(CONTROLLER_NAMES)
+    assert snap["controller"] == CONTROLLER_NAMES[0]  # the primary lane's fields
+    # the three arms differ (three controllers), the target is one
+    qs = [tuple(np.round(lane["q"], 9)) for lane in snap["lanes"].values()]
+    assert len(set(qs)) == 3
+    sched = Scheduler()
+    sched.add(race)
+    sched.turn()
+    assert race.loop.steps == 1 and sched.stats.steps == 1  # a race step counts once
+    assert all(lane.sim.steps == 51 for lane in race.lanes.values())
+
+
+def test_leaving_the_race_keeps_the_joints_and_target():
+    race = new_session("race", name="race")
+    race.set_target(MOVE)
+    race.step_now(40)
+    q = race.primary.sim.plant.q.copy()
+    epoch = race.epoch
+    race.set_controller("nmpc")  # a controller named in a race: the race ends for it
+    assert race.mode == "nmpc" and list(race.lanes) == ["nmpc"]
+    assert np.allclose(race.primary.sim.plant.q, q) and np.allclose(race.primary.sim.target, MOVE)
+    assert race.epoch == epoch + 1  # viewers clear their plots
+    race.set_mode("race")
+    assert tuple(race.lanes) == CONTROLLER_NAMES
+
+
+def test_the_live_table_equals_table3_of_the_full_run_records():
+    """The race's Table 3 is computed from copies of the current move taken under the lock,
+    metrics outside it: it must equal Table 3 of the lanes' full run records."""
+    race = new_session("race", name="table")
+    race.step_now(80)
+    race.set_target([0.35, -0.1, 0.45, 3.0, 0.2, -2.8])
+    race.step_now(150)
+    live = race.table()
+    reference = clean_json(
+        table3_rows({n: make_run_record(lane.sim) for n, lane in race.lanes.items()})
+    )
+    assert live is not None and len(live) == len(reference) >= 10
+    assert json.dumps(live, sort_keys=True) == json.dumps(reference, sort_keys=True)
+    assert new_session(name="single").table() is None  # no current move yet
+
+
+# --------------------------------------------------------------------------- rejected changes
+BAD_SAMPLE_TIME = SimulationConfig(mpc=MPCConfig(sample_time_s=0.02))
+OUT_OF_RANGE_START = np.radians([0, 200, 0, 0, 0, 0])
+
+BAD_CHANGES = [
+    ("set_mode", ("pid",), {}, "mode"),
+    ("set_controller", ("pid",), {}, "controller"),
+    ("set_speed", ("warp",), {}, "speed"),
+    ("load_preset", ("fancy",), {}, "name"),
+    ("configure", (BAD_SAMPLE_TIME,), {}, "sample_time_s"),
+    ("reset", (), {"start_q": OUT_OF_RANGE_START}, "start"),
+    ("reset", (), {"target": [float("nan")] * 6}, "target"),
+    # a valid new configuration travelling with a bad start is not applied either
+    (
+        "reset",
+        (),
+        {"start_q": OUT_OF_RANGE_START, "config": SimulationConfig(mpc=MPCConfig(ecr=7.0))},
+        "start",
+    ),
+    ("set_target", ([0.4, 0.0, float("inf"), 0, 0, 0],), {}, "target"),
+]
+
+
+@pytest.mark.parametrize("mode", ["ampc", "race"])
+@pytest.mark.parametrize(
+    "method, args, kwargs, field", BAD_CHANGES, ids=[f"{c[0]}-{c[3]}" for c in BAD_CHANGES]
+)
+def test_a_rejected_change_raises_config_error_naming_the_field_and_changes_nothing(
+    mode, method, args, kwargs, field
+):
+    s = new_session(mode, name="bad")
+    s.set_target(MOVE)
+    s.step_now(5)
+    before = fingerprint(s)
+    with pytest.raises(ValueError) as err:
+        getattr(s, method)(*args, **kwargs)
+    assert fingerprint(s) == before
+    s.step_now(1)  # and it still runs
+    assert s.primary.sim.steps == 6
+    # typed, so that the API maps it onto its field without parsing the text
+    assert isinstance(err.value, ConfigError), (type(err.value).__name__, str(err.value))
+    assert err.value.field == field, (err.value.field, str(err.value))
+
+
+def test_a_rejected_configuration_at_the_edge_changes_nothing():
+    s = new_session(name="edge")
+    before = s.config
+    with pytest.raises(ApiError) as err:
+        merged_config(
+            before,
+            ConfigIn.model_validate(
+                {"controller": "nmpc", "mpc": {"prediction_horizon": 2, "control_horizon": 3}}
+            ),
+            s.primary.sim.robot,
+        )
+    assert err.value.status == 422 and err.value.field == "mpc.control_horizon"
+    assert s.config is before
+
+
+def test_valid_changes_apply_to_every_lane_and_bump_the_versions():
+    race = new_session("race", name="ok")
+    version, epoch = race.config_version, race.epoch
+    race.configure(replace(race.config, mpc=race.config.mpc.replace(ecr=42.0)))
+    assert race.config_version == version + 1
+    assert [lane.sim.config.mpc.ecr for lane in race.lanes.values()] == [42.0] * 3
+    assert [lane.sim.config.controller for lane in race.lanes.values()] == list(CONTROLLER_NAMES)
+    race.step_now(10)
+    race.reset()
+    assert race.epoch == epoch + 1 and race.loop.steps == 0
+    assert all(lane.sim.t == 0.0 for lane in race.lanes.values())
+    single = new_session(name="switch")
+    single.set_controller("lmpc")
+    assert single.mode == "lmpc" and list(single.lanes) == ["lmpc"]
+    assert single.config.controller == "lmpc"
+
+
+# --------------------------------------------------------------------------- seats, lookup, reap
+@pytest.fixture(scope="module")
+def model():
+    return default_model()
+
+
+def test_seats_capped_per_server_and_per_client_the_teacher_exempt(model):
+    mgr = SessionManager(max_sessions=3, max_per_client=2, model=model)
+    shared = mgr.default_session()
+    assert mgr.seats_used() == 0  # the shared arm takes no seat
+    a1 = mgr.create(owner="10.0.0.1")
+    mgr.create(owner="10.0.0.1")
+    with pytest.raises(SeatsFull) as err:
+        mgr.create(owner="10.0.0.1")
+    assert err.value.per_client and "2 sessions" in str(err.value)
+    # the teacher is not held to the per-client cap
+    teacher = mgr.create(owner="10.0.0.1", exempt=True)
+    assert mgr.seats_used() == 3
+    with pytest.raises(SeatsFull) as err:
+        mgr.create(owner="10.0.0.2")  # a new client, but the server is full
+    assert not err.value.per_client and "3 of 3" in str(err.value)
+    with pytest.raises(SeatsFull):
+        mgr.create(owner="10.0.0.2", exempt=True)  # the server's cap holds for everyone
+    # refused sessions are nowhere: not in the manager, not in the scheduler
+    assert len(mgr.sessions()) == 4 and len(mgr.scheduler.sessions()) == 4
+    state = mgr.server_state()
+    assert state["seats_used"] == 3 and state["seats_allowed"] == 3
+    assert state["seats_per_client"] == 2
+    mgr.remove(a1.id)
+    assert mgr.seats_used() == 2 and a1 not in mgr.scheduler.sessions()
+    assert mgr.create(owner="10.0.0.2").owner == "10.0.0.2"
+    mgr.remove(shared.id)  # the shared arm cannot be removed
+    assert mgr.default is shared and mgr.get(shared.id) is shared
+    assert teacher.owner == "10.0.0.1"
+
+
+def test_lookup_by_id_leads_and_by_follow_token_follows(model):
+    mgr = SessionManager(max_sessions=2, model=model)
+    s = mgr.create(owner="a")
+    assert mgr.lookup(s.id) == (s, "leader")
+    assert mgr.lookup(s.follow_token) == (s, "follower")
+    assert s.follow_token != s.id
+    for key in ("nope", "", s.id[:-1]):
+        with pytest.raises(KeyError):
+            mgr.lookup(key)
+    mgr.remove(s.id)
+    with pytest.raises(KeyError):
+        mgr.lookup(s.follow_token)  # the follow token goes with its session
+
+
+def test_idle_sessions_are_paused_then_reaped_and_a_request_wakes_them(model):
+    mgr = SessionManager(max_sessions=3, idle_pause_s=10.0, idle_reap_s=30.0, model=model)
+    shared = mgr.default_session()
+    a, b = mgr.create(owner="a"), mgr.create(owner="b")
+    now = time.monotonic()
+    a.last_seen = now - 15.0  # idle past the pause
+    b.last_seen = now - 1.0
+    shared.last_seen = now - 1000.0
+    mgr.reap()
+    assert a.idle_paused and not a.live and not b.idle_paused
+    mgr.lookup(a.id)  # a request wakes it
+    assert not a.idle_paused and a.resync
+    a.last_seen = now - 31.0
+    mgr.reap()
+    assert mgr.get(a.id) is None and a not in mgr.scheduler.sessions() and mgr.reaped == 1
+    with pytest.raises(KeyError):
+        mgr.lookup(a.follow_token)
+    assert mgr.get(b.id) is b
+    assert mgr.get(shared.id) is shared  # the shared arm is never reaped
+
+
+# --------------------------------------------------------------------------- bounded memory
+def test_the_recorder_stays_bounded_and_the_moves_metrics_equal_an_untrimmed_twins(monkeypatch):
+    monkeypatch.setattr(sessions_module, "TRIM_EVERY", 100)
+    monkeypatch.setattr(sessions_module, "RECORD_MAX_S", 5.0)
+    monkeypatch.setattr(sessions_module, "RECORD_BEFORE_MOVE_S", 1.0)
+    # a generous solve time limit: no fallback can come from a slow moment of the machine,
+    # so the session and its twin compute the same trajectory
+    cfg = SimulationConfig(mpc=MPCConfig(solve_time_limit_s=0.1))
+    s = new_session(config=cfg, name="long")
+    lane = s.primary
+    twin = Simulation(s.config, robot=Robot(s.model))  # never trimmed
+
+    def both(n: int) -> None:
+        for _ in range(n):
+            s.step()
+            twin.step()
+
+    both(300)
+    s.set_target(MOVE)
+    twin.set_target(MOVE)
+    both(450)  # 7.5 s, trimmed every 1 s: what is older than 1 s before the move goes
+    rec = lane.sim.recorder
+    assert rec.t[0] == pytest.approx(2.0) and len(rec) == 550
+    t, i = lane.sim.target_changes[-1]
+    assert t == pytest.approx(3.0)
+    # the index of the set-point change still points at the first sample of the move
+    assert rec.t[i] == pytest.approx(3.0) and np.allclose(rec.target[i], MOVE)
+    assert not np.allclose(rec.target[i - 1], MOVE)
+    first = round(rec.t[0] / T)
+    assert np.array_equal(np.array(rec.y), np.array(twin.recorder.y[first:]))
+    # the metrics of the current move: the session's record (trimmed recorder), its live
+    # metrics (the move buffer) and the untrimmed twin's record agree
+    reference = clean_json(make_run_record(twin)["metrics"])
+    recorded = clean_json(s.record()["metrics"])
+    s.update_metrics(force=True)
+    live = lane.metrics
+    assert reference["move_start_s"] == pytest.approx(3.0)
+    for name in ("move_start_s", "channels", "orientation", "failed_solves", "fallbacks"):
+        assert recorded[name] == reference[name], name
+        assert live[name] == reference[name], name
+    assert live["samples"] == 450 and recorded["solve_time"]["steps"] == 450
+    assert live["solve_time"] == recorded["solve_time"]  # the same samples' solve times
+    # a move longer than RECORD_MAX_S: the recorder keeps its last RECORD_MAX_S (+ one trim
+    # period), the move's metrics still cover all of it
+    both(1500)
+    assert len(rec) <= 500 + 100
+    assert lane.sim.target_changes[0] == (pytest.approx(rec.t[0]), 0)
+    s.update_metrics(force=True)
+    reference = clean_json(make_run_record(twin)["metrics"])
+    assert lane.metrics["samples"] == 1950
+    for name in ("move_start_s", "channels", "orientation"):
+        assert lane.metrics[name] == reference[name], name
+    assert len(s._stream) <= sessions_module.STREAM_KEEP
+
+
+def test_the_move_buffer_is_bounded_and_keeps_the_latest_samples():
+    sim = Simulation(SimulationConfig(plant="ideal"))
+    buf = MoveBuffer(capacity=4, max_len=16)
+    samples = [sim.step() for _ in range(50)]
+    for sample in samples:
+        buf.add(sample)
+        assert buf.n <= 16 and len(buf.t) <= 16
+    data = buf.copy()
+    assert data["t"][-1] == pytest.approx(samples[-1].t)
+    assert np.all(np.diff(data["t"]) > 0)  # in order, no gaps
+    assert np.allclose(np.diff(data["t"]), T)
+
+
+def test_records_are_built_off_the_sessions_lock(monkeypatch):
+    race = new_session("race", name="rec")
+    race.step_now(30)
+    calls = []
+    build = sessions_module.make_run_record
+
+    def spy(view, *args, **kw):
+        free = []
+        probe = threading.Thread(
+            target=lambda: free.append(race.lock.acquire(blocking=False) and race.lock.release())
+        )
+        probe.start()
+        probe.join(5)
+        calls.append((type(view), free == [None]))
+        return build(view, *args, **kw)
+
+    monkeypatch.setattr(sessions_module, "make_run_record", spy)
+    records = race.records()
+    assert set(records) == set(CONTROLLER_NAMES)
+    assert calls == [(RecordView, True)] * 3  # a detached view, the lock free meanwhile
+    record = race.record("nmpc")
+    assert record["controller"] == "nmpc" and len(record["t"]) == 30
+    with pytest.raises(ValueError):
+        race.record("pid")
+
+
+# --------------------------------------------------------------------------- reading
+def test_snapshot_is_json_safe_si():
+    s = new_session(name="snap")
+    s.step_now(5)
+    snap = s.snapshot()
+    json.dumps(snap, allow_nan=False)
+    assert snap["t"] == pytest.approx(0.05) and len(snap["q"]) == 6 and len(snap["y"]) == 6
+    assert isinstance(snap["q"][0], float) and snap["last_step"]["ok"] in (True, False)
+    assert snap["target"][3] == pytest.approx(math.pi)  # rad
+    assert snap["loop"]["steps"] == 0  # stepped by hand, not by the scheduler
+
+
+def test_stream_gives_each_sample_once():
+    s = new_session(name="stream")
+    s.step_now(10)
+    epoch, seq, items = s.stream_since(0)
+    assert [it[0] for it in items] == list(range(1, 11))
+    s.step_now(3)
+    _, seq2, items2 = s.stream_since(seq)
+    assert [it[0] for it in items2] == [11, 12, 13] and seq2 == 13
+    assert s.stream_since(seq2)[2] == []
+    s.reset()
+    assert s.stream_since(seq2)[0] == epoch + 1
+
+
+def test_clean_json_drops_non_finite_numbers():
+    out = clean_json({"a": float("nan"), "b": np.array([1.0, np.inf]), "c": (np.int64(3),)})
+    assert out == {"a": None, "b": [1.0, None], "c": [3]}
+    json.dumps(out, allow_nan=False)
+
+
+def test_loopback_detection():
+    assert is_loopback("127.0.0.1") and is_loopback("::1") and is_loopback("localhost")
+    assert not is_loopback("0.0.0.0") and not is_loopback("192.168.1.5")
