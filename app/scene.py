@@ -628,8 +628,11 @@ class SceneServer:
             if event.phase == "start":
                 view.drags += 1
             view.last_drag_s = time.monotonic()
-            if event.phase == "start":
-                return  # the pose it was grabbed at: no new set-point
+            if event.phase != "end":
+                # one set-point per gesture, at its release: the arm keeps the old target
+                # while the gizmo is dragged, so the move (and its metrics: step, rise,
+                # overshoot) starts at the drag's end, from rest, on the axes that changed
+                return
             handle = event.target
             wxyz = np.asarray(handle.wxyz, float)
             norm = float(np.linalg.norm(wxyz))

@@ -108,8 +108,16 @@ class FakeViserClient:
                 if (kind is None or m["type"] == kind) and (name is None or m.get("name") == name)
             ]
 
-    def drag(self, position, rpy, owner: str) -> None:
-        """What the browser sends while the gizmo is dragged (one update)."""
+    def drag(self, position, rpy, owner: str, release: bool = True) -> None:
+        """What the browser sends for a drag of the gizmo to a pose: grab, one update, and
+        (``release``) let go."""
+        self.send(vm.TransformControlsDragStartMessage(name=TARGET_NODE, owner=owner))
+        self.move(position, rpy, owner)
+        if release:
+            self.release(owner)
+
+    def move(self, position, rpy, owner: str) -> None:
+        """One pose update while the gizmo is held."""
         self.send(
             vm.TransformControlsUpdateMessage(
                 name=TARGET_NODE,
@@ -118,6 +126,9 @@ class FakeViserClient:
                 owner=owner,
             )
         )
+
+    def release(self, owner: str) -> None:
+        self.send(vm.TransformControlsDragEndMessage(name=TARGET_NODE, owner=owner))
 
     def close(self) -> None:
         self.ws.close()
@@ -372,7 +383,7 @@ def test_a_drag_moves_only_its_own_session(scene, manager, connect_client):
     owner = wait_for(lambda: ca.received("TransformControlsMessage", TARGET_NODE))[0]["owner"]
     assert owner == str(ida)
     goal = np.array([0.32, -0.12, 0.42, np.pi - 0.2, 0.1, -0.3])
-    for s in np.linspace(0.2, 1.0, 5):  # a drag: several updates, each a set-point
+    for s in np.linspace(0.2, 1.0, 5):  # five drags, each a set-point at its release
         ca.drag(goal[:3] * s + (1 - s) * a.scene_state()["target"][:3], goal[3:], owner)
     ca.drag(goal[:3], goal[3:], owner)
     wait_for(lambda: np.allclose(a.scene_state()["target"], goal, atol=1e-6), what="A's target")
@@ -383,6 +394,26 @@ def test_a_drag_moves_only_its_own_session(scene, manager, connect_client):
     time.sleep(0.2)
     np.testing.assert_array_equal(b.scene_state()["target"], tb)
     np.testing.assert_allclose(a.scene_state()["target"], goal, atol=1e-6)
+
+
+def test_a_gesture_sets_one_target_at_its_release(scene, manager, connect_client):
+    """While the gizmo is held the arm keeps its target; the release sets the last pose:
+    the move (and its metrics) starts at the drag's end, on the axes that changed."""
+    a = manager.create(owner="gesture")
+    ca, ida = connect_client(a.id)
+    before = a.scene_state()["target"].copy()
+    owner = wait_for(lambda: ca.received("TransformControlsMessage", TARGET_NODE))[0]["owner"]
+    ca.drag([0.30, 0.05, 0.40], before[3:], owner, release=False)
+    for y in (0.08, 0.12, 0.16):
+        ca.move([0.30, y, 0.40], before[3:], owner)
+    time.sleep(0.3)
+    np.testing.assert_array_equal(a.scene_state()["target"], before)  # held: nothing yet
+    changes = len(a.primary.sim.target_changes)
+    ca.release(owner)
+    goal = np.array([0.30, 0.16, 0.40, *before[3:]])
+    wait_for(lambda: np.allclose(a.scene_state()["target"], goal, atol=1e-6), what="the release")
+    assert len(a.primary.sim.target_changes) == changes + 1  # one move for the gesture
+    assert scene.bindings()[ida]["set_points"] == 1
 
 
 def test_a_drag_outside_the_soft_bounds_is_refused_and_snaps_back(scene, manager, connect_client):
