@@ -837,7 +837,8 @@ def report_body(session: Session, records: dict, format: str, source: str) -> tu
     name = f"mpclab-{safe}-{source}-{stamp}"
     title = f"MPC Lab {'comparison' if source == 'compare' or len(records) > 1 else 'run'}: {label}"
     if format == "html":
-        return html_report(records, title=title), "text/html", name
+        who = session.label or f"session {session.id[:6]}"
+        return html_report(records, title=title, who=who), "text/html", name
     if format == "json":
         body = to_json(records if len(records) > 1 else next(iter(records.values())))
         return body, "application/json", name

@@ -237,17 +237,118 @@ def table3_text(records: dict[str, dict]) -> str:
 
 
 # ----------------------------------------------------------------------------- HTML
-def html_report(records: dict[str, dict], title: str = "MPC Lab report") -> str:
+COLORS = {"lmpc": "#d62728", "ampc": "#1f77b4", "nmpc": "#2ca02c"}  # the page's too
+DEADLINE_S = 0.01  # the controller's sample time: the deadline of one step
+
+
+def _deg_near(angles, reference):
+    """Angles [rad] in degrees, each taken within 180 deg of ``reference`` (no wrap spikes
+    at +-180 deg: a tool pointing down sits on the wrap)."""
+    a = np.asarray(angles, float)
+    return np.degrees(reference + (np.mod(a - reference + np.pi, 2 * np.pi) - np.pi))
+
+
+def _mv_max(mpc: dict):
+    """The joint speed limits of a config [rad/s]: its own, or the URDF's (None)."""
+    if mpc.get("mv_max") is not None:
+        return mpc["mv_max"]
+    from mpclab.core.robot import default_model
+
+    return default_model().limits.velocity.tolist()
+
+
+def settings_rows(config: dict) -> list[tuple[str, str, str]]:
+    """(setting, value, unit) of a run record's ``config`` in the page's units: degrees
+    where the page uses them, per-joint values listed joint 1..6."""
+    mpc = config.get("mpc", {})
+    pid = config.get("pid", {})
+
+    def vec(values, scale=1.0, nd=3):
+        if values is None:
+            return "the URDF's"
+        return ", ".join(f"{v * scale:.{nd}g}" for v in values)
+
+    per_interval = mpc.get("rate_bound_reading") == "per_interval"
+    rows = [
+        ("controller", str(config.get("controller")), ""),
+        ("plant", str(config.get("plant")), ""),
+        ("sample time", f"{mpc.get('sample_time_s', 0.01):g}", "s"),
+        ("prediction horizon p", str(mpc.get("prediction_horizon")), "samples"),
+        ("control horizon m", str(mpc.get("control_horizon")), "samples"),
+        ("output weights x, y, z, roll, pitch, yaw", vec(mpc.get("output_weights")), ""),
+        ("MV weights, joints 1-6", vec(mpc.get("mv_weights")), ""),
+        ("MV-rate weights, joints 1-6", vec(mpc.get("mv_rate_weights")), ""),
+        ("ECR (slack weight)", f"{mpc.get('ecr', 0):g}", ""),
+        ("joint speed limits", vec(_mv_max(mpc), 180 / math.pi, 4), "deg/s"),
+        (
+            "MV-rate limits",
+            vec(mpc.get("mv_rate_max"), 180 / math.pi, 4),
+            "deg/s per control interval" if per_interval else "deg/s^2",
+        ),
+        ("soft position bounds, min", vec((mpc.get("output_min") or [])[:3]), "m"),
+        ("soft position bounds, max", vec((mpc.get("output_max") or [])[:3]), "m"),
+        ("orientation error", str(mpc.get("orientation_error")), ""),
+        ("QP solver", str(mpc.get("qp_solver")), ""),
+        ("NMPC method", str(mpc.get("nmpc_method")), ""),
+        ("PID kp, joints 1-6", vec(pid.get("kp")), "N m s/rad"),
+        ("PID ki, joints 1-6", vec(pid.get("ki")), "N m/rad"),
+        ("PID kd, joints 1-6", vec(pid.get("kd")), "N m s^2/rad"),
+    ]
+    start = config.get("start_q")
+    if start is not None:
+        rows.insert(2, ("start joints q1-q6", vec(start, 180 / math.pi, 4), "deg"))
+    return rows
+
+
+def _pose_text(pose) -> str:
+    p = list(pose)
+    return (
+        f"x {p[0]:.3f}, y {p[1]:.3f}, z {p[2]:.3f} m; roll {math.degrees(p[3]):.1f}, "
+        f"pitch {math.degrees(p[4]):.1f}, yaw {math.degrees(p[5]):.1f} deg"
+    )
+
+
+def table3_html(records: dict[str, dict]) -> str:
+    """Table 3 as an HTML table: ours beside the paper's, per controller (the page's)."""
+    import html
+
+    names = list(records)
+    head = "".join(f"<th>{html.escape(n.upper())} (ours)</th><th>paper</th>" for n in names)
+    body = []
+    for row in table3_rows(records):
+        cells = "".join(
+            f"<td>{_fmt(row.get(n), 4)}</td><td>{_fmt(row.get('paper_' + n), 4)}</td>"
+            for n in names
+        )
+        body.append(f"<tr><th>{html.escape(row['parameter'])}</th>{cells}</tr>")
+    return f"<table class='table3'><tr><th>Parameter</th>{head}</tr>{''.join(body)}</table>"
+
+
+def html_report(
+    records: dict[str, dict],
+    title: str = "MPC Lab report",
+    who: str | None = None,
+    when: str | None = None,
+) -> str:
     """A self-contained HTML report (Plotly.js inlined: opens offline) of one or more runs
-    (name -> run record): configuration, metrics, Table 3, interactive plots, solve-time
-    histogram."""
+    (name -> run record), in the page's units: who and when, the move (start joints in
+    deg, every target in m and deg with its time), the settings as a table (the raw
+    configuration folded), the metrics (RMSE in mm and deg), Table 3 beside the paper's as
+    an HTML table, and interactive plots (pose, joint speeds, cost terms, controller time
+    against the 10 ms deadline). The page, ``mpclab run --html`` and the teacher's zip all
+    write it."""
+    import datetime as dt
     import html
 
     import plotly.graph_objects as go
     from plotly.subplots import make_subplots
 
-    colors = {"lmpc": "#d62728", "ampc": "#1f77b4", "nmpc": "#2ca02c"}
-    figs = []
+    esc = html.escape
+    when = when or dt.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M:%S %Z")
+    first = next(iter(records.values()))
+    tg = np.asarray(first["target"], float)
+    figs: list[tuple[go.Figure, str]] = []
+
     pose = make_subplots(
         rows=2,
         cols=3,
@@ -255,147 +356,190 @@ def html_report(records: dict[str, dict], title: str = "MPC Lab report") -> str:
     )
     for name, rec in records.items():
         t = rec["t"]
-        y = np.asarray(rec["y"], float)
+        y = np.asarray(rec["y"], float).reshape(-1, 6)
         for j in range(6):
-            vals = y[:, j] if j < 3 else np.degrees(y[:, j])
+            vals = y[:, j] if j < 3 else _deg_near(y[:, j], tg[j])
             pose.add_trace(
                 go.Scatter(
                     x=t,
                     y=vals,
-                    name=name,
+                    name=name.upper(),
                     legendgroup=name,
                     showlegend=j == 0,
-                    line={"color": colors.get(name)},
+                    line={"color": COLORS.get(name)},
                 ),
                 row=j // 3 + 1,
                 col=j % 3 + 1,
             )
-    first = next(iter(records.values()))
-    tg = first["target"]
     for j in range(6):
         val = tg[j] if j < 3 else math.degrees(tg[j])
         pose.add_hline(y=val, line_dash="dash", line_color="grey", row=j // 3 + 1, col=j % 3 + 1)
-    pose.update_layout(title="tool0 pose against the target (dashed)", height=600)
-    figs.append(pose)
+    pose.update_xaxes(title_text="t [s]")
+    pose.update_layout(title="tool0 pose against the target (dashed)", height=620)
+    figs.append((pose, ""))
 
     speeds = make_subplots(
         rows=2, cols=3, subplot_titles=[f"joint {i} speed [deg/s]" for i in range(1, 7)]
     )
     for name, rec in records.items():
-        u = np.degrees(np.asarray(rec["u"], float))
+        u = np.degrees(np.asarray(rec["u"], float).reshape(-1, 6))
         for j in range(6):
             speeds.add_trace(
                 go.Scatter(
                     x=rec["t"],
                     y=u[:, j],
-                    name=name,
+                    name=name.upper(),
                     legendgroup=name,
                     showlegend=j == 0,
-                    line={"color": colors.get(name)},
+                    line={"color": COLORS.get(name)},
                 ),
                 row=j // 3 + 1,
                 col=j % 3 + 1,
             )
-    speeds.update_layout(title="MPC joint-speed commands", height=500)
-    figs.append(speeds)
+    speeds.update_xaxes(title_text="t [s]")
+    speeds.update_layout(title="MPC joint-speed commands", height=520)
+    figs.append((speeds, ""))
 
-    cost = make_subplots(rows=1, cols=4, subplot_titles=list(COST_TERMS))
-    for name, rec in records.items():
-        for k, term in enumerate(COST_TERMS):
-            cost.add_trace(
-                go.Scatter(
-                    x=rec["t"],
-                    y=rec["cost"][term],
-                    name=name,
-                    legendgroup=name,
-                    showlegend=k == 0,
-                    line={"color": colors.get(name)},
-                ),
-                row=1,
-                col=k + 1,
-            )
-    cost.update_yaxes(type="log")
-    cost.update_layout(title="Cost terms (eq. 10)", height=350)
-    figs.append(cost)
+    terms = [
+        k for k in COST_TERMS if any(np.any(np.asarray(r["cost"][k]) > 0) for r in records.values())
+    ]
+    empty = [k for k in COST_TERMS if k not in terms]
+    note = ""
+    if "J_eps" in empty:
+        note = (
+            "J_eps (the slack of the soft output bounds) is zero throughout: no soft bound "
+            "was ever active, so it is not plotted."
+        )
+    other = [k for k in empty if k != "J_eps"]
+    if other:
+        note += f" {', '.join(other)} zero throughout: not plotted."
+    if terms:
+        cost = make_subplots(rows=1, cols=len(terms), subplot_titles=terms)
+        for name, rec in records.items():
+            for k, term in enumerate(terms):
+                values = np.asarray(rec["cost"][term], float)
+                cost.add_trace(
+                    go.Scatter(
+                        x=rec["t"],
+                        y=np.where(values > 0, values, np.nan),  # log axis: zeros are gaps
+                        name=name.upper(),
+                        legendgroup=name,
+                        showlegend=k == 0,
+                        line={"color": COLORS.get(name)},
+                    ),
+                    row=1,
+                    col=k + 1,
+                )
+        cost.update_yaxes(type="log", exponentformat="power")
+        cost.update_xaxes(title_text="t [s]")
+        cost.update_layout(title="Cost terms of the applied plan (eqs. 10-15) [-]", height=360)
+        figs.append((cost, note.strip()))
 
     hist = go.Figure()
     for name, rec in records.items():
         hist.add_trace(
             go.Histogram(
-                x=np.asarray(rec["solve_time_s"], float) * 1e6,
-                name=name,
+                x=np.asarray(rec["solve_time_s"], float) * 1e3,
+                name=name.upper(),
                 opacity=0.6,
-                marker_color=colors.get(name),
+                marker_color=COLORS.get(name),
             )
         )
+    hist.add_vline(x=DEADLINE_S * 1e3, line_dash="dash", line_color="red")
     hist.update_layout(
         barmode="overlay",
-        title="Controller time per step [us]",
-        xaxis_title="us",
+        title="Controller time per step [ms] (dashed: the 10 ms deadline)",
+        xaxis_title="ms",
         yaxis_title="steps",
-        height=350,
+        height=360,
     )
-    figs.append(hist)
-
-    parts = []
-    for i, fig in enumerate(figs):
-        parts.append(fig.to_html(full_html=False, include_plotlyjs=(i == 0)))
+    figs.append((hist, ""))
 
     def metrics_table(rec):
         rows = []
         for ch, m in rec["metrics"]["channels"].items():
-            unit = "m" if ch in ("x", "y", "z") else "rad"
-            fe = m.get("final_error_mm", m.get("final_error_deg"))
-            fe_unit = "mm" if ch in ("x", "y", "z") else "deg"
+            if ch in ("x", "y", "z"):
+                rmse = m.get("rmse_m")
+                rmse_text = "n/a" if rmse is None else f"{rmse * 1000:.2f} mm"
+                fe = f"{_fmt(m.get('final_error_mm'), 3)} mm"
+            else:
+                rmse = m.get("rmse_rad")
+                rmse_text = "n/a" if rmse is None else f"{math.degrees(rmse):.3f} deg"
+                fe = f"{_fmt(m.get('final_error_deg'), 3)} deg"
             rows.append(
-                f"<tr><td>{ch}</td><td>{_fmt(m['rise_time_s'])}</td>"
+                f"<tr><th>{ch}</th><td>{_fmt(m['rise_time_s'])}</td>"
                 f"<td>{_fmt(m['overshoot_pct'])}</td><td>{_fmt(m['accuracy_pct'])}</td>"
-                f"<td>{_fmt(m.get('rmse_m', m.get('rmse_rad')), 4)} {unit}</td>"
-                f"<td>{_fmt(m['settling_time_s'])}</td><td>{_fmt(fe, 3)} {fe_unit}</td></tr>"
+                f"<td>{rmse_text}</td><td>{_fmt(m['settling_time_s'])}</td><td>{fe}</td></tr>"
             )
         st = rec["metrics"]["solve_time"]
         return (
             "<table><tr><th>channel</th><th>rise time [s]</th><th>overshoot [%]</th>"
             "<th>accuracy [%]</th><th>RMSE</th><th>settling 2% [s]</th><th>final error</th></tr>"
             + "".join(rows)
-            + "</table>"
+            + "</table><p class='note'>A channel whose step is below 1 cm or 1 deg has no rise "
+            "time, overshoot or accuracy (n/a).</p>"
             + f"<p>Controller time per step: median {_fmt((st['median_s'] or 0) * 1e6, 1)} us, "
             f"p99 {_fmt((st['p99_s'] or 0) * 1e6, 1)} us, max {_fmt((st['max_s'] or 0) * 1e6, 1)}"
             f" us, total {_fmt(st['total_s'], 3)} s; deadline misses {st['deadline_misses']}; "
             f"fallbacks {rec['metrics'].get('fallbacks', 0)}.</p>"
         )
 
+    def move_section(rec):
+        cfg = rec["config"]
+        start = cfg.get("start_q")
+        items = []
+        if start is not None:
+            joints = ", ".join(f"{math.degrees(v):.1f}" for v in start)
+            items.append(f"<li>start joints q1-q6: {joints} deg</li>")
+        for change in rec.get("target_history") or []:
+            items.append(
+                f"<li>t = {change['t']:.2f} s: target {esc(_pose_text(change['target']))}</li>"
+            )
+        duration = rec.get("summary", {}).get("duration_s")
+        if duration is not None:
+            items.append(f"<li>{duration:.2f} s simulated</li>")
+        return "<ul>" + "".join(items) + "</ul>"
+
     sections = []
     for name, rec in records.items():
-        cfg = html.escape(json.dumps(rec["config"], indent=1))
+        settings = "".join(
+            f"<tr><th>{esc(k)}</th><td>{esc(v)}</td><td>{esc(u)}</td></tr>"
+            for k, v, u in settings_rows({**rec["config"], "controller": rec["controller"]})
+        )
+        raw = esc(json.dumps(rec["config"], indent=1))
         sections.append(
-            f"<h2>{html.escape(name.upper())} ({html.escape(rec['plant'])} plant)</h2>"
+            f"<h2>{esc(name.upper())} ({esc(rec['plant'])} plant)</h2>"
+            + "<h3>The move</h3>"
+            + move_section(rec)
+            + "<h3>Metrics of the last move</h3>"
             + metrics_table(rec)
-            + f"<details><summary>Configuration</summary><pre>{cfg}</pre></details>"
+            + "<h3>Settings</h3><table class='settings'>"
+            + settings
+            + "</table>"
+            + f"<details><summary>Raw configuration (JSON, SI units)</summary><pre>{raw}</pre>"
+            "</details>"
         )
-    t3 = ""
-    if len(records) > 1:
-        t3 = (
-            "<h2>Table 3: ours beside the paper's</h2><pre>"
-            + html.escape(table3_text(records))
-            + "</pre>"
-        )
+    t3 = "<h2>Table 3: ours beside the paper's</h2>" + table3_html(records)
+    parts = []
+    for i, (fig, caption) in enumerate(figs):
+        parts.append(fig.to_html(full_html=False, include_plotlyjs=(i == 0)))
+        if caption:
+            parts.append(f"<p class='note'>{esc(caption)}</p>")
     style = (
         "body{font-family:system-ui,sans-serif;margin:2em;max-width:1300px}"
         "table{border-collapse:collapse;margin:0.5em 0}td,th{border:1px solid #ccc;"
-        "padding:4px 8px;text-align:right}th{background:#f3f3f3}pre{background:#f7f7f7;"
-        "padding:0.5em;overflow:auto}"
+        "padding:4px 8px;text-align:right}th{background:#f3f3f3;text-align:left}"
+        "pre{background:#f7f7f7;padding:0.5em;overflow:auto}.note{color:#555}"
+        "table.settings td:nth-child(2){text-align:left}"
     )
+    controllers = ", ".join(n.upper() for n in records)
     return (
         "<!DOCTYPE html><html><head><meta charset='utf-8'>"
-        f"<title>{html.escape(title)}</title><style>{style}</style></head><body>"
-        f"<h1>{html.escape(title)}</h1>"
-        "<p>Units: positions m, angles deg in plots (rad in the data), joint speeds deg/s in "
-        "plots (rad/s in the data).</p>"
-        + t3
-        + "".join(sections)
-        + "".join(parts)
-        + "</body></html>"
+        f"<title>{esc(title)}</title><style>{style}</style></head><body>"
+        f"<h1>{esc(title)}</h1>"
+        f"<p class='who'><b>{esc(who or 'MPC Lab')}</b> · {esc(when)} · {esc(controllers)}</p>"
+        "<p>Units: positions m (errors mm), angles deg, joint speeds deg/s; the JSON data "
+        "keep SI (m, rad, rad/s).</p>" + t3 + "".join(sections) + "".join(parts) + "</body></html>"
     )
 
 
