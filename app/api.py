@@ -261,6 +261,7 @@ def core_error(exc: ValueError) -> ApiError:
 _CROSS_FIELD_ALLOWED = {
     "mpc.control_horizon": "an integer in [1, prediction_horizon]",
     "mpc.position_min_m": "each below the matching position_max_m",
+    "mpc.nmpc_method": "rti or sqp in the live lab (ipopt offline)",
 }
 
 

@@ -20,11 +20,12 @@ from pathlib import Path
 from fastapi import FastAPI
 from fastapi.responses import FileResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
+from mpclab.core.errors import ConfigError
 
 from . import static_dir
-from .api import make_router
+from .api import core_error, make_router
 from .compare import Comparison
-from .errors import ApiError, install_handlers
+from .errors import ApiError, api_error_handler, install_handlers
 from .http_guard import GuardedH11Protocol
 from .security import (
     MAX_WS_MESSAGE_BYTES,
@@ -193,6 +194,11 @@ def create_app(
     )
     app.state.ctx = ctx
     install_handlers(app)
+
+    async def config_error(request, exc: ConfigError):  # core refused a setting: 422
+        return await api_error_handler(request, core_error(exc))
+
+    app.add_exception_handler(ConfigError, config_error)
     app.include_router(make_router(ctx))
 
     @app.get("/", include_in_schema=False)

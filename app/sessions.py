@@ -35,6 +35,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 from mpclab.core.controllers import CONTROLLER_NAMES, MPCConfig, make_controller
+from mpclab.core.errors import ConfigError
 from mpclab.core.metrics import run_metrics
 from mpclab.core.plant import PIDGains
 from mpclab.core.report import COST_TERMS, make_run_record, table3_rows
@@ -61,9 +62,15 @@ METRICS_PERIOD_S = 0.25  # s between metric computations of a watched session (4
 TABLE_PERIOD_S = 1.0  # s between Table 3 computations of a race
 RUNS_KEEP = 6  # saved runs kept per session
 MAX_STORED_SAMPLES = 1_500_000  # samples of kept runs on the whole server (~160 MB)
+RT_EVERY = 25  # steps between two pace samples (0.25 s simulated)
+RT_WINDOW = 16  # pace samples kept: the real-time factor is over the last ~4 s of wall time
 LOOP_NICE = -10  # scheduling priority asked for the loop thread (Linux; needs privilege)
 FALLBACK_CODES = {None: 0, "shifted": 1, "decelerate": 2}
 FALLBACK_NAMES = {0: None, 1: "shifted", 2: "decelerate"}
+
+
+def ALLOW_SLOW_LIVE() -> bool:
+    return os.environ.get("MPCLAB_ALLOW_SLOW_LIVE") == "1"
 
 
 def _env_number(name: str, default: float) -> float:
@@ -245,7 +252,7 @@ class Session:
         model=None,
     ):
         if mode not in MODES:
-            raise ValueError(f"mode: one of {', '.join(MODES)}")
+            raise ConfigError("mode", f"one of {', '.join(MODES)}")
         self.id = session_id
         self.follow_token = follow_token
         self.label = label
@@ -269,6 +276,8 @@ class Session:
         self.idle_paused = False
         self.speed = "realtime"
         self.loop = LoopStats()
+        #: (wall s, simulated s, deadline misses) every RT_EVERY steps: the pace of the loop
+        self._pace: collections.deque = collections.deque(maxlen=RT_WINDOW)
         self.epoch = 0  # bumped on reset and mode change: viewers clear their plots
         self.config_version = 0  # bumped on every applied configuration change
         self.seq = 0  # sample counter of the stream
@@ -335,6 +344,10 @@ class Session:
             if wall > self.sample_time_s:
                 self.loop.deadline_misses += 1
             self.seq += 1
+            if self.seq % RT_EVERY == 0:
+                self._pace.append(
+                    (time.perf_counter(), self.primary.sim.t, self.loop.deadline_misses)
+                )
             first = next(iter(samples.values()))
             self._stream.append(
                 (
@@ -378,7 +391,7 @@ class Session:
         """Set the target pose (6,) [m, rad] of every lane (validated by the caller)."""
         pose = np.asarray(pose, float)
         if pose.shape != (6,) or not np.all(np.isfinite(pose)):
-            raise ValueError("target: expected 6 finite values")
+            raise ConfigError("target", "expected 6 finite values")
         with self.lock:
             if not from_lesson:
                 self.lesson = None
@@ -396,11 +409,26 @@ class Session:
             for name in names:
                 make_controller(name, self._build_robot, config.mpc)
 
+    def live_check(self, config: SimulationConfig) -> None:
+        """Refuse what would stall every session of the server: the one loop thread steps
+        them all, and a controller step holds it (IPOPT holds the GIL ~50 ms a step, five
+        sample periods). ``MPCLAB_ALLOW_SLOW_LIVE=1`` (a lab of one) lets it run behind real
+        time instead, which the session's ``realtime`` then says."""
+        nmpc = config.controller == "nmpc" or self.mode == "race"
+        if nmpc and config.mpc.nmpc_method == "ipopt" and not ALLOW_SLOW_LIVE():
+            raise ConfigError(
+                "nmpc_method",
+                "ipopt takes about 50 ms a step here, five times the 10 ms sample period: in "
+                "the live lab it would stall every arm on this server. Use rti or sqp live, "
+                "and ipopt in Compare or `mpclab run --nmpc-method ipopt`",
+            )
+
     def configure(self, config: SimulationConfig, prebuilt: bool = False) -> None:
         """Apply a validated configuration to every lane (each keeps its own controller in a
         race); a ValueError leaves everything as it was."""
+        self.live_check(config)
         if config.mpc.sample_time_s != self.sample_time_s:
-            raise ValueError(f"sample_time_s: fixed at {self.sample_time_s:g} s in the live lab")
+            raise ConfigError("sample_time_s", f"fixed at {self.sample_time_s:g} s in the live lab")
         if self.mode != "race":
             self.mode_check(config.controller)
         if not prebuilt:
@@ -426,7 +454,9 @@ class Session:
     @staticmethod
     def mode_check(name: str) -> None:
         if name not in CONTROLLER_NAMES:
-            raise ValueError(f"controller: unknown {name!r}; one of {', '.join(CONTROLLER_NAMES)}")
+            raise ConfigError(
+                "controller", f"unknown {name!r}; one of {', '.join(CONTROLLER_NAMES)}"
+            )
 
     def set_controller(self, name: str) -> None:
         """Switch the controller (bumpless); in a race, leave the race for that one."""
@@ -439,13 +469,15 @@ class Session:
     def set_mode(self, mode: str) -> None:
         """A race of all three, or one controller: from the current joints and target."""
         if mode not in MODES:
-            raise ValueError(f"mode: one of {', '.join(MODES)}")
+            raise ConfigError("mode", f"one of {', '.join(MODES)}")
         if mode == self.mode:
             return
         with self.lock:
             first = self.primary.sim
             cfg = first.config if mode == "race" else replace(first.config, controller=mode)
             q, target = first.plant.q.copy(), first.target.copy()
+        if mode == "race" or mode == "nmpc":
+            self.live_check(replace(cfg, controller="nmpc"))
         lanes = self._new_lanes(mode, cfg, q, target)  # built unlocked: the loop goes on
         with self.lock:
             self.lanes, self.mode = lanes, mode
@@ -458,7 +490,7 @@ class Session:
 
     def set_speed(self, speed: str) -> None:
         if speed not in SPEEDS:
-            raise ValueError(f"speed: one of {', '.join(SPEEDS)}")
+            raise ConfigError("speed", f"one of {', '.join(SPEEDS)}")
         with self.lock:
             self.speed = speed
             self.resync = True
@@ -474,11 +506,11 @@ class Session:
             self.prebuild(config)
         robot = self.primary.sim.robot
         if start_q is not None and not robot.within_limits(start_q):
-            raise ValueError("start: joints outside the joint ranges")
+            raise ConfigError("start", "joints outside the joint ranges")
         if target is not None:
             target = np.asarray(target, float)
             if target.shape != (6,) or not np.all(np.isfinite(target)):
-                raise ValueError("target: expected 6 finite values")
+                raise ConfigError("target", "expected 6 finite values")
         with self.lock:
             if config is not None:
                 self.configure(config, prebuilt=True)
@@ -494,6 +526,7 @@ class Session:
         self._stream.clear()
         self._table = None
         self.loop = LoopStats()
+        self._pace.clear()
         self.epoch += 1
         self.resync = True
 
@@ -511,7 +544,7 @@ class Session:
                 config=SimulationConfig(controller=cfg.controller),
             )
         else:
-            raise ValueError("name: one of paper, standard")
+            raise ConfigError("name", "one of paper, standard")
 
     # ------------------------------------------------------------------ lessons
     def start_lesson(self, lesson) -> None:
@@ -538,6 +571,39 @@ class Session:
         if not lesson["done"] and t >= lesson["end_s"]:
             lesson["done"] = True
             self._save_run_locked(f"lesson {lesson['id']} (live)", whole=True)
+
+    def realtime(self) -> dict:
+        """How the session keeps pace: ``factor`` (simulated s per wall s over the last
+        seconds), ``behind`` (a real-time session that runs slower than 0.95x), ``cause``
+        in words."""
+        pace = list(self._pace)
+        if self.paused or self.idle_paused:
+            return {"factor": None, "behind": False, "cause": None, "status": "paused"}
+        if len(pace) < 2:
+            return {"factor": None, "behind": False, "cause": None, "status": self.speed}
+        (w0, t0, d0), (w1, t1, d1) = pace[0], pace[-1]
+        if time.perf_counter() - w1 > 1.0:  # no step for a second: stalled
+            w1, t1 = time.perf_counter(), t1
+        factor = (t1 - t0) / (w1 - w0) if w1 > w0 else None
+        behind = self.speed == "realtime" and factor is not None and factor < 0.95
+        cause = None
+        if behind:
+            steps = (t1 - t0) / self.sample_time_s
+            misses = d1 - d0
+            if steps > 0 and misses > 0.1 * steps:
+                ms = self.loop.last_step_wall_s * 1e3
+                cause = (
+                    f"deadline misses: the controller takes {ms:.0f} ms a step, more than the "
+                    f"{self.sample_time_s * 1e3:.0f} ms sample period"
+                )
+            else:
+                cause = "the server is overloaded: too many sessions for this machine"
+        return {
+            "factor": factor,
+            "behind": behind,
+            "cause": cause,
+            "status": "behind real time" if behind else self.speed,
+        }
 
     def lesson_state(self) -> dict | None:
         lesson = self.lesson
@@ -614,7 +680,7 @@ class Session:
         with self.lock:
             chosen = self.lanes.get(lane) if lane else self.primary
             if chosen is None:
-                raise ValueError(f"lane: one of {', '.join(self.lanes)}")
+                raise ConfigError("lane", f"one of {', '.join(self.lanes)}")
             view = chosen.sim.record_view()  # a detached copy: the record is built unlocked
         return make_run_record(view, extra=extra)
 
@@ -684,6 +750,7 @@ class Session:
                 "loop": self.loop.to_dict(),
                 "diagnostics": self._diagnostics,
                 "lesson": self.lesson_state(),
+                "realtime": self.realtime(),
                 "runs": [{"id": r["id"], "label": r["label"]} for r in self.runs],
                 "idle_s": time.monotonic() - self.last_seen,
                 "lanes": lanes,
