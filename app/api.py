@@ -46,7 +46,7 @@ from mpclab.core.simulation import STANDARD_DURATION_S, SimulationConfig
 from pydantic import AliasChoices, BaseModel, ConfigDict, Field
 
 from .errors import ApiError, FieldError, field_constraints
-from .sessions import MODES, SPEEDS, SeatsFull, Session, clean_json
+from .sessions import MODES, SPEEDS, SeatsFull, Session, clean_json, json_bytes
 from .workers import UPLOAD_DEADLINE_S, parse_replay
 
 DEG = math.pi / 180.0
@@ -718,6 +718,10 @@ def session_routes(ctx, resolve) -> APIRouter:
         Table 3) at 1 Hz."""
         session = ref.session
         await ws.accept()
+
+        async def send(message: dict) -> None:  # orjson: numpy as numbers, NaN as null
+            await ws.send_text(json_bytes(message).decode())
+
         decimate = max(1, min(int(decimate), 50))
         seq = max(session.seq - 1000, 0)
         epoch = None
@@ -730,22 +734,22 @@ def session_routes(ctx, resolve) -> APIRouter:
                 ep, seq, items = session.stream_since(seq)
                 if ep != epoch:
                     epoch = ep
-                    await ws.send_json({"type": "reset", "epoch": ep})
+                    await send({"type": "reset", "epoch": ep})
                 items = [it for it in items if it[0] % decimate == 0]
                 # in chunks: a catch-up (or a slow client's backlog) encoded in one piece
                 # holds the GIL for >10 ms and makes the live loop late
                 for k in range(0, len(items), STREAM_CHUNK):
-                    await ws.send_json(samples_message(ep, items[k : k + STREAM_CHUNK]))
+                    await send(samples_message(ep, items[k : k + STREAM_CHUNK]))
                     await asyncio.sleep(0)
                 now = loop.time()
                 if now - last_state >= STATE_PERIOD_S:
                     last_state = now
                     session.touch()
                     st = state_of(ctx, session, ref.role)
-                    await ws.send_json({"type": "state", **st})
+                    await send({"type": "state", **st})
                     if st["config_version"] != config_version:
                         config_version = st["config_version"]
-                        await ws.send_json(
+                        await send(
                             {
                                 "type": "config",
                                 **config_out(session.config, session.primary.sim.robot),
@@ -754,7 +758,7 @@ def session_routes(ctx, resolve) -> APIRouter:
                     states += 1
                     if len(session.lanes) > 1 and states % TABLE_EVERY == 0:
                         table = await asyncio.to_thread(session.table)
-                        await ws.send_json({"type": "table", "table": table})
+                        await send({"type": "table", "table": table})
                 await asyncio.sleep(STREAM_PERIOD_S)
         except (WebSocketDisconnect, RuntimeError):
             return
@@ -763,34 +767,37 @@ def session_routes(ctx, resolve) -> APIRouter:
 
 
 def samples_message(epoch: int, part: list) -> dict:
-    """A stream message of samples: top-level fields are the first (primary) lane's."""
+    """A stream message of samples: the first (primary) lane's at the top level, and every
+    lane in ``lanes`` when there are several (a race). Values stay numpy: the encoder
+    (``json_bytes``) writes them, NaN as null."""
     names = list(part[0][2]) if part else []
-    lanes = {
-        name: {
-            "y": [it[2][name][0] for it in part],
-            "target": [it[2][name][1] for it in part],
-            "u": [it[2][name][2] for it in part],
-            "cost": [it[2][name][3] for it in part],
-            "solve_time_s": [it[2][name][4] for it in part],
-            "iterations": [it[2][name][5] for it in part],
-            "slack": [it[2][name][6] for it in part],
-            "mv_at_bound": [it[2][name][7] for it in part],
-            "rate_at_bound": [it[2][name][8] for it in part],
-            "fallback": [it[2][name][9] for it in part],  # 0 none, 1 shifted, 2 decelerate
+
+    def lane(name: str) -> dict:
+        rows = [it[2][name] for it in part]
+        return {
+            "y": [r[0] for r in rows],
+            "target": [r[1] for r in rows],
+            "u": [r[2] for r in rows],
+            "cost": [r[3] for r in rows],
+            "solve_time_s": [r[4] for r in rows],
+            "iterations": [r[5] for r in rows],
+            "slack": [r[6] for r in rows],
+            "mv_at_bound": [r[7] for r in rows],
+            "rate_at_bound": [r[8] for r in rows],
+            "fallback": [r[9] for r in rows],  # 0 none, 1 shifted, 2 decelerate
         }
-        for name in names
+
+    lanes = {name: lane(name) for name in names}
+    message = {
+        "type": "samples",
+        "epoch": epoch,
+        "seq": part[-1][0] if part else 0,
+        "t": [it[1] for it in part],
+        **(lanes[names[0]] if names else {}),
     }
-    first = lanes[names[0]] if names else {}
-    return clean_json(
-        {
-            "type": "samples",
-            "epoch": epoch,
-            "seq": part[-1][0] if part else 0,
-            "t": [it[1] for it in part],
-            **first,
-            "lanes": lanes,
-        }
-    )
+    if len(names) > 1:
+        message["lanes"] = lanes
+    return message
 
 
 def lesson_by_id(lesson_id: str):

@@ -34,6 +34,7 @@ import time
 from dataclasses import dataclass, replace
 
 import numpy as np
+import orjson
 from mpclab.core.controllers import CONTROLLER_NAMES, MPCConfig, make_controller
 from mpclab.core.errors import ConfigError
 from mpclab.core.metrics import run_metrics
@@ -59,6 +60,7 @@ MOVE_MAX_LEN = 60_000  # samples of one move kept for its metrics (10 min)
 STREAM_KEEP = 4000  # streamed samples kept per session (40 s at 100 Hz)
 FAST_BATCH = 20  # steps of a "fast" session per turn of the scheduler
 METRICS_PERIOD_S = 0.25  # s between metric computations of a watched session (4 Hz)
+WATCHED_S = 2.0  # a session seen (stream, state, 3D view) this recently is watched
 TABLE_PERIOD_S = 1.0  # s between Table 3 computations of a race
 RUNS_KEEP = 6  # saved runs kept per session
 MAX_STORED_SAMPLES = 1_500_000  # samples of kept runs on the whole server (~160 MB)
@@ -66,7 +68,7 @@ RT_EVERY = 25  # steps between two pace samples (0.25 s simulated)
 RT_WINDOW = 16  # pace samples kept: the real-time factor is over the last ~4 s of wall time
 LOOP_NICE = -10  # scheduling priority asked for the loop thread (Linux; needs privilege)
 FALLBACK_CODES = {None: 0, "shifted": 1, "decelerate": 2}
-FALLBACK_NAMES = {0: None, 1: "shifted", 2: "decelerate"}
+FALLBACK_NAMES = np.array([None, "shifted", "decelerate"], dtype=object)  # by code
 
 
 def ALLOW_SLOW_LIVE() -> bool:
@@ -84,22 +86,27 @@ def _env_number(name: str, default: float) -> float:
 DEFAULT_MAX_SESSIONS = 40
 
 
+_JSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS
+
+
+def _json_default(x):
+    if isinstance(x, (collections.deque, set, frozenset)):
+        return list(x)
+    if isinstance(x, np.ndarray):  # a non-contiguous or non-native array
+        return x.tolist()
+    raise TypeError(f"{type(x).__name__} is not JSON")
+
+
+def json_bytes(x) -> bytes:
+    """JSON of x (orjson): numpy arrays and scalars as numbers, non-finite floats as null,
+    keys as strings. The one encoder of what the server sends (state, stream, records)."""
+    return orjson.dumps(x, default=_json_default, option=_JSON_OPTIONS)
+
+
 def clean_json(x):
-    """JSON-safe copy: numpy to lists, non-finite floats to None (the one JSON cleaner)."""
-    if isinstance(x, dict):
-        return {str(k): clean_json(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple, collections.deque)):
-        return [clean_json(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return clean_json(x.tolist())
-    if isinstance(x, (bool, np.bool_)):
-        return bool(x)
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        v = float(x)
-        return v if math.isfinite(v) else None
-    return x
+    """JSON-safe plain copy of x: numpy to lists, non-finite floats to None (by a round
+    trip through :func:`json_bytes`: ~10x faster than walking it in Python)."""
+    return orjson.loads(json_bytes(x))
 
 
 @dataclass
@@ -851,9 +858,7 @@ class Session:
                 name: lane.move.copy() for name, lane in self.lanes.items() if lane.move.n >= 2
             }
         for name, data in moves.items():
-            fallback = np.array(
-                [FALLBACK_NAMES.get(int(c), "shifted") for c in data["fallback"]], dtype=object
-            )
+            fallback = FALLBACK_NAMES[data["fallback"]]
             m = run_metrics(
                 data["t"],
                 data["y"],
@@ -887,9 +892,7 @@ class Session:
         T = self.sample_time_s
         records = {}
         for name, data in moves.items():
-            fallback = np.array(
-                [FALLBACK_NAMES.get(int(c), "shifted") for c in data["fallback"]], dtype=object
-            )
+            fallback = FALLBACK_NAMES[data["fallback"]]
             records[name] = {
                 "metrics": run_metrics(
                     data["t"],
@@ -1103,9 +1106,10 @@ class SessionManager:
 
     def _metrics_loop(self) -> None:
         while not self._stop.wait(METRICS_PERIOD_S):
+            now = time.monotonic()
             for s in self.sessions():
-                if not s.live:
-                    continue
+                if not s.live or now - s.last_seen > WATCHED_S:
+                    continue  # nobody looks at it: its metrics can wait
                 try:
                     s.update_metrics()
                 except Exception:  # keep the others going: log and go on

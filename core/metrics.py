@@ -201,8 +201,8 @@ def run_metrics(
     if ok is not None:
         out["failed_solves"] = int(np.sum(~np.asarray(ok[start:], bool)))
     if fallback is not None:
-        fb = list(fallback[start:])
-        out["fallbacks"] = sum(1 for f in fb if f)
+        fb = np.asarray(fallback[start:], dtype=object)
+        out["fallbacks"] = int(np.count_nonzero(fb != None))  # noqa: E711 (elementwise)
         out["decelerations"] = sum(1 for f in fb if f == "decelerate")
     if slack is not None:
         out["slack_active_steps"] = int(np.sum(np.asarray(slack[start:], float) > 1e-9))
