@@ -1,5 +1,5 @@
-"""The dashboard tests' fixtures (found by pytest): the shared real server on loopback and
-a real headless Chromium. Plain helpers are in tests/helpers.py; the server is started and
+"""The dashboard tests' fixtures (found by pytest): the shared real servers on loopback and
+a real headless Chromium. Plain helpers are in tests/helpers.py; the servers are started and
 stopped by :mod:`mpclab.app.launcher`.
 
 Browser tests need Debian's Chromium and the playwright package: missing, they skip locally
@@ -23,16 +23,40 @@ from helpers import (
 
 @pytest.fixture(scope="session")
 def live_server(tmp_path_factory):
-    """The real dashboard server (uvicorn + Viser + the live loop) on loopback."""
+    """The real dashboard server (uvicorn + Viser + the scheduler) on loopback."""
     with running_server(tmp_path_factory.mktemp("mpclab-server")) as server:
         yield server
 
 
+@pytest.fixture(scope="session")
+def api_server(tmp_path_factory):
+    """The real server without its 3D view, for the API's tests (tests/test_api.py,
+    tests/test_diagnostics_api.py): one for the whole run."""
+    with running_server(tmp_path_factory.mktemp("mpclab-api"), viser=False) as server:
+        yield server
+
+
 @pytest.fixture
-def server(live_server):
-    """The live server, back in the standard scenario before each test."""
-    live_server.standard()
-    return live_server
+def server(api_server):
+    """The API server, its shared default session back in the standard scenario."""
+    api_server.standard()
+    return api_server
+
+
+@pytest.fixture(params=["unscoped", "scoped"])
+def lab(request, api_server):
+    """The per-session routes, both ways: unscoped (``/api/...``, the shared default session
+    that scripts use) and scoped (``/api/sessions/{id}/...``, a new session, closed after
+    the test). Either way in the standard scenario."""
+    if request.param == "unscoped":
+        api_server.standard()
+        yield api_server.shared
+        return
+    scope = api_server.new_session()
+    try:
+        yield scope
+    finally:
+        scope.close()
 
 
 @pytest.fixture(scope="module")
@@ -57,8 +81,8 @@ def browser():
 
 @pytest.fixture(scope="module")
 def dashboard(browser, live_server):
-    """The dashboard page, loaded once per module with the target at the gizmo's home
-    (the middle of the 3D view), and its 3D view connected."""
+    """The dashboard page, loaded once per module with the shared target at the gizmo's
+    home (the middle of the 3D view), and its 3D view connected."""
     live_server.standard()
     live_server.post("/api/target", GIZMO_HOME).raise_for_status()
     context = browser.new_context(viewport={"width": 1280, "height": 800}, accept_downloads=True)

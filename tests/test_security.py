@@ -1,11 +1,15 @@
-"""Robustness and security of the web edge (app/security.py and the API's validation):
-bad input of every kind is a JSON-safe 422 that changes nothing; loopback binds; Host and
-Origin checks; body caps (chunked too); rate limits on the expensive calls; one comparison at
-a time; reports by opaque id only; slow and stalled stream clients. (The short soak is
-tests/test_soak.py.)
+"""Robustness and security of the web edge (app/security.py, app/errors.py and the API's
+validation), on the scoped routes of a session and on the unscoped ones of the shared arm:
+bad input of every kind is a JSON-safe 422 that names the field and the allowed range and
+changes nothing; one error envelope for every refusal; loopback binds; Host and Origin
+checks; body caps (chunked too, and the larger one a route declares); rate limits (limits,
+on the routes) with Retry-After; seats per server and per client; the stream's client cap
+under a burst; one comparison at a time; reports by opaque id only; slow and stalled stream
+clients. (The short soak is tests/test_soak.py.)
 
-The real server (``python -m mpclab.app.server`` on loopback, free ports) is this module's own, so
-its rate limits and loads never reach the shared server of tests/test_api.py."""
+The real server (the API without its 3D view, on loopback, free ports) is this module's
+own, so its rate limits, seats and loads never reach the other modules' servers. Requests
+that use up a per-address limit come from a loopback address of their own (127.0.0.x)."""
 
 from __future__ import annotations
 
@@ -19,51 +23,83 @@ import time
 
 import httpx
 import pytest
-from fastapi import FastAPI, WebSocket, WebSocketDisconnect
-from helpers import details, running_server
+from fastapi import Depends, FastAPI, WebSocket, WebSocketDisconnect
+from helpers import (
+    client_from,
+    details,
+    envelope,
+    running_server,
+    strict_json,
+    ws_handshake_status,
+)
 from mpclab.app import security
 from mpclab.app.launcher import free_port
-from mpclab.app.security import Guard, GuardStats, RateRule, Settings, TokenBuckets, same_origin
+from mpclab.app.security import (
+    Builds,
+    Guard,
+    GuardStats,
+    RateLimits,
+    Settings,
+    same_origin,
+)
+from mpclab.core.report import make_run_record, to_json
+from mpclab.core.simulation import Simulation, SimulationConfig
+
+MAX_SESSIONS, PER_CLIENT = 6, 2
 
 # --------------------------------------------------------------------------- the server
 
 
 @pytest.fixture(scope="module")
 def srv(tmp_path_factory):
-    with running_server(tmp_path_factory.mktemp("mpclab-security")) as server:
+    env = {
+        "MPCLAB_MAX_SESSIONS": str(MAX_SESSIONS),
+        "MPCLAB_MAX_SESSIONS_PER_CLIENT": str(PER_CLIENT),
+    }
+    with running_server(tmp_path_factory.mktemp("mpclab-security"), env, viser=False) as server:
         yield server
 
 
-@pytest.fixture
-def fresh(srv):
-    """The module's server in the standard scenario, running in real time."""
-    srv.standard()
-    return srv
+@pytest.fixture(scope="module")
+def own(srv):
+    """A session of this module's own (scoped routes), for the whole module."""
+    scope = srv.new_session(label="security")
+    yield scope
+    scope.close()
 
 
-def strict_json(text: str):
-    """Parse as strict JSON: a bare NaN or Infinity raises."""
+@pytest.fixture(params=["unscoped", "scoped"])
+def lab(request, srv, own):
+    """The per-session routes both ways, in the standard scenario, running in real time."""
+    scope = srv.shared if request.param == "unscoped" else own
+    scope.standard()
+    return scope
 
-    def bad(name):
-        raise ValueError(f"non-standard JSON constant {name}")
 
-    return json.loads(text, parse_constant=bad)
-
-
-def observable(server) -> dict:
+def observable(scope) -> dict:
     """What a rejected change must leave untouched: the configuration and the live state's
     settings (not its time, which runs)."""
-    s = server.state()
+    s = scope.state()
     return {
-        "config": server.config(),
+        "config": scope.config(),
         "target": s["target"],
         "controller": s["controller"],
+        "mode": s["mode"],
         "plant": s["plant"],
         "paused": s["paused"],
         "speed": s["speed"],
+        "label": s["label"],
         "config_version": s["config_version"],
-        "scene": server.get("/api/scene").json(),
+        "epoch": s["epoch"],
+        "runs": s["runs"],
+        "scene": scope.get("/scene").json(),
     }
+
+
+def _short_record() -> str:
+    sim = Simulation(SimulationConfig(plant="ideal"))
+    sim.run(0.3)
+    return to_json(make_run_record(sim))
 
 
 # --------------------------------------------------------------------------- bad input
@@ -77,279 +113,374 @@ def _t(**kw):
 # (method, path, raw JSON body, field named in the 422, whether "allowed" must be stated)
 BAD = [
     # targets: non-finite, wrong types, missing, extra, outside the soft bounds, out of range
-    ("POST", "/api/target", _t(x="NaN").replace('"NaN"', "NaN"), "x", True),
-    ("POST", "/api/target", _t(y="Infinity").replace('"Infinity"', "Infinity"), "y", True),
-    ("POST", "/api/target", _t(z="-Infinity").replace('"-Infinity"', "-Infinity"), "z", True),
-    ("POST", "/api/target", _t(z="1e999").replace('"1e999"', "1e999"), "z", True),
-    ("POST", "/api/target", _t(x="0.4"), "x", True),
-    ("POST", "/api/target", _t(x=True), "x", True),
-    ("POST", "/api/target", _t(x=None), "x", True),
-    ("POST", "/api/target", _t(x=[0.4]), "x", True),
-    ("POST", "/api/target", _t(x={"v": 0.4}), "x", True),
-    ("POST", "/api/target", _t(x=0.7), "x", True),
-    ("POST", "/api/target", _t(x=-5.0), "x", True),
-    ("POST", "/api/target", _t(y=1e308), "y", True),
-    ("POST", "/api/target", _t(z=-0.2), "z", True),
-    ("POST", "/api/target", _t(roll=181), "roll", True),
-    ("POST", "/api/target", _t(pitch=-180.5), "pitch", True),
-    ("POST", "/api/target", _t(yaw=1e6), "yaw", True),
-    ("POST", "/api/target", json.dumps({k: v for k, v in T.items() if k != "yaw"}), "yaw", False),
-    ("POST", "/api/target", _t(w=1), "w", False),
-    ("POST", "/api/target", "{}", "x", False),
-    ("POST", "/api/target", "[0.4, 0, 0.4, 180, 0, 0]", "body", False),
-    ("POST", "/api/target", '"x=0.4"', "body", False),
-    ("POST", "/api/target", "null", "body", False),
-    ("POST", "/api/target", "", "body", False),
-    ("POST", "/api/target", '{"x": 0.4, "y": ', None, False),  # truncated JSON
-    ("POST", "/api/target", "x" * 100, None, False),  # not JSON
+    ("POST", "/target", _t(x="NaN").replace('"NaN"', "NaN"), "x", True),
+    ("POST", "/target", _t(y="Infinity").replace('"Infinity"', "Infinity"), "y", True),
+    ("POST", "/target", _t(z="-Infinity").replace('"-Infinity"', "-Infinity"), "z", True),
+    ("POST", "/target", _t(z="1e999").replace('"1e999"', "1e999"), "z", True),
+    ("POST", "/target", _t(x="0.4"), "x", True),
+    ("POST", "/target", _t(x=True), "x", True),
+    ("POST", "/target", _t(x=None), "x", True),
+    ("POST", "/target", _t(x=[0.4]), "x", True),
+    ("POST", "/target", _t(x={"v": 0.4}), "x", True),
+    ("POST", "/target", _t(x=0.7), "x", True),
+    ("POST", "/target", _t(x=-5.0), "x", True),
+    ("POST", "/target", _t(y=1e308), "y", True),
+    ("POST", "/target", _t(z=-0.2), "z", True),
+    ("POST", "/target", _t(roll=181), "roll", True),
+    ("POST", "/target", _t(pitch=-180.5), "pitch", True),
+    ("POST", "/target", _t(yaw=1e6), "yaw", True),
+    ("POST", "/target", json.dumps({k: v for k, v in T.items() if k != "yaw"}), "yaw", False),
+    ("POST", "/target", _t(w=1), "w", False),
+    ("POST", "/target", "{}", "x", False),
+    ("POST", "/target", "[0.4, 0, 0.4, 180, 0, 0]", "body", False),
+    ("POST", "/target", '"x=0.4"', "body", False),
+    ("POST", "/target", "null", "body", False),
+    ("POST", "/target", "", "body", False),
+    ("POST", "/target", '{"x": 0.4, "y": ', None, False),  # truncated JSON
+    ("POST", "/target", "x" * 100, None, False),  # not JSON
     # controller, speed, preset, scene, compare
-    ("POST", "/api/controller", '{"name": "pid"}', "name", True),
-    ("POST", "/api/controller", '{"name": 1}', "name", True),
-    ("POST", "/api/controller", '{"name": null}', "name", True),
-    ("POST", "/api/controller", "{}", "name", False),
-    ("POST", "/api/controller", '{"name": "lmpc", "x": 1}', "x", False),
-    ("POST", "/api/controller", '{"name": "LMPC"}', "name", True),
-    ("POST", "/api/speed", '{"mode": "warp"}', "mode", True),
-    ("POST", "/api/speed", '{"mode": 2}', "mode", True),
-    ("POST", "/api/preset", '{"name": "fancy"}', "name", True),
-    ("POST", "/api/preset", '{"name": ""}', "name", True),
-    ("PUT", "/api/scene", '{"show_bounds": "yes"}', "show_bounds", True),
-    ("PUT", "/api/scene", '{"show_trail": 1}', "show_trail", True),
-    ("POST", "/api/compare", '{"duration_s": 0}', "duration_s", True),
-    ("POST", "/api/compare", '{"duration_s": 61}', "duration_s", True),
-    ("POST", "/api/compare", '{"duration_s": NaN}', "duration_s", True),
-    ("POST", "/api/compare", '{"duration_s": "5"}', "duration_s", True),
-    ("POST", "/api/compare", '{"duration_s": true}', "duration_s", True),
+    ("POST", "/controller", '{"name": "pid"}', "name", True),
+    ("POST", "/controller", '{"name": 1}', "name", True),
+    ("POST", "/controller", '{"name": null}', "name", True),
+    ("POST", "/controller", "{}", "name", False),
+    ("POST", "/controller", '{"name": "lmpc", "x": 1}', "x", False),
+    ("POST", "/controller", '{"name": "LMPC"}', "name", True),
+    ("POST", "/speed", '{"mode": "warp"}', "mode", True),
+    ("POST", "/speed", '{"mode": 2}', "mode", True),
+    ("POST", "/preset", '{"name": "fancy"}', "name", True),
+    ("POST", "/preset", '{"name": ""}', "name", True),
+    ("PUT", "/scene", '{"show_bounds": "yes"}', "show_bounds", True),
+    ("PUT", "/scene", '{"show_trail": 1}', "show_trail", True),
+    ("POST", "/compare", '{"duration_s": 0}', "duration_s", True),
+    ("POST", "/compare", '{"duration_s": 61}', "duration_s", True),
+    ("POST", "/compare", '{"duration_s": NaN}', "duration_s", True),
+    ("POST", "/compare", '{"duration_s": "5"}', "duration_s", True),
+    ("POST", "/compare", '{"duration_s": true}', "duration_s", True),
     # reset: the start joints
-    ("POST", "/api/reset", '{"start_deg": [0, 0, 0, 0, 0]}', "start_deg", True),
-    ("POST", "/api/reset", '{"start_deg": [0, 0, 0, 0, 0, NaN]}', "start_deg[5]", True),
-    ("POST", "/api/reset", '{"start_deg": [0, 0, 0, 0, 0, 401]}', "start_deg[5]", True),
-    ("POST", "/api/reset", '{"start_deg": [0, 200, 0, 0, 0, 0]}', "start_deg", False),
-    ("POST", "/api/reset", '{"start_deg": "home"}', "start_deg", True),
+    ("POST", "/reset", '{"start_deg": [0, 0, 0, 0, 0]}', "start_deg", True),
+    ("POST", "/reset", '{"start_deg": [0, 0, 0, 0, 0, NaN]}', "start_deg[5]", True),
+    ("POST", "/reset", '{"start_deg": [0, 0, 0, 0, 0, 401]}', "start_deg[5]", True),
+    # (a start outside the joint ranges: its own test below)
+    ("POST", "/reset", '{"start_deg": "home"}', "start_deg", True),
     # configuration: horizons
-    ("PUT", "/api/config", '{"mpc": {"prediction_horizon": 0}}', "mpc.prediction_horizon", True),
-    ("PUT", "/api/config", '{"mpc": {"prediction_horizon": 101}}', "mpc.prediction_horizon", True),
-    ("PUT", "/api/config", '{"mpc": {"prediction_horizon": -1}}', "mpc.prediction_horizon", True),
-    ("PUT", "/api/config", '{"mpc": {"prediction_horizon": 2.5}}', "mpc.prediction_horizon", True),
-    ("PUT", "/api/config", '{"mpc": {"prediction_horizon": "5"}}', "mpc.prediction_horizon", True),
-    ("PUT", "/api/config", '{"mpc": {"prediction_horizon": true}}', "mpc.prediction_horizon", True),
+    ("PUT", "/config", '{"mpc": {"prediction_horizon": 0}}', "mpc.prediction_horizon", True),
+    ("PUT", "/config", '{"mpc": {"prediction_horizon": 101}}', "mpc.prediction_horizon", True),
+    ("PUT", "/config", '{"mpc": {"prediction_horizon": -1}}', "mpc.prediction_horizon", True),
+    ("PUT", "/config", '{"mpc": {"prediction_horizon": 2.5}}', "mpc.prediction_horizon", True),
+    ("PUT", "/config", '{"mpc": {"prediction_horizon": "5"}}', "mpc.prediction_horizon", True),
+    ("PUT", "/config", '{"mpc": {"prediction_horizon": true}}', "mpc.prediction_horizon", True),
     (
         "PUT",
-        "/api/config",
+        "/config",
         '{"mpc": {"prediction_horizon": 1e999}}',
         "mpc.prediction_horizon",
         True,
     ),
-    ("PUT", "/api/config", '{"mpc": {"control_horizon": 0}}', "mpc.control_horizon", True),
+    ("PUT", "/config", '{"mpc": {"control_horizon": 0}}', "mpc.control_horizon", True),
     (
         "PUT",
-        "/api/config",
+        "/config",
         '{"mpc": {"prediction_horizon": 4, "control_horizon": 5}}',
         "mpc.control_horizon",
         True,
     ),
-    ("PUT", "/api/config", '{"mpc": {"control_horizon": 6}}', "mpc.control_horizon", True),
+    ("PUT", "/config", '{"mpc": {"control_horizon": 6}}', "mpc.control_horizon", True),
     # weights (>= 0, finite, six of them)
     (
         "PUT",
-        "/api/config",
+        "/config",
         '{"mpc": {"output_weights": [1, 1, 1, 1, 1, -1]}}',
         "mpc.output_weights[5]",
         True,
     ),
     (
         "PUT",
-        "/api/config",
+        "/config",
         '{"mpc": {"output_weights": [1, 1, 1, 1, 1, NaN]}}',
         "mpc.output_weights[5]",
         True,
     ),
     (
         "PUT",
-        "/api/config",
+        "/config",
         '{"mpc": {"output_weights": [1, 1, 1, 1, 1, Infinity]}}',
         "mpc.output_weights[5]",
         True,
     ),
-    ("PUT", "/api/config", '{"mpc": {"output_weights": [1, 1, 1]}}', "mpc.output_weights", True),
+    ("PUT", "/config", '{"mpc": {"output_weights": [1, 1, 1]}}', "mpc.output_weights", True),
     (
         "PUT",
-        "/api/config",
+        "/config",
         '{"mpc": {"output_weights": [1, 1, 1, 1, 1, 1, 1]}}',
         "mpc.output_weights",
         True,
     ),
     (
         "PUT",
-        "/api/config",
+        "/config",
         '{"mpc": {"output_weights": [1, 1, 1, 1, 1, 1e5]}}',
         "mpc.output_weights[5]",
         True,
     ),
     (
         "PUT",
-        "/api/config",
+        "/config",
         '{"mpc": {"mv_weights": [1, 1, 1, 1, 1, "a"]}}',
         "mpc.mv_weights[5]",
         True,
     ),
     (
         "PUT",
-        "/api/config",
+        "/config",
         '{"mpc": {"mv_rate_weights": [-0.1, 1, 1, 1, 1, 1]}}',
         "mpc.mv_rate_weights[0]",
         True,
     ),
-    ("PUT", "/api/config", '{"mpc": {"mv_rate_weights": 1}}', "mpc.mv_rate_weights", True),
-    ("PUT", "/api/config", '{"mpc": {"ecr": -1}}', "mpc.ecr", True),
-    ("PUT", "/api/config", '{"mpc": {"ecr": NaN}}', "mpc.ecr", True),
-    ("PUT", "/api/config", '{"mpc": {"ecr": 1e7}}', "mpc.ecr", True),
+    ("PUT", "/config", '{"mpc": {"mv_rate_weights": 1}}', "mpc.mv_rate_weights", True),
+    ("PUT", "/config", '{"mpc": {"ecr": -1}}', "mpc.ecr", True),
+    ("PUT", "/config", '{"mpc": {"ecr": NaN}}', "mpc.ecr", True),
+    ("PUT", "/config", '{"mpc": {"ecr": 1e7}}', "mpc.ecr", True),
     # limits (> 0, at most the URDF's)
     (
         "PUT",
-        "/api/config",
+        "/config",
         '{"mpc": {"mv_max_deg_s": [0, 250, 250, 320, 320, 420]}}',
         "mpc.mv_max_deg_s[0]",
         True,
     ),
     (
         "PUT",
-        "/api/config",
+        "/config",
         '{"mpc": {"mv_max_deg_s": [-1, 250, 250, 320, 320, 420]}}',
         "mpc.mv_max_deg_s[0]",
         True,
     ),
     (
         "PUT",
-        "/api/config",
+        "/config",
         '{"mpc": {"mv_max_deg_s": [251, 250, 250, 320, 320, 420]}}',
         "mpc.mv_max_deg_s[0]",
         True,
     ),
     (
         "PUT",
-        "/api/config",
+        "/config",
         '{"mpc": {"mv_max_deg_s": [250, 250, 250, 320, 320, 1e9]}}',
         "mpc.mv_max_deg_s[5]",
         True,
     ),
     (
         "PUT",
-        "/api/config",
+        "/config",
         '{"mpc": {"mv_rate_max_deg": [0, 10, 10, 10, 10, 10]}}',
         "mpc.mv_rate_max_deg[0]",
         True,
     ),
     (
         "PUT",
-        "/api/config",
+        "/config",
         '{"mpc": {"mv_rate_max_deg": [10, 10, 10, 10, 10, -Infinity]}}',
         "mpc.mv_rate_max_deg[5]",
         True,
     ),
     (
         "PUT",
-        "/api/config",
+        "/config",
         '{"mpc": {"rate_bound_reading": "per_hour"}}',
         "mpc.rate_bound_reading",
         True,
     ),
     (
         "PUT",
-        "/api/config",
+        "/config",
         '{"mpc": {"position_min_m": [0.6, -0.58, -0.112]}}',
         "mpc.position_min_m[0]",
         True,
     ),
-    ("PUT", "/api/config", '{"mpc": {"position_max_m": [0.5, 0.5]}}', "mpc.position_max_m", True),
+    ("PUT", "/config", '{"mpc": {"position_max_m": [0.5, 0.5]}}', "mpc.position_max_m", True),
     (
         "PUT",
-        "/api/config",
+        "/config",
         '{"mpc": {"position_max_m": [3, 0.5, 0.5]}}',
         "mpc.position_max_m[0]",
         True,
     ),
     (
         "PUT",
-        "/api/config",
+        "/config",
         '{"mpc": {"angle_min_deg": [-181, -180, -180]}}',
         "mpc.angle_min_deg[0]",
         True,
     ),
     (
         "PUT",
-        "/api/config",
+        "/config",
         '{"mpc": {"linearization_q_deg": [0, 0, 0, 0, 0]}}',
         "mpc.linearization_q_deg",
         True,
     ),
     (
         "PUT",
-        "/api/config",
+        "/config",
         '{"mpc": {"linearization_q_deg": [0, 0, 0, 0, 0, 401]}}',
         "mpc.linearization_q_deg[5]",
         True,
     ),
-    ("PUT", "/api/config", '{"mpc": {"qp_solver": "cplex"}}', "mpc.qp_solver", True),
-    ("PUT", "/api/config", '{"mpc": {"nmpc_method": "magic"}}', "mpc.nmpc_method", True),
-    ("PUT", "/api/config", '{"mpc": {"nmpc_max_iterations": 0}}', "mpc.nmpc_max_iterations", True),
+    ("PUT", "/config", '{"mpc": {"qp_solver": "cplex"}}', "mpc.qp_solver", True),
+    ("PUT", "/config", '{"mpc": {"nmpc_method": "magic"}}', "mpc.nmpc_method", True),
+    ("PUT", "/config", '{"mpc": {"nmpc_max_iterations": 0}}', "mpc.nmpc_max_iterations", True),
     (
         "PUT",
-        "/api/config",
+        "/config",
         '{"mpc": {"nmpc_max_iterations": 1.5}}',
         "mpc.nmpc_max_iterations",
         True,
     ),
-    ("PUT", "/api/config", '{"mpc": {"solve_time_limit_s": 0}}', "mpc.solve_time_limit_s", True),
-    ("PUT", "/api/config", '{"mpc": {"solve_time_limit_s": 0.5}}', "mpc.solve_time_limit_s", True),
+    ("PUT", "/config", '{"mpc": {"solve_time_limit_s": 0}}', "mpc.solve_time_limit_s", True),
+    ("PUT", "/config", '{"mpc": {"solve_time_limit_s": 0.5}}', "mpc.solve_time_limit_s", True),
     (
         "PUT",
-        "/api/config",
+        "/config",
         '{"mpc": {"max_consecutive_failures": 0}}',
         "mpc.max_consecutive_failures",
         True,
     ),
-    ("PUT", "/api/config", '{"mpc": {"sample_time_s": 0.02}}', "mpc.sample_time_s", True),
-    ("PUT", "/api/config", '{"mpc": {"sample_time_s": NaN}}', "mpc.sample_time_s", False),
-    ("PUT", "/api/config", '{"mpc": {"horizon": 5}}', "mpc.horizon", False),
-    ("PUT", "/api/config", '{"mpc": 5}', "mpc", False),
-    ("PUT", "/api/config", '{"controller": "pid"}', "controller", True),
-    ("PUT", "/api/config", '{"plant": "rigid"}', "plant", True),
-    ("PUT", "/api/config", '{"pid": {"kp": [1, 1, 1, 1, 1, -1]}}', "pid.kp[5]", True),
-    ("PUT", "/api/config", '{"pid": {"ki": [1e7, 1, 1, 1, 1, 1]}}', "pid.ki[0]", True),
-    ("PUT", "/api/config", '{"pid": {"kd": [1, 1, 1, 1, 1]}}', "pid.kd", True),
-    ("PUT", "/api/config", '{"pid": {"kd": [1, 1, 1, 1, 1, NaN]}}', "pid.kd[5]", True),
-    ("PUT", "/api/config", '{"everything": true}', "everything", False),
+    ("PUT", "/config", '{"mpc": {"sample_time_s": 0.02}}', "mpc.sample_time_s", True),
+    ("PUT", "/config", '{"mpc": {"sample_time_s": NaN}}', "mpc.sample_time_s", False),
+    ("PUT", "/config", '{"mpc": {"horizon": 5}}', "mpc.horizon", False),
+    ("PUT", "/config", '{"mpc": 5}', "mpc", False),
+    ("PUT", "/config", '{"controller": "pid"}', "controller", True),
+    ("PUT", "/config", '{"plant": "rigid"}', "plant", True),
+    ("PUT", "/config", '{"pid": {"kp": [1, 1, 1, 1, 1, -1]}}', "pid.kp[5]", True),
+    ("PUT", "/config", '{"pid": {"ki": [1e7, 1, 1, 1, 1, 1]}}', "pid.ki[0]", True),
+    ("PUT", "/config", '{"pid": {"kd": [1, 1, 1, 1, 1]}}', "pid.kd", True),
+    ("PUT", "/config", '{"pid": {"kd": [1, 1, 1, 1, 1, NaN]}}', "pid.kd[5]", True),
+    ("PUT", "/config", '{"everything": true}', "everything", False),
+]
+BAD += [
+    # mode, label (the new per-session routes)
+    ("POST", "/mode", '{"mode": "pid"}', "mode", True),
+    ("POST", "/mode", '{"mode": "RACE"}', "mode", True),
+    ("POST", "/mode", '{"mode": 1}', "mode", True),
+    ("POST", "/mode", "{}", "mode", False),
+    ("PUT", "/label", '{"label": "<script>alert(1)</script>"}', "label", True),
+    ("PUT", "/label", json.dumps({"label": "x" * 41}), "label", True),
+    ("PUT", "/label", '{"label": 5}', "label", True),
+    ("PUT", "/label", "{}", "label", False),
+    ("PUT", "/label", '{"label": "ok", "admin": true}', "admin", False),
 ]
 
 
+def _with_valid_change(path: str, raw: str) -> str:
+    """A configuration body with a valid change (controller -> nmpc) added: it must not be
+    applied either."""
+    if path == "/config" and raw.startswith("{") and raw != "{}":
+        body = json.loads(raw, parse_constant=lambda c: c)  # keep NaN text as is
+        if isinstance(body, dict) and "controller" not in body:
+            return raw[:-1] + ', "controller": "nmpc"}'
+    return raw
+
+
 @pytest.mark.timeout(300)
-def test_every_bad_input_is_a_json_safe_422_naming_the_field_and_changes_nothing(fresh):
-    """Each bad body travels with a valid change (controller -> nmpc where the route takes
-    one) that must not be applied either."""
-    before = observable(fresh)
-    seen = 0
-    for method, path, raw, field, allowed in BAD:
-        if path == "/api/config" and raw.startswith("{") and raw != "{}":
-            body = json.loads(raw, parse_constant=lambda c: c)  # keep NaN text as is
-            if isinstance(body, dict) and "controller" not in body:
-                raw = raw[:-1] + ', "controller": "nmpc"}'
-        r = fresh.client.request(
-            method, path, content=raw, headers={"Content-Type": "application/json"}
-        )
-        assert r.status_code == 422, (method, path, raw, r.status_code, r.text)
+def test_every_bad_input_is_a_json_safe_422_naming_the_field_and_changes_nothing(lab):
+    """(From an address of its own per scope: the compare cases stay within its rate.)"""
+    before = observable(lab)
+    wrong = []
+    address = "127.0.0.61" if lab.scoped else "127.0.0.62"
+    with client_from(lab.server.base, address) as http:
+        answers = [
+            (
+                case,
+                http.request(
+                    case[0],
+                    lab.url(case[1]),
+                    content=_with_valid_change(case[1], case[2]),
+                    headers={"Content-Type": "application/json"},
+                ),
+            )
+            for case in BAD
+        ]
+    for (method, path, raw, field, allowed), r in answers:
+        if r.status_code != 422:
+            wrong.append((method, path, raw[:80], r.status_code, r.text[:200]))
+            continue
         body = strict_json(r.text)  # never a bare NaN in the answer
         by_field = {d["field"]: d for d in body["detail"]}
-        if field is not None:
-            assert field in by_field, (raw, list(by_field))
-            if allowed:
-                assert by_field[field].get("allowed"), (raw, by_field[field])
-        seen += 1
-    assert seen == len(BAD) >= 100
-    assert observable(fresh) == before
+        if field is not None and field not in by_field:
+            wrong.append((method, path, raw[:80], "field", field, list(by_field)))
+        elif field is not None and allowed and not by_field[field].get("allowed"):
+            wrong.append((method, path, raw[:80], "allowed", by_field[field]))
+    assert not wrong, wrong
+    assert len(BAD) >= 105
+    assert observable(lab) == before
 
 
-def test_query_and_path_garbage_is_rejected(fresh):
+# (path, raw body, field, text the allowed range must hold)
+RANGES = [
+    ("/target", _t(x=0.7), "x", "[-0.56, 0.58]"),
+    ("/target", _t(z=-0.2), "z", "[-0.112, 0.85]"),
+    ("/target", _t(roll=181), "roll", "[-180, 180]"),
+    ("/config", '{"mpc": {"prediction_horizon": 0}}', "mpc.prediction_horizon", "[1, 100]"),
+    ("/config", '{"mpc": {"control_horizon": 6}}', "mpc.control_horizon", "prediction_horizon"),
+    ("/config", '{"mpc": {"ecr": NaN}}', "mpc.ecr", "[0, 1e+06]"),
+    (
+        "/config",
+        '{"mpc": {"output_weights": [1, 1, 1, 1, 1, -1]}}',
+        "mpc.output_weights[5]",
+        "[0, 10000]",
+    ),
+    (
+        "/config",
+        '{"mpc": {"mv_max_deg_s": [251, 250, 250, 320, 320, 420]}}',
+        "mpc.mv_max_deg_s[0]",
+        "250",
+    ),
+    (
+        "/config",
+        '{"mpc": {"mv_rate_max_deg": [0, 1, 1, 1, 1, 1]}}',
+        "mpc.mv_rate_max_deg[0]",
+        "(0, 100000]",
+    ),
+    ("/config", '{"mpc": {"nmpc_max_iterations": 0}}', "mpc.nmpc_max_iterations", "[1, 100]"),
+    ("/config", '{"mpc": {"solve_time_limit_s": 0.5}}', "mpc.solve_time_limit_s", "[0.001, 0.1]"),
+    ("/config", '{"mpc": {"sample_time_s": 0.02}}', "mpc.sample_time_s", "0.01"),
+    ("/config", '{"pid": {"ki": [1e7, 1, 1, 1, 1, 1]}}', "pid.ki[0]", "[0, 1e+06]"),
+    ("/config", '{"mpc": {"qp_solver": "cplex"}}', "mpc.qp_solver", "daqp"),
+    ("/reset", '{"start_deg": [0, 0, 0, 0, 0, 401]}', "start_deg[5]", "[-400, 400]"),
+    ("/compare", '{"duration_s": 61}', "duration_s", "[0.5, 60]"),
+    ("/speed", '{"mode": "warp"}', "mode", "realtime"),
+    ("/label", json.dumps({"label": "x" * 41}), "label", "40"),
+]
+
+
+@pytest.mark.parametrize("path, raw, field, text", RANGES, ids=[r[2] for r in RANGES])
+def test_the_allowed_range_is_stated_for_the_field(srv, own, path, raw, field, text):
+    method = "PUT" if path in ("/config", "/label") else "POST"
+    for scope in (srv.shared, own):
+        with client_from(srv.base, "127.0.0.63" if scope is own else "127.0.0.64") as http:
+            r = scope.via(http).request(
+                method, path, content=raw, headers={"Content-Type": "application/json"}
+            )
+        d = details(r)
+        assert field in d, (scope, list(d))
+        assert text in (d[field]["allowed"] or ""), (scope, d[field])
+
+
+def test_a_start_outside_the_joint_ranges_is_named_and_changes_nothing(lab):
+    before = observable(lab)
+    d = details(lab.post("/reset", {"start_deg": [0, 200, 0, 0, 0, 0]}))
+    assert "start_deg" in d, d  # the API's name of core's field "start"
+    assert observable(lab) == before
+
+
+def test_nan_is_echoed_as_text_never_as_a_bare_nan(lab):
+    r = lab.post("/target", raw=_t(x="NaN").replace('"NaN"', "NaN"))
+    d = details(r)
+    assert d["x"]["input"] in ("nan", "NaN"), d["x"]
+    assert "NaN" not in r.text.replace('"NaN"', "")
+
+
+def test_query_and_path_garbage_is_rejected(lab):
     for params in (
         {"format": "pdf"},
         {"format": "../../etc/passwd"},
@@ -357,32 +488,111 @@ def test_query_and_path_garbage_is_rejected(fresh):
         {"source": "/etc/passwd"},
         {"format": "HTML"},
     ):
-        d = details(fresh.get("/api/report", params=params))
-        assert any(k.startswith("query.") for k in d), d
+        d = details(lab.get("/report", params=params))
+        assert set(d) & {"format", "source"}, d
     for path in (
-        "/api/report/../../etc/passwd",
-        "/api/report/%2e%2e%2fetc%2fpasswd",
-        "/static/../app/api.py",
-        "/static/%2e%2e/app/api.py",
-        "/api/nothing",
+        "/report/../../etc/passwd",
+        "/report/%2e%2e%2fetc%2fpasswd",
+        "/nothing",
+        "/runs/%2e%2e",
     ):
-        r = fresh.get(path)
+        r = lab.get(path)
+        assert r.status_code in (404, 422), (path, r.status_code)
+        assert "import" not in r.text
+    for path in ("/static/../app/api.py", "/static/%2e%2e/app/api.py", "/api/nothing"):
+        r = lab.server.get(path)
         assert r.status_code == 404, (path, r.status_code)
         assert "import" not in r.text
+    assert details(lab.get("/runs/0"))["run_id"]["allowed"]
+    assert "run_id" in details(lab.get("/runs/x"))
 
 
-def test_reports_are_built_from_memory_by_opaque_names_only(fresh):
-    fresh.wait_for(lambda s: s["t"] > 0.3)
-    r = fresh.get("/api/report", params={"format": "json"})
+def test_reports_are_built_from_memory_by_opaque_names_only(lab):
+    lab.wait_for(lambda s: s["t"] > 0.3)
+    r = lab.get("/report", params={"format": "json"})
     assert r.status_code == 200
     disposition = r.headers["content-disposition"]
-    assert re.fullmatch(r'attachment; filename="mpclab-run-\d{8}-\d{6}\.json"', disposition)
+    assert re.fullmatch(
+        r'attachment; filename="mpclab-[A-Za-z0-9_-]+-run-\d{8}-\d{6}\.json"', disposition
+    ), disposition
     # no route takes a file path: every path parameter is an opaque key or number
-    schema = fresh.get("/openapi.json").json()
+    schema = lab.server.get("/openapi.json").json()
     for path in schema["paths"]:
         for name in re.findall(r"\{([^}]+)\}", path):
             assert name in {"key", "run_id", "lesson_id"}, (path, name)
     assert ":path}" not in json.dumps(schema)
+
+
+# --------------------------------------------------------------------------- the envelope
+def _compare_twice(srv, own):
+    with client_from(srv.base, "127.0.0.40") as http:
+        scope = f"/api/sessions/{own.id}"
+        _wait_compare(srv, scope)
+        http.post(scope + "/compare", json={"duration_s": 0.5})
+        return http.post(scope + "/compare", json={"duration_s": 0.5})  # (left to run)
+
+
+def _seats_per_client(srv, own):
+    made, r = [], None
+    with client_from(srv.base, "127.0.0.41") as http:
+        for _ in range(PER_CLIENT + 1):
+            r = http.post("/api/sessions")
+            if r.status_code == 201:
+                made.append(r.json()["id"])
+        for sid in made:
+            http.delete(f"/api/sessions/{sid}")
+    return r
+
+
+def _seats_full(srv, own):
+    made, r = [], None
+    try:
+        for _ in range(MAX_SESSIONS + 1):
+            r = srv.client.post("/api/sessions", headers=srv.teacher)
+            if r.status_code != 201:
+                break
+            made.append(r.json()["id"])
+    finally:
+        for sid in made:
+            srv.client.delete(f"/api/sessions/{sid}")
+    return r
+
+
+def _rate_limited(srv, own):
+    with client_from(srv.base, "127.0.0.42") as http:
+        for _ in range(11):
+            r = http.post(f"/api/sessions/{own.id}/replay", content=b"{")
+        return r
+
+
+ERRORS = [
+    (400, "host", lambda srv, own: srv.get("/api/state", headers={"Host": "evil.example"})),
+    (403, "follower", lambda srv, own: own.follower().post("/pause")),
+    (403, "origin", lambda srv, own: own.post("/pause", headers={"Origin": "http://evil.example"})),
+    (403, "teacher", lambda srv, own: srv.get("/api/sessions")),
+    (404, "session", lambda srv, own: srv.get("/api/sessions/nope/state")),
+    (404, "route", lambda srv, own: srv.get("/api/nothing")),
+    (404, "run", lambda srv, own: own.get("/runs/999")),
+    (404, "lesson", lambda srv, own: own.post("/lessons/nope/start")),
+    (405, "method", lambda srv, own: srv.client.delete("/api/state")),
+    (409, "compare", _compare_twice),
+    (413, "body", lambda srv, own: own.post("/speed", raw=" " * (security.MAX_BODY_BYTES + 1))),
+    (422, "target", lambda srv, own: own.post("/target", {"x": "far"})),
+    (422, "json", lambda srv, own: own.post("/target", raw="{")),
+    (429, "seats-per-client", _seats_per_client),
+    (429, "rate", _rate_limited),
+    (503, "seats", _seats_full),
+]
+
+
+@pytest.mark.parametrize("status, case, make", ERRORS, ids=[f"{e[0]}-{e[1]}" for e in ERRORS])
+def test_every_refusal_is_the_one_error_envelope(srv, own, status, case, make):
+    r = make(srv, own)
+    items = envelope(r, status, allowed_key=True)
+    if status == 429:
+        assert 1 <= int(r.headers["Retry-After"]) <= 60, r.headers
+    if status in (422, 400) and case != "json":
+        assert items[0]["field"] != "request", items
 
 
 # --------------------------------------------------------------------------- web security
@@ -409,80 +619,75 @@ def test_both_servers_bind_loopback_by_default_and_a_wide_bind_warns(monkeypatch
     app, kw = calls[-1]
     assert kw["host"] == "0.0.0.0"
     assert kw["ws_max_size"] == security.MAX_WS_MESSAGE_BYTES
-    assert kw["limit_concurrency"] == security.MAX_CONNECTIONS
     assert app.state.ctx.host == "0.0.0.0"  # the 3D view binds where the page does
     caplog.clear()
     with caplog.at_level(logging.WARNING, logger="mpclab.server"):
         server_module.serve(host="127.0.0.1", port=0, viser_port=0)
     assert "reachable from other machines" not in caplog.text
+    assert calls[-1][1]["host"] == "127.0.0.1"
 
 
-def test_host_header_is_checked_on_loopback(fresh):
-    port = fresh.port
-    for host in (f"127.0.0.1:{port}", f"localhost:{port}", "127.0.0.1"):
-        assert fresh.get("/api/info", headers={"Host": host}).status_code == 200, host
-    for host in (f"evil.example:{port}", "attacker.test", f"192.168.1.10:{port}"):
-        r = fresh.get("/api/state", headers={"Host": host})
-        assert r.status_code == 400 and "loopback" in r.json()["detail"], (host, r.text)
+def test_host_header_is_checked_on_loopback(lab):
+    port = lab.server.port
+    for host in (f"127.0.0.1:{port}", f"localhost:{port}", "127.0.0.1", f"[::1]:{port}"):
+        assert lab.get("/state", headers={"Host": host}).status_code == 200, host
+    for host in (f"evil.example:{port}", "attacker.test", f"192.168.1.10:{port}", "evil.example"):
+        r = lab.get("/state", headers={"Host": host})
+        assert r.status_code == 400, (host, r.status_code, r.text)
+        r = lab.post("/pause", headers={"Host": host})
+        assert r.status_code == 400, (host, r.status_code, r.text)
+    assert not lab.state()["paused"]
+    url = lab.ws_url()
+    assert ws_handshake_status(url, headers={"Host": "evil.example"}) == 400
 
 
-def test_state_changing_requests_from_a_foreign_origin_are_refused(fresh):
-    before = observable(fresh)
+def test_state_changing_requests_from_a_foreign_origin_are_refused(lab):
+    before = observable(lab)
+    port = lab.server.port
     for origin in (
         "http://evil.example",
-        f"http://localhost:{fresh.port}",
+        f"http://localhost:{port}",
         "null",
-        f"https://127.0.0.1:{fresh.port}",
-        f"http://127.0.0.1:{fresh.port + 1}",
+        f"https://127.0.0.1:{port}",
+        f"http://127.0.0.1:{port + 1}",
     ):
         h = {"Origin": origin}
         for method, path, body in (
-            ("POST", "/api/pause", None),
-            ("POST", "/api/reset", None),
-            ("POST", "/api/target", T),
-            ("PUT", "/api/config", {"mpc": {"ecr": 3.0}}),
+            ("POST", "/pause", None),
+            ("POST", "/reset", None),
+            ("POST", "/target", T),
+            ("PUT", "/config", {"mpc": {"ecr": 3.0}}),
+            ("PUT", "/label", {"label": "pwned"}),
+            ("POST", "/mode", {"mode": "race"}),
         ):
-            r = fresh.client.request(method, path, json=body, headers=h)
-            assert r.status_code == 403, (origin, path, r.status_code)
-            assert "Origin" in r.json()["detail"]
-    assert observable(fresh) == before
+            r = lab.request(method, path, json=body, headers=h)
+            d = envelope(r, 403)
+            assert "Origin" in d[0]["msg"], (origin, path, d)
+        r = lab.server.client.post("/api/sessions", headers=h)
+        assert r.status_code == 403, (origin, r.status_code)
+    assert observable(lab) == before
     # reads from anywhere are fine (no credentials, nothing secret); the page's own origin
     # and tools without Origin may write
-    assert fresh.get("/api/state", headers={"Origin": "http://evil.example"}).status_code == 200
-    r = fresh.client.post("/api/pause", headers={"Origin": fresh.base})
+    assert lab.get("/state", headers={"Origin": "http://evil.example"}).status_code == 200
+    r = lab.post("/pause", headers={"Origin": lab.server.base})
     assert r.status_code == 200 and r.json()["paused"]
-    assert fresh.post("/api/resume").status_code == 200
+    assert lab.post("/resume").status_code == 200
 
 
-def _ws_status(url: str, origin: str | None) -> int:
-    """The HTTP status of a WebSocket handshake (101 when it was accepted)."""
-    from websockets.asyncio.client import connect
-    from websockets.exceptions import InvalidStatus
-
-    async def go():
-        try:
-            async with connect(url, origin=origin, proxy=None, open_timeout=10) as ws:
-                await asyncio.wait_for(ws.recv(), 10)
-                return 101
-        except InvalidStatus as exc:
-            return exc.response.status_code
-
-    return asyncio.run(go())
-
-
-def test_websocket_handshake_from_a_foreign_origin_is_refused(fresh):
-    url = fresh.base.replace("http://", "ws://") + "/api/stream"
-    assert _ws_status(url, None) == 101  # tools and tests send no Origin
-    assert _ws_status(url, fresh.base) == 101  # the page's own origin
+def test_websocket_handshake_from_a_foreign_origin_is_refused(lab):
+    url = lab.ws_url()
+    assert ws_handshake_status(url, None) == 101  # tools and tests send no Origin
+    assert ws_handshake_status(url, lab.server.base) == 101  # the page's own origin
+    port = lab.server.port
     for origin in (
         "http://evil.example",
-        f"http://localhost:{fresh.port}",
+        f"http://localhost:{port}",
         "null",
-        f"http://127.0.0.1:{fresh.port + 1}",
-        f"https://127.0.0.1:{fresh.port}",
+        f"http://127.0.0.1:{port + 1}",
+        f"https://127.0.0.1:{port}",
     ):
-        assert _ws_status(url, origin) == 403, origin
-    guards = fresh.get("/api/health").json()["guards"]
+        assert ws_handshake_status(url, origin) == 403, origin
+    guards = lab.server.get("/api/health").json()["guards"]
     assert guards["refused_origin"] >= 5
 
 
@@ -494,92 +699,250 @@ def _chunks(total: int, size: int = 8192):
         yield b" " * n
 
 
-def test_request_bodies_are_capped_chunked_ones_too(fresh):
+def test_request_bodies_are_capped_chunked_ones_too(lab):
     cap = security.MAX_BODY_BYTES
+    json_type = {"Content-Type": "application/json"}
     big = b'{"mode": "realtime"' + b" " * (cap + 10) + b"}"
-    r = fresh.client.post("/api/speed", content=big, headers={"Content-Type": "application/json"})
-    assert r.status_code == 413 and str(cap) in r.json()["detail"]
+    r = lab.request("POST", "/speed", content=big, headers=json_type)
+    assert str(cap) in envelope(r, 413)[0]["msg"]
     # chunked: no Content-Length
-    r = fresh.client.post(
-        "/api/speed", content=_chunks(cap + 1), headers={"Content-Type": "application/json"}
-    )
+    r = lab.request("POST", "/speed", content=_chunks(cap + 1), headers=json_type)
     assert "content-length" not in r.request.headers
     assert r.status_code == 413, r.text
-    r = fresh.client.put(
-        "/api/config", content=_chunks(10 * cap), headers={"Content-Type": "application/json"}
-    )
+    r = lab.request("PUT", "/config", content=_chunks(10 * cap), headers=json_type)
     assert r.status_code == 413
     # a GET with a body, too
-    r = fresh.client.request("GET", "/api/state", content=_chunks(cap + 1))
+    r = lab.request("GET", "/state", content=_chunks(cap + 1))
     assert r.status_code == 413
     # just under the cap is read and applied
     ok = b'{"mode": "realtime"' + b" " * (cap - 100) + b"}"
     assert len(ok) <= cap
-    r = fresh.client.post("/api/speed", content=ok, headers={"Content-Type": "application/json"})
+    r = lab.request("POST", "/speed", content=ok, headers=json_type)
     assert r.status_code == 200, r.text
-    assert fresh.state()["t"] > 0  # the server is fine
+    assert lab.state()["t"] > 0  # the server is fine
 
 
-def test_reports_are_rate_limited_per_client(fresh):
-    rule = next(r for r in security.RATE_RULES if r.path == "/api/report")
+def test_the_replay_route_declares_its_larger_body_limit_scoped_and_unscoped(lab):
+    """POST .../replay declares 32 MiB where it is defined: a 1 MiB upload is read (and
+    refused as a run record: 422), where any other route answers 413."""
+    size = 1024 * 1024
+    body = b'{"schema": "mpclab.run/1", "pad": "' + b"x" * size + b'"}'
+    json_type = {"Content-Type": "application/json"}
+    with client_from(lab.server.base, "127.0.0.43") as http:
+        r = http.post(lab.url("/replay"), content=body, headers=json_type)
+        assert r.status_code == 422, (r.status_code, r.text[:200])
+        r = http.post(lab.url("/target"), content=body, headers=json_type)
+        assert r.status_code == 413
+        big = b" " * (32 * 1024 * 1024 + 1)
+        r = http.post(
+            lab.url("/replay"), headers={**json_type, "Content-Length": str(len(big))}, content=big
+        )
+        assert r.status_code == 413
+
+
+# --------------------------------------------------------------------------- rate limits
+def _limited(http: httpx.Client, call, most: int) -> tuple[list[int], httpx.Response]:
+    """Codes of up to most + 2 calls, stopping at the first 429 (and that answer)."""
     codes = []
-    for _ in range(rule.burst + 3):
-        r = fresh.get("/api/report", params={"format": "csv"})
+    for _ in range(most + 2):
+        r = call(http)
         codes.append(r.status_code)
         if r.status_code == 429:
             break
-    assert codes[-1] == 429 and set(codes[:-1]) <= {200}, codes  # 200s, then 429
+    return codes, r
+
+
+def _check_429(r: httpx.Response, name: str) -> None:
+    d = envelope(r, 429)
     retry = int(r.headers["Retry-After"])
-    assert 1 <= retry <= math.ceil(1 / rule.per_s)
-    assert "retry in" in r.json()["detail"]
-    time.sleep(retry + 0.1)  # a token is back
-    assert fresh.get("/api/report", params={"format": "csv"}).status_code == 200
+    assert 1 <= retry <= 60, retry
+    assert f"too many {name} requests" in d[0]["msg"] and "retry in" in d[0]["msg"], d
+
+
+def test_reports_are_rate_limited_per_client(srv, own):
+    own.wait_for(lambda s: s["t"] > 0.3)
+    with client_from(srv.base, "127.0.0.31") as http:
+        codes, r = _limited(http, lambda h: h.get(own.url("/report"), params={"format": "csv"}), 30)
+        assert codes == [200] * 30 + [429], codes
+        _check_429(r, "report")
+        # the unscoped route is the same route: the same limit
+        assert http.get("/api/report", params={"format": "csv"}).status_code == 429
+    with client_from(srv.base, "127.0.0.32") as other:  # per client address
+        assert other.get(own.url("/report"), params={"format": "csv"}).status_code == 200
+
+
+def test_uploads_are_rate_limited_per_client(srv, own):
+    good = _short_record()
+    with client_from(srv.base, "127.0.0.33") as http:
+        codes, r = _limited(http, lambda h: h.post(own.url("/replay"), content=good), 10)
+        assert codes == [200] * 10 + [429], codes
+        _check_429(r, "upload")
+
+
+def test_new_sessions_are_rate_limited_per_client_the_teacher_exempt(srv):
+    made = []
+    try:
+        with client_from(srv.base, "127.0.0.34") as http:
+
+            def new(h):
+                r = h.post("/api/sessions")
+                if r.status_code == 201:
+                    made.append(r.json()["id"])
+                    h.delete(f"/api/sessions/{made.pop()}")  # the seat goes back at once
+                return r
+
+            codes, r = _limited(http, new, 20)
+            assert codes == [201] * 20 + [429], codes
+            _check_429(r, "new session")
+            r = http.post("/api/sessions", headers=srv.teacher)
+            assert r.status_code == 201, r.text
+            made.append(r.json()["id"])
+    finally:
+        for sid in made:
+            srv.client.delete(f"/api/sessions/{sid}")
+
+
+def _wait_compare(srv, prefix: str, timeout: float = 350.0) -> dict:
+    deadline = time.monotonic() + timeout  # a fresh machine compiles each controller first
+    c = srv.get(prefix + "/compare").json()
+    while c["status"] == "running":
+        assert time.monotonic() < deadline, c
+        time.sleep(0.3)
+        c = srv.get(prefix + "/compare").json()
+    return c
 
 
 @pytest.mark.timeout(400)
-def test_one_comparison_at_a_time(fresh):
-    fresh.wait_for(lambda s: s["t"] > 0.3)
-    r = fresh.post("/api/compare", {"duration_s": 0.5})
-    assert r.status_code == 202, r.text
-    for _ in range(6):  # a 409 is cheap and costs no token: never a 429 here
-        r = fresh.post("/api/compare", {"duration_s": 0.5})
-        assert r.status_code == 409 and "already running" in r.json()["detail"], r.text
-    deadline = time.monotonic() + 350  # a fresh machine compiles each controller first
-    while fresh.get("/api/compare").json()["status"] == "running":
-        assert time.monotonic() < deadline
-        time.sleep(0.3)
-    assert fresh.get("/api/compare").json()["status"] == "done"
+def test_one_comparison_at_a_time_and_compare_is_rate_limited_by_its_starts(srv, own):
+    """From one address: six comparisons started (two at a time, the server's most), a
+    busy answer (409: this session's comparison is still running) after each pair, which
+    costs nothing of the rate; then the seventh start is 429 with Retry-After."""
+    assert srv.get("/api/health").json()["limits"]["rate"]["compare"] == "6 per 1 minute"
+    other = srv.new_session(label="second")
+    try:
+        with client_from(srv.base, "127.0.0.36") as http:
+            codes = []
+            for _ in range(3):
+                for scope in (own, other):
+                    _wait_compare(srv, scope.prefix)
+                for scope in (own, other):
+                    r = http.post(scope.url("/compare"), json={"duration_s": 0.5})
+                    codes.append(r.status_code)
+                r = http.post(own.url("/compare"), json={"duration_s": 0.5})
+                codes.append(r.status_code)
+                if r.status_code == 409:
+                    assert "already running" in envelope(r, 409)[0]["msg"], r.text
+            assert codes == [202, 202, 409] * 3, codes
+            for scope in (own, other):
+                assert _wait_compare(srv, scope.prefix)["status"] == "done"
+            r = http.post(own.url("/compare"), json={"duration_s": 0.5})
+            _check_429(r, "compare")
+    finally:
+        for scope in (own, other):
+            _wait_compare(srv, scope.prefix)
+        other.close()
 
 
-def test_compare_is_rate_limited_per_client_by_its_successes():
-    status = {"code": 202}
+# --------------------------------------------------------------------------- seats
+def test_a_client_cannot_take_every_seat_the_teacher_exempt(srv):
+    """MPCLAB_MAX_SESSIONS=6, MPCLAB_MAX_SESSIONS_PER_CLIENT=2: a third session from one
+    address is 429; the teacher's token is not held to it; the server's cap is 503."""
+    made = []
+    try:
+        with (
+            client_from(srv.base, "127.0.0.51") as a,
+            client_from(srv.base, "127.0.0.52") as b,
+        ):
+            for _ in range(PER_CLIENT):
+                r = a.post("/api/sessions")
+                assert r.status_code == 201, r.text
+                made.append(r.json()["id"])
+            r = a.post("/api/sessions")
+            d = envelope(r, 429)
+            assert d[0]["field"] == "session" and "already holds" in d[0]["msg"], d
+            assert int(r.headers["Retry-After"]) >= 1
+            r = a.post("/api/sessions", headers=srv.teacher)  # the teacher, same address
+            assert r.status_code == 201, r.text
+            made.append(r.json()["id"])
+            while True:  # the rest of the seats, from other addresses and the teacher
+                used = srv.get("/api/server").json()["seats_used"]
+                if used >= MAX_SESSIONS:
+                    break
+                r = b.post("/api/sessions", headers=srv.teacher)
+                assert r.status_code == 201, r.text
+                made.append(r.json()["id"])
+            for client, headers in ((b, {}), (b, srv.teacher)):
+                r = client.post("/api/sessions", headers=headers)
+                d = envelope(r, 503)
+                assert "full" in d[0]["msg"], d
+            server = srv.get("/api/server").json()
+            assert server["seats_used"] == server["seats_allowed"] == MAX_SESSIONS
+            # a seat freed is a seat for the next
+            a.delete(f"/api/sessions/{made.pop(0)}")
+            with client_from(srv.base, "127.0.0.53") as c:
+                r = c.post("/api/sessions")
+            assert r.status_code == 201, r.text
+            made.append(r.json()["id"])
+    finally:
+        for sid in made:
+            srv.client.delete(f"/api/sessions/{sid}")
 
-    async def app(scope, receive, send):
-        await send({"type": "http.response.start", "status": status["code"], "headers": []})
-        await send({"type": "http.response.body", "body": b"{}"})
 
-    guard = Guard(app, Settings())
-    rule = next(r for r in security.RATE_RULES if r.path == "/api/compare")
+# --------------------------------------------------------------------------- the stream cap
+@pytest.mark.timeout(120)
+def test_the_stream_cap_holds_when_many_connect_at_once(srv, own):
+    """cap + 20 WebSocket clients connect at the same moment (scoped and unscoped): at most
+    cap are accepted, the others are refused with 503; all gone, nothing is left."""
+    from websockets.asyncio.client import connect
+    from websockets.exceptions import InvalidStatus
 
-    async def post(ip: str) -> httpx.Response:
-        transport = httpx.ASGITransport(app=guard, client=(ip, 5000))
-        async with httpx.AsyncClient(transport=transport, base_url="http://127.0.0.1") as c:
-            return await c.post("/api/compare", json={"duration_s": 1})
+    cap = security.MAX_STREAM_CLIENTS
+    base = srv.base.replace("http://", "ws://")
+    urls = [base + ("/api/stream" if i % 2 else own.url("/stream")) for i in range(cap + 20)]
 
-    async def go():
-        status["code"] = 409
-        busy = [(await post("127.0.0.2")).status_code for _ in range(rule.burst + 2)]
-        status["code"] = 202
-        ok = [(await post("127.0.0.2")).status_code for _ in range(rule.burst + 1)]
-        other = (await post("127.0.0.3")).status_code
-        return busy, ok, other
+    async def burst():
+        gate = asyncio.Event()
+        hold = asyncio.Event()
+        outcome: list = []
 
-    busy, ok, other = asyncio.run(go())
-    assert busy == [409] * (rule.burst + 2)
-    assert ok == [202] * rule.burst + [429]
-    assert other == 202  # per client address
+        async def one(url):
+            await gate.wait()
+            try:
+                async with connect(url, proxy=None, open_timeout=30) as ws:
+                    await asyncio.wait_for(ws.recv(), 30)
+                    outcome.append(101)
+                    await hold.wait()
+            except InvalidStatus as exc:
+                outcome.append(exc.response.status_code)
+                outcome.append(("body", exc.response.body))
+
+        tasks = [asyncio.create_task(one(url)) for url in urls]
+        await asyncio.sleep(0.2)
+        gate.set()
+        deadline = asyncio.get_running_loop().time() + 60
+        while sum(1 for o in outcome if isinstance(o, int)) < len(urls):
+            assert asyncio.get_running_loop().time() < deadline, outcome
+            await asyncio.sleep(0.05)
+        health = await asyncio.to_thread(srv.get, "/api/health")
+        hold.set()
+        await asyncio.gather(*tasks)
+        return outcome, health.json()
+
+    outcome, health = asyncio.run(burst())
+    codes = [o for o in outcome if isinstance(o, int)]
+    accepted = codes.count(101)
+    assert accepted <= cap and codes.count(503) == len(urls) - accepted, codes
+    assert accepted >= cap - 4, codes  # (a stream of another test may still be closing)
+    assert health["guards"]["stream_clients"] <= cap and health["guards"]["stream_peak"] <= cap
+    for _, body in (o for o in outcome if isinstance(o, tuple)):
+        assert json.loads(body)["detail"][0]["msg"], body
+    deadline = time.monotonic() + 10
+    while srv.get("/api/health").json()["guards"]["stream_clients"] and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert srv.get("/api/health").json()["guards"]["stream_clients"] == 0
 
 
+# --------------------------------------------------------------------------- in process
 def test_a_stalled_client_is_dropped_under_real_flow_control():
     """A client that never reads, on a real uvicorn (in a thread): the OS socket buffer fills
     (at most tcp_wmem's max), then uvicorn's flow control holds the route's send, and after
@@ -643,40 +1006,91 @@ def test_a_stalled_client_is_dropped_under_real_flow_control():
         thread.join(10)
 
 
+def _asgi_client(app, ip: str) -> httpx.AsyncClient:
+    transport = httpx.ASGITransport(app=app, client=(ip, 5000))
+    return httpx.AsyncClient(transport=transport, base_url="http://127.0.0.1")
+
+
+def test_rate_limits_are_per_route_and_client_with_retry_after_in_process():
+    """RateLimits (the limits package, a moving window) as a route dependency: past the
+    rate 429 with Retry-After, per client address, per rule; ``exempt`` lets a request by."""
+    from mpclab.app.errors import install_handlers
+
+    limits = RateLimits()
+    app = FastAPI()
+    install_handlers(app)
+
+    @app.get("/a", dependencies=[limits.limit("a", "3/minute")])
+    def a():
+        return {}
+
+    exempt = limits.limit("b", "1/minute", exempt=lambda req: req.headers.get("x-ok") == "1")
+
+    @app.get("/b", dependencies=[exempt])
+    def b():
+        return {}
+
+    async def go():
+        async with _asgi_client(app, "10.0.0.1") as c, _asgi_client(app, "10.0.0.2") as d:
+            first = [(await c.get("/a")).status_code for _ in range(4)]
+            limited = await c.get("/a")
+            other = (await d.get("/a")).status_code
+            other_rule = (await c.get("/b")).status_code
+            b_again = (await c.get("/b")).status_code
+            b_exempt = [(await c.get("/b", headers={"x-ok": "1"})).status_code for _ in range(3)]
+            return first, limited, other, other_rule, b_again, b_exempt
+
+    first, limited, other, other_rule, b_again, b_exempt = asyncio.run(go())
+    assert first == [200, 200, 200, 429]
+    assert 1 <= int(limited.headers["Retry-After"]) <= 60
+    assert "3 per 1 minute" in limited.json()["detail"][0]["msg"]
+    assert other == 200 and other_rule == 200 and b_again == 429 and b_exempt == [200] * 3
+    assert limits.describe() == {"a": "3 per 1 minute", "b": "1 per 1 minute"}
+    assert limits.stats.rate_limited == 3  # the exempt ones are not counted
+
+
 def test_configuration_changes_in_flight_are_bounded_per_client():
     """A change that builds a controller can take minutes; a client that fires many is
     answered 429 beyond BUILD_PER_CLIENT instead of tying up the worker threads."""
+    from mpclab.app.errors import install_handlers
+
+    builds = Builds(Settings(), GuardStats())
+    app = FastAPI()
+    install_handlers(app)
     release = asyncio.Event()
     entered = 0
 
-    async def slow_app(scope, receive, send):
+    @app.put("/api/config", dependencies=[Depends(builds.slot)])
+    async def slow():
         nonlocal entered
-        if scope["method"] == "PUT":
-            entered += 1
-            await release.wait()
-        await send({"type": "http.response.start", "status": 200, "headers": []})
-        await send({"type": "http.response.body", "body": b"{}"})
+        entered += 1
+        await release.wait()
+        return {}
 
-    guard = Guard(slow_app, Settings())
+    @app.get("/api/state")
+    async def state():
+        return {}
 
     async def go():
-        transport = httpx.ASGITransport(app=guard, client=("127.0.0.7", 5000))
-        async with httpx.AsyncClient(transport=transport, base_url="http://127.0.0.1") as c:
+        async with _asgi_client(app, "127.0.0.7") as c, _asgi_client(app, "127.0.0.8") as d:
             tasks = [asyncio.create_task(c.put("/api/config", json={})) for _ in range(2)]
             while entered < 2:
                 await asyncio.sleep(0.01)
             third = await c.put("/api/config", json={})
             other = await c.get("/api/state")  # reads are not held up
+            another = asyncio.create_task(d.put("/api/config", json={}))  # another client
+            while entered < 3:
+                await asyncio.sleep(0.01)
             release.set()
-            return third, other, [await t for t in tasks]
+            return third, other, [await t for t in (*tasks, another)]
 
-    third, other, first = asyncio.run(go())
+    third, other, done = asyncio.run(go())
     assert third.status_code == 429 and third.headers["Retry-After"] == "2"
-    assert "being applied" in third.json()["detail"]
-    assert other.status_code == 200 and [r.status_code for r in first] == [200, 200]
+    assert "being applied" in third.json()["detail"][0]["msg"]
+    assert other.status_code == 200 and [r.status_code for r in done] == [200, 200, 200]
+    assert builds._total == 0 and not builds._per_client  # every slot given back
 
 
-# --------------------------------------------------------------------------- the guard, unit
 def test_same_origin_and_host_parsing():
     assert same_origin("http://127.0.0.1:8000", "127.0.0.1:8000", "ws")
     assert same_origin("http://LOCALHOST:8000", "localhost:8000", "ws")
@@ -690,19 +1104,6 @@ def test_same_origin_and_host_parsing():
     assert not same_origin("http://127.0.0.1:99999", "127.0.0.1:99999", "ws")
     assert not same_origin("http://127.0.0.1:8000", "127.0.0.1:x", "ws")
     assert not same_origin("", "127.0.0.1:8000", "ws")
-
-
-def test_token_bucket_allows_a_burst_then_the_rate():
-    b = TokenBuckets(max_keys=8)
-    rule = RateRule("GET", "/x", burst=3, per_s=0.5)
-    assert [b.take(("a",), rule, now=0.0) for _ in range(3)] == [0.0, 0.0, 0.0]
-    assert b.take(("a",), rule, now=0.0) == pytest.approx(2.0)
-    assert b.take(("b",), rule, now=0.0) == 0.0  # per client
-    assert b.take(("a",), rule, now=2.0) == 0.0  # one token back after 2 s
-    assert b.take(("a",), rule, now=2.0) > 0
-    for i in range(100):  # many clients: the table stays bounded
-        b.take((f"c{i}",), rule, now=100.0 + i)
-    assert len(b._buckets) <= 8 + 1
 
 
 def test_stream_client_cap_and_send_timeout_in_process():
@@ -804,3 +1205,4 @@ def test_a_departed_client_ends_its_route_at_once_in_process():
     took = asyncio.run(go())
     assert took < security.DISCONNECT_GRACE_S + 0.5
     assert ended == {"cancelled": True} and stats.stream_clients == 0
+    assert math.isfinite(took)

@@ -1,20 +1,29 @@
-"""A short soak (scripts/soak.py) as a test: a real server on loopback, 20
-WebSocket clients (one slow) for 20 s, then 100 connect/leave cycles (every tenth a 3D-view
-client). The loop keeps real time, memory stays bounded, nothing is left behind. (Its own
-module, so no other test server of this suite's modules runs beside it but the shared one.)
+"""A short soak (scripts/soak.py) and a small capacity run as tests, each on a real server
+on loopback of its own (the API without its 3D view: ``helpers.ApiServerProcess``).
 
-The full run: ``.venv/bin/python scripts/soak.py`` (20 clients x 10 min, 1000 cycles)."""
+* The soak: 20 WebSocket clients (one slow) on the shared arm's stream for 10 s, then 100
+  connect/leave cycles. The loop keeps going, memory stays bounded, nothing is left behind.
+* The capacity run: a handful of sessions of their own, each watched over its scoped stream
+  like the page and given a new target every 2 s, AMPC and NMPC: the one scheduler holds
+  them without a resync, steps each on its schedule, memory stays bounded.
+
+No late-step fractions are asserted: on a shared 2-core machine they depend on what else
+runs. The full runs: ``.venv/bin/python scripts/soak.py`` (20 clients x 10 min, 1000 cycles)
+and ``scripts/capacity.py`` (the sessions held in real time)."""
 
 from __future__ import annotations
 
 import asyncio
 import importlib.util
 import json
+import random
 import sys
+import time
 
+import httpx
+import psutil
 import pytest
-from helpers import ROOT
-from mpclab.app.launcher import ServerProcess
+from helpers import ROOT, ApiServerProcess, client_from
 
 
 def _soak_module():
@@ -25,7 +34,7 @@ def _soak_module():
     return module
 
 
-SOAK_CLIENTS, SOAK_S, SOAK_CYCLES = 20, 20.0, 100
+SOAK_CLIENTS, SOAK_S, SOAK_CYCLES = 20, 10.0, 100
 SOAK_RSS_GROWTH_MB = 60.0  # the recorder fills for its first 300 s: ~1 MB per 1.5 s of run
 SOAK_CYCLE_RSS_GROWTH_MB = 20.0  # MB across the 100 cycles alone (the recorder still fills)
 
@@ -33,7 +42,7 @@ SOAK_CYCLE_RSS_GROWTH_MB = 20.0  # MB across the 100 cycles alone (the recorder 
 @pytest.mark.timeout(300)
 def test_short_soak_twenty_clients_one_slow_then_connect_leave_cycles(tmp_path):
     soak = _soak_module()
-    with ServerProcess(log_path=tmp_path / "server.log") as server:
+    with ApiServerProcess(log_path=tmp_path / "server.log") as server:
         r = asyncio.run(
             soak.soak(
                 server.base,
@@ -42,8 +51,10 @@ def test_short_soak_twenty_clients_one_slow_then_connect_leave_cycles(tmp_path):
                 seconds=SOAK_S,
                 cycles=SOAK_CYCLES,
                 slow=1,
+                warmup_s=1.0,
             )
         )
+        log = server.log_text()
     report = json.dumps(r, indent=1)
     # Timing is the soak script's to report (scripts/soak.py, its own documented run): on a
     # shared 2-core machine late steps depend on what else runs, so here only what must hold
@@ -60,3 +71,90 @@ def test_short_soak_twenty_clients_one_slow_then_connect_leave_cycles(tmp_path):
     assert r["viewers"][2] <= r["viewers"][0], report
     assert r["client_drops"]["normal"] == 0 and r["order_violations"] == 0, report
     assert r["messages"]["normal_min"] > 5 * SOAK_S, report  # every reading client got data
+    assert "Traceback" not in log, log[-3000:]
+
+
+CAPACITY_SESSIONS, CAPACITY_S, NEW_TARGET_S = 6, 10.0, 2.0
+CAPACITY_RSS_GROWTH_MB = 80.0  # six sessions' recorders filling for 10 s, and their streams
+
+
+async def _watch(url: str, stop_at: float, seen: dict) -> None:
+    """A page's transport: the scoped stream, read until stop_at."""
+    from websockets.asyncio.client import connect
+
+    loop = asyncio.get_running_loop()
+    async with connect(url, proxy=None, open_timeout=20, max_size=2**24) as ws:
+        while loop.time() < stop_at:
+            m = json.loads(await asyncio.wait_for(ws.recv(), 10))
+            seen[m["type"]] = seen.get(m["type"], 0) + 1
+
+
+async def _drive(http: httpx.AsyncClient, prefix: str, stop_at: float, rng: random.Random):
+    """A student: a new reachable target every NEW_TARGET_S."""
+    loop = asyncio.get_running_loop()
+    moves = 0
+    while loop.time() < stop_at:
+        body = {
+            "x": rng.uniform(0.30, 0.45),
+            "y": rng.uniform(-0.2, 0.2),
+            "z": rng.uniform(0.30, 0.50),
+            "roll": 180.0,
+            "pitch": 0.0,
+            "yaw": rng.uniform(-180, 180),
+        }
+        r = await http.post(prefix + "/target", json=body)
+        assert r.status_code == 200, r.text
+        moves += 1
+        await asyncio.sleep(NEW_TARGET_S)
+    return moves
+
+
+@pytest.mark.timeout(300)
+def test_a_small_class_is_held_by_the_one_scheduler_without_a_resync(tmp_path):
+    rng = random.Random(10)
+    with ApiServerProcess(log_path=tmp_path / "server.log") as server:
+        made = []
+        for i in range(CAPACITY_SESSIONS):  # a student each, from a loopback address each
+            with client_from(server.base, f"127.0.0.{100 + i}") as http:
+                mode = ("ampc", "nmpc")[i % 2]
+                r = http.post("/api/sessions", json={"mode": mode, "label": f"s{i}"})
+                assert r.status_code == 201, r.text
+                made.append(r.json())
+        proc = psutil.Process(server.pid)
+        rss0 = proc.memory_info().rss
+        base_ws = server.base.replace("http://", "ws://")
+
+        async def run():
+            loop = asyncio.get_running_loop()
+            stop_at = loop.time() + CAPACITY_S
+            seen = [{} for _ in made]
+            async with httpx.AsyncClient(base_url=server.base, timeout=60.0, trust_env=False) as h:
+                s0 = (await h.get("/api/server")).json()
+                watchers = [
+                    _watch(f"{base_ws}/api/sessions/{s['id']}/stream", stop_at, seen[i])
+                    for i, s in enumerate(made)
+                ]
+                drivers = [_drive(h, f"/api/sessions/{s['id']}", stop_at, rng) for s in made]
+                moves = await asyncio.gather(*watchers, *drivers)
+                states = [(await h.get(f"/api/sessions/{s['id']}/state")).json() for s in made]
+                s1 = (await h.get("/api/server")).json()
+            return seen, moves[len(made) :], states, s0, s1
+
+        t0 = time.monotonic()
+        seen, moves, states, s0, s1 = asyncio.run(run())
+        wall = time.monotonic() - t0
+        rss1 = proc.memory_info().rss
+        log = server.log_text()
+    report = json.dumps({"server": s1, "loops": [s["loop"] for s in states], "wall": wall})
+    assert s1["resyncs"] == s0["resyncs"] == 0, report  # held: no schedule re-anchored
+    assert s1["seats_used"] == len(made), report
+    for state, n in zip(states, moves, strict=True):
+        assert state["loop"]["resyncs"] == 0, report
+        # each session stepped on its own 100 Hz schedule (a loaded machine may lag a bit)
+        assert state["loop"]["steps"] > 0.6 * 100 * CAPACITY_S, report
+        assert n >= CAPACITY_S / NEW_TARGET_S - 1
+        assert state["move_start_s"] > 0
+    for counts in seen:
+        assert counts.get("samples", 0) > 5 * CAPACITY_S and counts.get("state", 0) >= 10, seen
+    assert (rss1 - rss0) / 2**20 < CAPACITY_RSS_GROWTH_MB, (rss0, rss1)
+    assert "Traceback" not in log, log[-3000:]

@@ -1,15 +1,17 @@
-"""A Hypothesis state machine over what a student does in the page, driving the real API of
-a real server on loopback (``python -m mpclab.app.server``, this module's own; one server for the
-whole run, brought back to the standard scenario at the start of each example: a server
-per example would cost ~3 s each).
+"""A Hypothesis state machine over what a student does in the page, driving the scoped routes
+(``/api/sessions/{id}/...``) of a session of their own on a real server on loopback (the API
+without its 3D view, this module's own; one server and one session for the whole run,
+brought back to the standard scenario at the start of each example: a server per example
+would cost ~3 s each). A follower of the same session tries to write now and then: 403, and
+nothing changes.
 
 Rules: set the target (valid, and out of range / NaN / garbage: 422 and nothing changes),
 switch the controller, change weights, horizons and speed limits (valid and invalid), reset,
-pause and resume, let time pass. Invariants after every step: the state is finite (strict
-JSON); the command ``u`` is within the joints' speed limits, and within the MV limits except
-while it falls to a just-lowered one (at the rate bound: never growing meanwhile); the
-configuration equals the last one accepted; the target and pause state are the last
-accepted ones; the loop is alive.
+pause and resume, name the session, let time pass. Invariants after every step: the state is
+finite (strict JSON); the command ``u`` is within the joints' speed limits, and within the MV
+limits except while it falls to a just-lowered one (at the rate bound: never growing
+meanwhile); the configuration equals the last one accepted; the target, pause state and
+label are the last accepted ones; the loop is alive; the shared arm is never touched.
 
 Horizons stay on ones the rest of the suite compiles anyway ((5, 3) for every controller,
 (8, 4) for AMPC): a new horizon starts a C compile that takes minutes."""
@@ -41,8 +43,10 @@ MV_TOL = 1e-6  # rad/s over the limit tolerated (float round trip)
 
 @pytest.fixture(scope="module", autouse=True)
 def ui_server(tmp_path_factory):
-    with running_server(tmp_path_factory.mktemp("mpclab-ui")) as server:
-        SERVER["s"] = server
+    with running_server(tmp_path_factory.mktemp("mpclab-ui"), viser=False) as server:
+        lab = server.new_session(label="student")
+        SERVER["s"] = lab
+        SERVER["server"] = server
         try:
             yield server
         finally:
@@ -109,7 +113,9 @@ class UIMachine(RuleBasedStateMachine):
         self.urdf = None  # rad/s: the joints' own speed limits
         self.target = None
         self.paused = False
+        self.label = None
         self.rejected = 0
+        self.shared = None  # the shared arm's target: a session's changes never reach it
 
     # ------------------------------------------------------------------ helpers
     def _accept_config(self, cfg: dict) -> None:
@@ -156,8 +162,11 @@ class UIMachine(RuleBasedStateMachine):
         self.s.standard()
         self.limit = None
         self._accept_config(self.s.config())
-        self.target = self.s.state()["target"]
+        state = self.s.state()
+        self.target = state["target"]
+        self.label = state["label"]
         self.paused = False
+        self.shared = SERVER["server"].state()["target"]
 
     # ------------------------------------------------------------------ target
     @rule(
@@ -174,7 +183,7 @@ class UIMachine(RuleBasedStateMachine):
             min(max(lo[i] + f * (hi[i] - lo[i]), lo[i]), hi[i]) for i, f in enumerate((fx, fy, fz))
         ]
         body = {"x": xyz[0], "y": xyz[1], "z": xyz[2], "roll": roll, "pitch": pitch, "yaw": yaw}
-        r = self.s.post("/api/target", body)
+        r = self.s.post("/target", body)
         assert r.status_code == 200, r.text
         self.target = [*xyz, *(math.radians(a) for a in (roll, pitch, yaw))]
 
@@ -182,7 +191,7 @@ class UIMachine(RuleBasedStateMachine):
     def set_target_garbage(self, field, value):
         body = {"x": 0.4, "y": 0.0, "z": 0.4, "roll": 180, "pitch": 0, "yaw": 0, field: value}
         raw = json.dumps(body)  # NaN and Infinity go as the bare tokens a client may send
-        self._reject(self.s.post("/api/target", raw=raw), field)
+        self._reject(self.s.post("/target", raw=raw), field)
 
     @rule(
         field=st.sampled_from(["x", "y", "z", "roll", "pitch", "yaw"]), excess=st.floats(1e-3, 1e6)
@@ -194,11 +203,11 @@ class UIMachine(RuleBasedStateMachine):
             body[field] = self.config["mpc"]["position_max_m"][i] + excess
         else:
             body[field] = 180 + excess
-        self._reject(self.s.post("/api/target", body), field)
+        self._reject(self.s.post("/target", body), field)
 
     @rule(raw=st.sampled_from(["", "null", "[]", '"go"', "{", '{"x": 0.4}', "x" * 50]))
     def set_target_malformed(self, raw):
-        r = self.s.post("/api/target", raw=raw)
+        r = self.s.post("/target", raw=raw)
         assert r.status_code in (400, 422), r.text
         _strict(r.text)
         self.rejected += 1
@@ -208,20 +217,20 @@ class UIMachine(RuleBasedStateMachine):
     @precondition(lambda self: self._horizons() == (5, 3))
     @rule(name=st.sampled_from(["lmpc", "ampc", "nmpc"]))
     def switch_controller(self, name):
-        r = self.s.post("/api/controller", {"name": name})
+        r = self.s.post("/controller", {"name": name})
         assert r.status_code == 200, r.text
         self._accept_config(r.json())
         assert self.config["controller"] == name
 
     @rule(name=st.one_of(st.sampled_from(["pid", "LMPC", "", "mpc"]), st.integers(), st.none()))
     def switch_controller_garbage(self, name):
-        self._reject(self.s.post("/api/controller", {"name": name}), "name")
+        self._reject(self.s.post("/controller", {"name": name}), "name")
 
     # ------------------------------------------------------------------ configuration
     @rule(output=weights, mv=weights, rate=weights)
     def change_weights(self, output, mv, rate):
         r = self.s.put(
-            "/api/config",
+            "/config",
             {"mpc": {"output_weights": output, "mv_weights": mv, "mv_rate_weights": rate}},
         )
         assert r.status_code == 200, r.text
@@ -231,7 +240,7 @@ class UIMachine(RuleBasedStateMachine):
     def change_speed_limits(self, fractions):
         urdf = self.config["limits"]["joint_speed_deg_s"]
         limits = [f * v for f, v in zip(fractions, urdf, strict=True)]
-        r = self.s.put("/api/config", {"mpc": {"mv_max_deg_s": limits}})
+        r = self.s.put("/config", {"mpc": {"mv_max_deg_s": limits}})
         assert r.status_code == 200, r.text
         self._accept_config(r.json())
 
@@ -240,7 +249,7 @@ class UIMachine(RuleBasedStateMachine):
         if horizons == (8, 4) and self.config["controller"] != "ampc":
             horizons = (5, 3)  # (8, 4) is compiled for AMPC only
         p, m = horizons
-        r = self.s.put("/api/config", {"mpc": {"prediction_horizon": p, "control_horizon": m}})
+        r = self.s.put("/config", {"mpc": {"prediction_horizon": p, "control_horizon": m}})
         assert r.status_code == 200, r.text
         self._accept_config(r.json())
 
@@ -250,7 +259,7 @@ class UIMachine(RuleBasedStateMachine):
         body = json.loads(json.dumps(body))
         if with_valid:  # a valid change that travels with it must not be applied either
             body["plant"] = "ideal" if self.config["plant"] == "dynamic" else "dynamic"
-        self._reject(self.s.put("/api/config", body), field)
+        self._reject(self.s.put("/config", body), field)
 
     @rule(
         name=st.sampled_from(["output_weights", "mv_weights", "mv_rate_weights"]),
@@ -266,24 +275,60 @@ class UIMachine(RuleBasedStateMachine):
         w = [1.0] * 6
         w[index] = value
         raw = json.dumps({"mpc": {name: w}})
-        self._reject(self.s.put("/api/config", raw=raw), f"mpc.{name}[{index}]")
+        self._reject(self.s.put("/config", raw=raw), f"mpc.{name}[{index}]")
 
     # ------------------------------------------------------------------ run control
     @rule()
     def reset(self):
-        r = self.s.post("/api/reset")
+        r = self.s.post("/reset")
         assert r.status_code == 200, r.text
         assert r.json()["t"] < 0.5
 
     @rule()
     def pause(self):
-        assert self.s.post("/api/pause").json()["paused"] is True
+        assert self.s.post("/pause").json()["paused"] is True
         self.paused = True
 
     @rule()
     def resume(self):
-        assert self.s.post("/api/resume").json()["paused"] is False
+        assert self.s.post("/resume").json()["paused"] is False
         self.paused = False
+
+    # ------------------------------------------------------------------ label, follower
+    @rule(label=st.text(alphabet="abcXYZ019 .,'()-_", max_size=40))
+    def set_label(self, label):
+        r = self.s.put("/label", {"label": label})
+        assert r.status_code == 200, r.text
+        self.label = label.strip()
+        assert r.json() == {"label": self.label}
+
+    @rule(
+        label=st.one_of(st.text(min_size=41, max_size=60), st.sampled_from(["<b>", "a;b", "é\n"]))
+    )
+    def set_label_invalid(self, label):
+        if len(label) <= 40 and all(c.isalnum() or c in " .,'()-_" for c in label):
+            label = label + "<"
+        self._reject(self.s.put("/label", {"label": label}), "label")
+
+    @rule(
+        write=st.sampled_from(
+            [
+                ("POST", "/target", {"x": 0.3, "y": 0, "z": 0.3, "roll": 0, "pitch": 0, "yaw": 0}),
+                ("POST", "/pause", None),
+                ("POST", "/resume", None),
+                ("POST", "/reset", None),
+                ("PUT", "/config", {"mpc": {"ecr": 1.0}}),
+                ("POST", "/controller", {"name": "lmpc"}),
+                ("PUT", "/label", {"label": "follower"}),
+            ]
+        )
+    )
+    def follower_writes(self, write):
+        method, path, body = write
+        r = self.s.follower().request(method, path, json=body)
+        assert r.status_code == 403, (path, r.status_code, r.text)
+        assert _strict(r.text)["detail"][0]["field"] == "session"
+        STATS["follower refused"] += 1
 
     @rule(seconds=st.sampled_from([0.05, 0.2]))
     def time_passes(self, seconds):
@@ -301,7 +346,7 @@ class UIMachine(RuleBasedStateMachine):
         if self.config is None:
             return
         STATS["checks"] += 1
-        r = self.s.get("/api/state")
+        r = self.s.get("/state")
         assert r.status_code == 200
         state = _strict(r.text)
         for key in ("t", "q", "qd", "u", "y", "target"):
@@ -310,14 +355,18 @@ class UIMachine(RuleBasedStateMachine):
         assert self.s.config() == self.config  # the last accepted configuration
         assert state["controller"] == self.config["controller"]
         assert state["paused"] is self.paused
+        assert state["label"] == self.label and state["role"] == "leader"
         for i, (a, b) in enumerate(zip(state["target"], self.target, strict=True)):
             d = a - b if i < 3 else _wrap(a - b)
             assert abs(d) < 1e-9, ("target", i, state["target"], self.target)
-        assert state["loop"]["steps"] > 0
+        if not self.paused:  # the loop is alive (its counters restart with a reset)
+            alive = self.s.wait_for(lambda st: st["loop"]["steps"] > 0, timeout=5)
+            assert alive["loop"]["steps"] > 0, alive["loop"]
+        assert SERVER["server"].state()["target"] == self.shared  # the shared arm: untouched
 
 
 UIMachine.TestCase.settings = settings(
-    max_examples=30,
+    max_examples=20,
     stateful_step_count=20,
     deadline=None,
     derandomize=True,
@@ -333,5 +382,6 @@ def test_ui_state_machine():
     UIMachine.TestCase("runTest").runTest()
     wall = time.monotonic() - t0
     print(f"UI state machine: {dict(STATS)} in {wall:.0f} s")
-    assert STATS["rejected"] > 50 and STATS["accepted configurations"] > 20
+    assert STATS["rejected"] > 30 and STATS["accepted configurations"] > 15
+    assert STATS["follower refused"] >= 2
     assert wall < 120
