@@ -1,4 +1,4 @@
-"""`mpclab`: run, compare, bench and serve.
+"""`mpclab`: run, compare, tune, sweep, bench and serve.
 
 Units at this edge follow the paper: joint angles and the target's angles in degrees,
 positions in m. Every bad value exits with status 2 and one line on stderr.
@@ -19,6 +19,7 @@ from mpclab.core.controllers.config import (
     QP_SOLVERS,
     RATE_BOUND_READINGS,
 )
+from mpclab.core.metrics import PAPER_TABLE3
 from mpclab.core.plant import PLANT_KINDS
 from mpclab.core.simulation import (
     STANDARD_DURATION_S,
@@ -106,34 +107,34 @@ def _add_move_args(p: argparse.ArgumentParser, duration_default: float) -> None:
         "commands exactly (default dynamic)",
     )
     p.add_argument(
-        "--qp-solver", choices=QP_SOLVERS, default="daqp", help="QP back end (default daqp)"
+        "--qp-solver", choices=QP_SOLVERS, default=None, help="QP back end (default daqp)"
     )
     p.add_argument(
         "--nmpc-method",
         choices=NMPC_METHODS,
-        default="rti",
+        default=None,
         help="NMPC: rti (one QP per sample), sqp (converged), ipopt (default rti)",
     )
     p.add_argument(
         "--orientation-error",
         choices=ORIENTATION_ERRORS,
-        default="log",
+        default=None,
         help="log: rotation-vector error, no singularity (default); rpy: the "
         "paper's roll/pitch/yaw outputs, singular at pitch = +-90 deg",
     )
-    p.add_argument("--prediction-horizon", type=int, default=5, help="samples (default 5)")
-    p.add_argument("--control-horizon", type=int, default=3, help="samples (default 3)")
+    p.add_argument("--prediction-horizon", type=int, default=None, help="samples (default 5)")
+    p.add_argument("--control-horizon", type=int, default=None, help="samples (default 3)")
     p.add_argument(
         "--rate-bound-reading",
         choices=RATE_BOUND_READINGS,
-        default="per_interval",
+        default=None,
         help="the MV-rate bound of 10: deg/s per control interval (MATLAB's "
         "meaning, default) or deg/s^2",
     )
     p.add_argument(
         "--mv-rate-limit-deg",
         type=_positive_float,
-        default=10.0,
+        default=None,
         help="MV-rate bound, all joints [deg/s per interval, or deg/s^2] (default 10)",
     )
     p.add_argument(
@@ -150,6 +151,13 @@ def _add_move_args(p: argparse.ArgumentParser, duration_default: float) -> None:
         metavar="N",
         help="fault injection: a NaN joint measurement every Nth step (0: never)",
     )
+    p.add_argument(
+        "--preset",
+        metavar="FILE|tuned|paper",
+        help="start from a preset: a preset file (mpclab tune --out) or a run record, "
+        "'tuned' (the shipped tuned preset of the controller) or 'paper' (Tables 1-2, the "
+        "default); the flags above override its fields",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -161,7 +169,12 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     run = sub.add_parser("run", help="simulate one controller on one move")
-    run.add_argument("--controller", choices=CONTROLLER_NAMES, default="ampc")
+    run.add_argument(
+        "--controller",
+        choices=CONTROLLER_NAMES,
+        default=None,
+        help="default: the preset file's controller, else ampc",
+    )
     _add_move_args(run, STANDARD_DURATION_S)
     run.add_argument("--out", type=Path, help="write the JSON run record here")
     run.add_argument("--csv", type=Path, help="write the samples as CSV here")
@@ -176,6 +189,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="where the three run records go (default runs/)",
     )
     cmp_.add_argument("--html", type=Path, help="write a self-contained HTML report here")
+
+    _add_tune_parsers(sub)
 
     bench = sub.add_parser("bench", help="measure the cost of every controller step")
     bench.add_argument("--json", type=Path, help="write the results as JSON here")
@@ -222,17 +237,30 @@ def _check_move(sim_cfg: SimulationConfig, start: np.ndarray, target: np.ndarray
             )
 
 
-def _sim_config(args, controller: str) -> SimulationConfig:
+def _preset_mpc(args, controller: str) -> MPCConfig:
+    """The preset's configuration (the paper's without --preset). A bad preset raises
+    core's ConfigError naming the field: one line, exit 2, before anything runs."""
+    if getattr(args, "preset", None) is None:
+        return MPCConfig()
+    from mpclab.core.presets import load_preset
+
+    return load_preset(args.preset, controller)
+
+
+def _sim_config(args, controller: str, base: MPCConfig | None = None) -> SimulationConfig:
+    base = base if base is not None else _preset_mpc(args, controller)
+    flags = {
+        "qp_solver": args.qp_solver,
+        "nmpc_method": args.nmpc_method,
+        "prediction_horizon": args.prediction_horizon,
+        "control_horizon": args.control_horizon,
+        "rate_bound_reading": args.rate_bound_reading,
+        "orientation_error": args.orientation_error,
+    }
+    if args.mv_rate_limit_deg is not None:
+        flags["mv_rate_max"] = (math.radians(args.mv_rate_limit_deg),) * 6
     try:
-        mpc = MPCConfig(
-            qp_solver=args.qp_solver,
-            nmpc_method=args.nmpc_method,
-            prediction_horizon=args.prediction_horizon,
-            control_horizon=args.control_horizon,
-            rate_bound_reading=args.rate_bound_reading,
-            mv_rate_max=(math.radians(args.mv_rate_limit_deg),) * 6,
-            orientation_error=args.orientation_error,
-        )
+        mpc = base.replace(**{k: v for k, v in flags.items() if v is not None})
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     faults = FaultInjection(
@@ -303,6 +331,12 @@ def _summary_lines(rec: dict) -> list[str]:
 
 
 def cmd_run(args) -> int:
+    if args.controller is None:
+        args.controller = "ampc"
+        if args.preset not in (None, "paper", "tuned"):
+            from mpclab.core.presets import read_preset
+
+            args.controller = read_preset(args.preset, "ampc").controller or "ampc"
     cfg = _sim_config(args, args.controller)
     start, target = _move(args)
     _check_move(cfg, start, target)
@@ -322,19 +356,289 @@ def cmd_compare(args) -> int:
     start, target = _move(args)
     from mpclab.core.report import html_report, table3_text, to_json
 
-    records = {}
-    for name in CONTROLLER_NAMES:
-        cfg = _sim_config(args, name)
+    # every configuration (and preset) is checked before anything runs or is written
+    configs = {name: _sim_config(args, name) for name in CONTROLLER_NAMES}
+    for cfg in configs.values():
         _check_move(cfg, start, target)
+    records = {}
+    for name, cfg in configs.items():
         records[name] = _simulate(cfg, start, target, args.duration)
         _write(args.out_dir / f"{name}.json", to_json(records[name]))
     for rec in records.values():
         print("\n".join(_summary_lines(rec)))
     print()
-    print(table3_text(records))
+    if args.preset is not None and args.preset != "paper":
+        print(_table3_beside(records, "tuned" if args.preset == "tuned" else "preset"))
+    else:
+        print(table3_text(records))
     print(f"\nrun records: {', '.join(str(args.out_dir / (n + '.json')) for n in records)}")
     if args.html:
         _write(args.html, html_report(records, title="MPC Lab comparison"))
+    return 0
+
+
+def _table3_beside(records: dict, label: str) -> str:
+    """Table 3's step figures: ours (from the preset) beside the paper's, and which wins."""
+    from mpclab.core.tune import paper_comparison, table3_figures
+
+    names = [n for n in records if n in PAPER_TABLE3]
+    head = f"{'Parameter':<22}" + "".join(
+        f"{n.upper() + ' ' + label:>16}{'paper':>10}{'':>3}" for n in names
+    )
+    lines = [head, "-" * len(head)]
+    total = "".join(
+        f"{records[n]['metrics']['solve_time']['total_s']:>16.4f}"
+        f"{PAPER_TABLE3[n]['total_solve_time_s']:>10.4g}{'':>3}"
+        for n in names
+    )
+    lines.append(f"{'Solution total time [s]':<22}{total}")
+    rows = {n: paper_comparison(table3_figures(records[n]["metrics"]), n) for n in names}
+    labels = {"overshoot_pct": "Overshoot [%]", "rise_time_s": "Rise time [s]"}
+    labels["accuracy_pct"] = "Accuracy [%]"
+    for i, row in enumerate(rows[names[0]]):
+        cells = ""
+        for n in names:
+            r = rows[n][i]
+            ours = "n/a" if r["ours"] is None else f"{r['ours']:.4f}"
+            cells += f"{ours:>16}{r['paper']:>10.4g}{'  <' if r['better'] else '   ':>3}"
+        lines.append(f"{labels[row['figure']] + ' ' + row['channel']:<22}{cells}")
+    wins = sum(r["better"] for n in names for r in rows[n])
+    lines.append(
+        f"('<': strictly better than the paper; {wins} of {sum(len(v) for v in rows.values())})"
+    )
+    return "\n".join(lines)
+
+
+def _add_tune_parsers(sub) -> None:
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--controller", choices=CONTROLLER_NAMES, default="ampc")
+    common.add_argument(
+        "--moves",
+        default=None,
+        help="the suite: standard and random:N (N reachable moves drawn from --seed), comma "
+        "separated (tune: standard,random:12; sweep: standard)",
+    )
+    common.add_argument("--seed", type=int, default=1, help="seed of the random moves (1)")
+    common.add_argument(
+        "--workers", type=int, default=1, help="worker processes on this machine (default 1)"
+    )
+    common.add_argument(
+        "--ray",
+        metavar="ADDRESS",
+        help="run on a Ray cluster (host:port of its head; 'auto'): trials as Ray tasks",
+    )
+    common.add_argument(
+        "--duration", type=_positive_float, default=STANDARD_DURATION_S, help="s per move (15)"
+    )
+    common.add_argument("--plant", choices=PLANT_KINDS, default="dynamic")
+    common.add_argument(
+        "--preset",
+        metavar="FILE|tuned|paper",
+        default=None,
+        help="the configuration the settings are applied to (default paper)",
+    )
+    common.add_argument("--quiet", action="store_true", help="one line per trial, no bar")
+
+    tune = sub.add_parser(
+        "tune",
+        parents=[common],
+        help="optimise the MPC settings over a suite of moves (Optuna; Pareto front)",
+    )
+    tune.add_argument(
+        "--trials", type=int, default=100, help="finished trials the study should hold (100)"
+    )
+    tune.add_argument("--study", help="study name (default mpclab-CONTROLLER)")
+    tune.add_argument(
+        "--storage",
+        default="sqlite:///runs/tune.db",
+        help="sqlite:///PATH or journal:PATH (Optuna's journal file); the same storage and "
+        "study resume (default sqlite:///runs/tune.db)",
+    )
+    tune.add_argument("--out", type=Path, help="the preset file (default runs/tuned-CTRL.json)")
+    tune.add_argument("--html", type=Path, help="Pareto front and importances (default: --out's)")
+    tune.add_argument("--csv", type=Path, help="every trial (default: next to --out)")
+    tune.add_argument("--space", type=Path, help="search space JSON: {name: {low, high, log}}")
+    tune.add_argument(
+        "--beat-paper",
+        action="store_true",
+        help="a constraint: beat the paper's Table 3 step figures on the standard move",
+    )
+    tune.add_argument("--sampler", choices=("tpe", "nsga2", "random"), default="tpe")
+    tune.add_argument(
+        "--pick",
+        default="knee",
+        help="which front point the preset takes: knee (nearest the ideal, objectives scaled "
+        "over the front) or an objective's name (default knee)",
+    )
+
+    sweep = sub.add_parser(
+        "sweep", parents=[common], help="a grid over one or two settings: CSV and HTML"
+    )
+    sweep.add_argument(
+        "--set",
+        dest="sets",
+        action="append",
+        required=True,
+        metavar="NAME=LOW:HIGH:COUNT[:log]",
+        help="a swept setting (once or twice), e.g. prediction_horizon=5:30:6 or "
+        "rate_weight=0.01:1:5:log, or NAME=a,b,c",
+    )
+    sweep.add_argument("--csv", type=Path, help="default runs/sweep-CONTROLLER.csv")
+    sweep.add_argument("--html", type=Path, help="default runs/sweep-CONTROLLER.html")
+
+
+def _check_counts(args) -> None:
+    if args.workers < 1:
+        raise UsageError(f"--workers: must be >= 1, got {args.workers}")
+    if getattr(args, "trials", 1) < 1:
+        raise UsageError(f"--trials: must be >= 1, got {args.trials}")
+
+
+def _base_dict(args) -> dict:
+    import json
+
+    return json.loads(json.dumps(_preset_mpc(args, args.controller).to_dict()))
+
+
+class _Progress:
+    """A tqdm bar on a terminal; one line per trial under --quiet or without a terminal."""
+
+    def __init__(self, total: int, quiet: bool, unit: str = "trial"):
+        self.bar = None
+        if not quiet and sys.stderr.isatty():
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, unit=unit, file=sys.stderr, dynamic_ncols=True)
+
+    def update(self, line: str, postfix: str = "") -> None:
+        if self.bar is not None:
+            self.bar.update(1)
+            if postfix:
+                self.bar.set_postfix_str(postfix)
+        else:
+            print(line, flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def cmd_tune(args) -> int:
+    import shlex
+
+    from mpclab.core import tune
+
+    _check_counts(args)
+    space = tuple(tune.load_space(args.space))
+    spec = tune.TuneSpec(
+        controller=args.controller,
+        trials=args.trials,
+        workers=args.workers,
+        moves=args.moves or "standard,random:12",
+        seed=args.seed,
+        study=args.study,
+        storage=args.storage,
+        space=space,
+        duration_s=args.duration,
+        plant=args.plant,
+        beat_paper=args.beat_paper,
+        sampler=args.sampler,
+        ray=args.ray,
+        base=_base_dict(args),
+    )
+    if args.pick != "knee" and args.pick not in tune.OBJECTIVES:
+        raise UsageError(f"--pick: knee or one of {', '.join(tune.OBJECTIVES)}")
+    out = args.out or Path("runs") / f"tuned-{args.controller}.json"
+    html_path = args.html or out.with_suffix(".html")
+    csv_path = args.csv or out.with_suffix(".csv")
+    study = tune.create_study(spec)  # a mismatching resume is refused before anything runs
+    done = len(tune.finished_trials(study))
+    progress = _Progress(max(0, spec.trials - done), args.quiet)
+    best = [math.inf]
+
+    def report(summary: dict) -> None:
+        if summary.get("feasible") and summary["values"]:
+            best[0] = min(best[0], summary["values"][0])
+        line = next(tune.iter_progress_lines(summary))
+        progress.update(line, f"best feasible overshoot {best[0]:.3f} %")
+
+    try:
+        result = tune.run_study(spec, report=report)
+    finally:
+        progress.close()
+    study = tune.load_study(spec)
+    print(
+        f"study {spec.study_name()} in {spec.storage}: {result.finished} finished trials "
+        f"({result.ran} run now in {result.wall_s:.1f} s)"
+    )
+    _write(csv_path, tune.trials_csv(study))
+    _write(html_path, tune.study_html(study, title=f"MPC Lab tuning: {args.controller.upper()}"))
+    picked = tune.pick_trial(study, args.pick)
+    if picked is None:
+        print("no feasible trial yet: no preset written", file=sys.stderr)
+        print(f"trials: {csv_path}; front: {html_path}")
+        return 1
+    import json
+
+    command = "mpclab " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    preset = tune.trial_preset(picked, spec, command=command)
+    _write(out, json.dumps(preset, indent=1) + "\n")
+    obj = preset["provenance"]["objectives"]
+    print(
+        f"picked trial {picked.number} ({args.pick}): overshoot {obj['overshoot_pct']:.3f} %, "
+        f"rise {obj['rise_time_s']:.3f} s, rmse/move {obj['rmse_rel']:.4f}, "
+        f"p99 {obj['solve_time_p99_s'] * 1e6:.0f} us"
+    )
+    print(f"preset: {out}; trials: {csv_path}; front and importances: {html_path}")
+    return 0
+
+
+def cmd_sweep(args) -> int:
+    from mpclab.core import tune
+
+    _check_counts(args)
+    axes = tuple(tune.parse_axis(s) for s in args.sets)
+    if len(axes) > 2:
+        raise UsageError("--set: a sweep takes one or two settings")
+    spec = tune.SweepSpec(
+        controller=args.controller,
+        axes=axes,
+        moves=args.moves or "standard",
+        seed=args.seed,
+        workers=args.workers,
+        duration_s=args.duration,
+        plant=args.plant,
+        ray=args.ray,
+        base=_base_dict(args),
+    )
+    points = spec.points()
+    base = _preset_mpc(args, args.controller)
+    for p in points:  # every point a valid configuration before anything runs
+        tune.apply_settings(base, p)
+    progress = _Progress(len(points), args.quiet, unit="point")
+
+    def report(i: int, n: int, row: dict) -> None:
+        settings = ", ".join(f"{a.name}={row[a.name]}" for a in axes)
+        if "error" in row:
+            progress.update(f"[{i}/{n}] {settings}: {row['error']}")
+            return
+        progress.update(
+            f"[{i}/{n}] {settings}: overshoot {row['overshoot_pct']:.3f} %  rise "
+            f"{row['rise_time_s']:.3f} s  rmse/move {row['rmse_rel']:.4f}  p99 "
+            f"{row['solve_time_p99_s'] * 1e6:.0f} us  "
+            f"{'feasible' if row['feasible'] else 'infeasible'}"
+        )
+
+    try:
+        rows = tune.run_sweep(spec, report=report)
+    finally:
+        progress.close()
+    stem = Path("runs") / f"sweep-{args.controller}"
+    csv_path = args.csv or stem.with_suffix(".csv")
+    html_path = args.html or stem.with_suffix(".html")
+    _write(csv_path, tune.sweep_csv(rows))
+    _write(html_path, tune.sweep_html(spec, rows))
+    print(f"{len(rows)} points; CSV: {csv_path}; HTML: {html_path}")
     return 0
 
 
@@ -350,7 +654,14 @@ def cmd_serve(args) -> int:
     return serve(host=args.host, port=args.port, viser_port=args.viser_port)
 
 
-COMMANDS = {"run": cmd_run, "compare": cmd_compare, "bench": cmd_bench, "serve": cmd_serve}
+COMMANDS = {
+    "run": cmd_run,
+    "compare": cmd_compare,
+    "tune": cmd_tune,
+    "sweep": cmd_sweep,
+    "bench": cmd_bench,
+    "serve": cmd_serve,
+}
 
 
 def main(argv: list[str] | None = None) -> int:
