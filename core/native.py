@@ -11,6 +11,7 @@ buffers with no per-call conversion; :func:`cholesky_solve` is a symbolic SPD so
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import os
 import shutil
@@ -152,6 +153,45 @@ def compiled(function: ca.Function, on_ready=None) -> ca.Function:
         threading.Thread(target=work, name=f"compile-{name}", daemon=True).start()
         return function
     return load() if _compile_to(so, source, cc) else function
+
+
+_blas_setters: list | None = None
+_blas_thread = threading.local()  # .single: this thread's BLAS already set to one thread
+
+
+def _openblas_setters() -> list:
+    """``openblas_set_num_threads_local`` of every OpenBLAS loaded in this process (numpy
+    and scipy each bundle one); empty where none is found (not Linux, another BLAS, an
+    OpenBLAS older than 0.3.27)."""
+    global _blas_setters
+    if _blas_setters is None:
+        found = []
+        try:
+            with open("/proc/self/maps") as maps:
+                paths = {line.split()[-1] for line in maps if "openblas" in line.lower()}
+        except OSError:
+            paths = set()
+        for path in sorted(paths):
+            try:
+                fn = ctypes.CDLL(path).openblas_set_num_threads_local
+            except (OSError, AttributeError):
+                continue
+            fn.restype, fn.argtypes = ctypes.c_int, [ctypes.c_int]
+            found.append(fn)
+        _blas_setters = found
+    return _blas_setters
+
+
+def single_threaded_blas() -> None:
+    """Run the calling thread's BLAS and LAPACK calls on that thread alone (once per
+    thread; other threads keep their setting). Measured here on 2 cores under load: a
+    Cholesky of a (180, 180) matrix took 63 ms with OpenBLAS's 2 threads, 1 ms with one;
+    at the sizes of an MPC step the threads only wait for each other."""
+    if getattr(_blas_thread, "single", False):
+        return
+    for setter in _openblas_setters():
+        setter(1)
+    _blas_thread.single = True
 
 
 class Buffered:

@@ -8,8 +8,19 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-from mpclab.core.controllers.codegen import N_PARAMS, PARAM_SLICES, Buffered, lin_size, qp_functions
+from mpclab.core.controllers.codegen import (
+    N_PARAMS,
+    PARAM_SLICES,
+    QP_PATH_COMPILED,
+    QP_PATH_NUMERIC,
+    QP_PATHS,
+    Buffered,
+    compiled_fits,
+    lin_size,
+    qp_functions,
+)
 from mpclab.core.controllers.config import MPCConfig
+from mpclab.core.controllers.numeric import NumericBuilder, NumericPost
 from mpclab.core.controllers.qp import CondensedQP, QPSolution, make_backend
 from mpclab.core.robot import Robot, pose_error, rotation_error
 
@@ -37,8 +48,10 @@ class StepRecord:
 
 
 class MPCController:
-    """Common machinery: the condensed QP built by a compiled function, its back end, the
-    fallback policy.
+    """Common machinery: the condensed QP (built by one compiled function for small
+    horizons, condensed in numpy around a compiled per-stage function for large ones:
+    ``qp_path``, chosen by :func:`~core.controllers.codegen.compiled_fits` unless given), its
+    back end, the fallback policy.
 
     ``step(q, target)`` returns ``(command (6,) rad/s, StepRecord)``; it never sleeps,
     draws or logs. Subclasses set ``name`` (the builder kind) and fill the ``lin`` input
@@ -50,7 +63,7 @@ class MPCController:
     #: the QP's Hessian and constraint matrix change every step (False: only f and bounds)
     structure_changes = True
 
-    def __init__(self, robot: Robot, config: MPCConfig | None = None):
+    def __init__(self, robot: Robot, config: MPCConfig | None = None, qp_path: str | None = None):
         self.robot = robot
         self.config = cfg = config if config is not None else MPCConfig()
         self.mv_max = cfg.mv_limit(robot.limits.velocity)
@@ -76,14 +89,14 @@ class MPCController:
         ):
             self.params[PARAM_SLICES[key]] = value
         self.orientation = cfg.orientation_error
-        builder, post = qp_functions(
-            robot.model,
-            self.name,
-            p,
-            m,
-            tuple(int(c) for c in qp.bounded_channels),
-            self.orientation,
-        )
+        bounded = tuple(int(c) for c in qp.bounded_channels)
+        if qp_path is None:
+            qp_path = QP_PATH_COMPILED if compiled_fits(self.name, p, m) else QP_PATH_NUMERIC
+        if qp_path not in QP_PATHS:
+            raise ValueError(f"qp_path: one of {QP_PATHS}")
+        #: "compiled" (one symbolic function per horizon, fastest steps, for small horizons)
+        #: or "numeric" (numpy condensing around a compiled per-stage kinematics function)
+        self.qp_path = qp_path
         self._qr = np.zeros(12)  # one buffer: a single finiteness check covers both
         self._q = self._qr[:6]  # measured joints, rad
         self._r = self._qr[6:]  # target pose, m and rad
@@ -100,36 +113,41 @@ class MPCController:
         self._hi = np.zeros(6)
         self._neg_mv_max = -self.mv_max
         self._diff = np.zeros(6)
-        self._build = Buffered(
-            builder,
-            inputs=[self._q, self._r, self._u_prev, self._lin, self.params],
-            outputs=[
-                qp.H,
-                qp.f,
-                qp.A,
-                qp.bu,
-                qp.bl,
-                self._c,
-                self._S,
-                self._e0,
-                self._z_unc,
-                self._violation,
-            ],
-        )
-        self._post = Buffered(
-            post,
-            inputs=[
-                self._z,
-                self._c,
-                self._S,
-                self._e0,
-                self._u_prev,
-                self.params,
-                self._command,
-                self._r,
-            ],
-            outputs=[np.zeros(4), np.zeros((p, 6)), np.zeros(2)],
-        )
+        build_in = [self._q, self._r, self._u_prev, self._lin, self.params]
+        build_out = [
+            qp.H,
+            qp.f,
+            qp.A,
+            qp.bu,
+            qp.bl,
+            self._c,
+            self._S,
+            self._e0,
+            self._z_unc,
+            self._violation,
+        ]
+        post_in = [
+            self._z,
+            self._c,
+            self._S,
+            self._e0,
+            self._u_prev,
+            self.params,
+            self._command,
+            self._r,
+        ]
+        post_out = [np.zeros(4), np.zeros((p, 6)), np.zeros(2)]
+        self._build: Buffered | NumericBuilder
+        self._post: Buffered | NumericPost
+        if qp_path == QP_PATH_COMPILED:
+            builder, post = qp_functions(robot.model, self.name, p, m, bounded, self.orientation)
+            self._build = Buffered(builder, inputs=build_in, outputs=build_out)
+            self._post = Buffered(post, inputs=post_in, outputs=post_out)
+        else:
+            self._build = NumericBuilder(
+                robot.model, self.name, p, m, bounded, self.orientation, build_in, build_out
+            )
+            self._post = NumericPost(p, m, self.orientation, post_in, post_out)
         assert rows == qp.A.shape[0]
         self.backend = make_backend(cfg.qp_solver, qp, cfg.solve_time_limit_s)
         self._has_plan = False

@@ -61,6 +61,20 @@ PARAM_SLICES = {
 N_PARAMS = 63
 
 
+QP_PATH_COMPILED = "compiled"
+QP_PATH_NUMERIC = "numeric"
+QP_PATHS = (QP_PATH_COMPILED, QP_PATH_NUMERIC)
+#: The largest (control horizon, prediction horizon) the compiled symbolic builder is used
+#: for, per kind; beyond them the numeric condensing (:mod:`core.controllers.numeric`).
+COMPILED_MAX = {"lmpc": (3, 10), "ampc": (3, 10), "nmpc": (3, 5)}
+
+
+def compiled_fits(kind: str, p: int, m: int) -> bool:
+    """Whether the compiled builder is the path for this horizon (see :data:`COMPILED_MAX`)."""
+    m_max, p_max = COMPILED_MAX[kind]
+    return m <= m_max and p <= p_max
+
+
 def _wrap(a):
     return ca.atan2(ca.sin(a), ca.cos(a))
 
@@ -75,6 +89,26 @@ def _structure(p: int, m: int):
 
 def lin_size(kind: str, m: int) -> int:
     return {"lmpc": 36, "ampc": 1, "nmpc": 6 * m}[kind]
+
+
+def stage_function(model: RobotModel, orientation: str, r=None, prm=None) -> ca.Function:
+    """One stage of every prediction: (q (6,), r (6,), params) -> (the output coordinates y
+    (6,), the tracking error r - y (6,) with wrapped angles or the rotation-log error, the
+    Jacobian dy/dq (6, 6)): the analytic one for "rpy", the geometric one for "log"."""
+    r = ca.SX.sym("r", 6) if r is None else r
+    prm = ca.SX.sym("params", N_PARAMS) if prm is None else prm
+    qs = ca.SX.sym("qs", 6)
+    kin = kinematics_expression(model, qs, prm[PARAM_SLICES["damping"]])
+    if orientation == "rpy":
+        err_s = r - ca.vertcat(kin["p"], kin["rpy"])
+        err_s = ca.vertcat(err_s[:3], _wrap(err_s[3:]))
+        jac_s = kin["Ja"]
+    else:
+        rot_err = log3_expression(rpy_to_matrix_expression(r[3:]) @ kin["R"].T)
+        err_s = ca.vertcat(r[:3] - kin["p"], rot_err)
+        jac_s = kin["Jg"]
+    y_s = ca.vertcat(r[:3] - err_s[:3], kin["rpy"] if orientation == "rpy" else -err_s[3:])
+    return ca.Function(f"mpclab_stage_{orientation}", [qs, r, prm], [y_s, err_s, jac_s])
 
 
 def build_qp_function(
@@ -103,19 +137,7 @@ def build_qp_function(
     T = P["T"]
     block, cumulative, diff = _structure(p, m)
 
-    qs = ca.SX.sym("qs", 6)
-    kin = kinematics_expression(model, qs, P["damping"])
-    if orientation == "rpy":
-        err_s = r - ca.vertcat(kin["p"], kin["rpy"])
-        err_s = ca.vertcat(err_s[:3], _wrap(err_s[3:]))
-        jac_s = kin["Ja"]
-    else:
-        rot_err = log3_expression(rpy_to_matrix_expression(r[3:]) @ kin["R"].T)
-        err_s = ca.vertcat(r[:3] - kin["p"], rot_err)
-        jac_s = kin["Jg"]
-    y_s = ca.vertcat(r[:3] - err_s[:3], kin["rpy"] if orientation == "rpy" else -err_s[3:])
-    # per stage: the output coordinates y, the tracking error r - y, the Jacobian dy/dq
-    pose_jac = ca.Function("pose_jac", [qs, r, prm], [y_s, err_s, jac_s])
+    pose_jac = stage_function(model, orientation, r, prm)
 
     # stage Jacobians J_i, nominal outputs y_hat_i, affine offsets
     if kind == "nmpc":

@@ -36,8 +36,8 @@ class NonlinearMPC(MPCController):
     name = "nmpc"
     description = "Nonlinear MPC: prediction through the forward kinematics"
 
-    def __init__(self, robot, config=None):
-        super().__init__(robot, config)
+    def __init__(self, robot, config=None, qp_path=None):
+        super().__init__(robot, config, qp_path)
         self._ipopt: ca.Function | None = None  # built on the first IPOPT solve
 
     def _fill_initial_guess(self, out: np.ndarray) -> np.ndarray:
