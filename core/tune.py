@@ -52,6 +52,7 @@ import os
 import queue as queue_module
 import sys
 import time
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -1011,9 +1012,11 @@ def importances(study: Any) -> dict[str, dict[str, float]]:
     evaluator = optuna.importance.PedAnovaImportanceEvaluator()
     for j, name in enumerate(OBJECTIVES):
         try:
-            out[name] = optuna.importance.get_param_importances(
-                study, evaluator=evaluator, target=functools.partial(_value_of, j=j)
-            )
+            with warnings.catch_warnings():  # its note that low values are the goal: they are
+                warnings.simplefilter("ignore", UserWarning)
+                out[name] = optuna.importance.get_param_importances(
+                    study, evaluator=evaluator, target=functools.partial(_value_of, j=j)
+                )
         except (RuntimeError, ValueError, ZeroDivisionError):
             continue
     return out
