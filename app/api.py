@@ -769,11 +769,10 @@ def session_routes(ctx, resolve) -> APIRouter:
 def samples_message(epoch: int, part: list) -> dict:
     """A stream message of samples: the first (primary) lane's at the top level, and every
     lane in ``lanes`` when there are several (a race). Values stay numpy: the encoder
-    (``json_bytes``) writes them, NaN as null."""
-    names = list(part[0][2]) if part else []
+    (``json_bytes``) writes them, NaN as null. A controller switch renames a single
+    session's lane mid-stream: each sample's own first lane is the primary one."""
 
-    def lane(name: str) -> dict:
-        rows = [it[2][name] for it in part]
+    def fields(rows: list) -> dict:
         return {
             "y": [r[0] for r in rows],
             "target": [r[1] for r in rows],
@@ -787,16 +786,16 @@ def samples_message(epoch: int, part: list) -> dict:
             "fallback": [r[9] for r in rows],  # 0 none, 1 shifted, 2 decelerate
         }
 
-    lanes = {name: lane(name) for name in names}
     message = {
         "type": "samples",
         "epoch": epoch,
         "seq": part[-1][0] if part else 0,
         "t": [it[1] for it in part],
-        **(lanes[names[0]] if names else {}),
+        **fields([next(iter(it[2].values())) for it in part]),
     }
-    if len(names) > 1:
-        message["lanes"] = lanes
+    if part and len(part[-1][2]) > 1:  # a race: the lanes every sample of the part has
+        names = [n for n in part[-1][2] if all(n in it[2] for it in part)]
+        message["lanes"] = {n: fields([it[2][n] for it in part]) for n in names}
     return message
 
 

@@ -392,6 +392,7 @@ class Session:
             with self.lock:
                 self.idle_paused = False
                 self.resync = True
+                self._restart_pace()
 
     # ------------------------------------------------------------------ changes
     def set_target(self, pose, *, from_lesson: bool = False) -> None:
@@ -494,6 +495,7 @@ class Session:
         with self.lock:
             self.paused = bool(paused)
             self.resync = True
+            self._restart_pace()
 
     def set_speed(self, speed: str) -> None:
         if speed not in SPEEDS:
@@ -501,6 +503,7 @@ class Session:
         with self.lock:
             self.speed = speed
             self.resync = True
+            self._restart_pace()
 
     def set_label(self, label: str) -> None:
         with self.lock:
@@ -533,7 +536,7 @@ class Session:
         self._stream.clear()
         self._table = None
         self.loop = LoopStats()
-        self._pace.clear()
+        self._restart_pace()
         self.epoch += 1
         self.resync = True
 
@@ -579,6 +582,11 @@ class Session:
             lesson["done"] = True
             self._save_run_locked(f"lesson {lesson['id']} (live)", whole=True)
 
+    def _restart_pace(self) -> None:
+        """The pace is measured from now (after a reset, a pause, a change of speed)."""
+        self._pace.clear()
+        self._pace.append((time.perf_counter(), self.primary.sim.t, self.loop.deadline_misses))
+
     def realtime(self) -> dict:
         """How the session keeps pace: ``factor`` (simulated s per wall s over the last
         seconds), ``behind`` (a real-time session that runs slower than 0.95x), ``cause``
@@ -586,12 +594,12 @@ class Session:
         pace = list(self._pace)
         if self.paused or self.idle_paused:
             return {"factor": None, "behind": False, "cause": None, "status": "paused"}
-        if len(pace) < 2:
+        now = time.perf_counter()
+        if not pace or now - pace[0][0] < 1.0:
             return {"factor": None, "behind": False, "cause": None, "status": self.speed}
-        (w0, t0, d0), (w1, t1, d1) = pace[0], pace[-1]
-        if time.perf_counter() - w1 > 1.0:  # no step for a second: stalled
-            w1, t1 = time.perf_counter(), t1
-        factor = (t1 - t0) / (w1 - w0) if w1 > w0 else None
+        w0, t0, d0 = pace[0]
+        t1, d1 = self.primary.sim.t, self.loop.deadline_misses  # up to now: a stall shows
+        factor = (t1 - t0) / (now - w0)
         behind = self.speed == "realtime" and factor is not None and factor < 0.95
         cause = None
         if behind:

@@ -17,15 +17,23 @@ import asyncio
 import concurrent.futures as cf
 import logging
 import multiprocessing as mp
+import os
 import threading
 
 log = logging.getLogger("mpclab.workers")
 
 UPLOAD_DEADLINE_S = 60.0  # s a run record may take to parse
+WORKER_NICE = 10  # the workers' priority below the server's
 
 
 def _limit_memory(max_bytes: int | None) -> None:
-    """In a worker: cap its address space (a bomb of a file cannot take the machine)."""
+    """In a worker: yield the CPU to the server's loop (nice 10: on a 2-core machine a parse
+    at full priority made /api/health wait), and cap the address space (a bomb of a file
+    cannot take the machine)."""
+    try:
+        os.nice(WORKER_NICE)
+    except OSError:
+        pass
     if max_bytes:
         import resource
 

@@ -182,5 +182,5 @@ def plant_function(model: RobotModel, steps: int) -> ca.Function:
     """The plant period function for ``steps`` steps, compiled and cached (the virtual
     machine's while a background compile runs; later calls get the compiled one)."""
     return compiled_cached(
-        ("plant", id(model), int(steps)), lambda: plant_period_function(model, steps)
+        ("plant", model.digest, int(steps)), lambda: plant_period_function(model, steps)
     )

@@ -104,11 +104,12 @@ def _compile_to(so: Path, source: bytes, cc: str) -> bool:
         return False
 
 
-def compiled(function: ca.Function, on_ready=None) -> ca.Function:
+def compiled(function: ca.Function, on_ready=None, index: Path | None = None) -> ca.Function:
     """The function compiled to a shared library (cached on disk by a hash of its C code),
     or the function itself where that is not possible. With background compiling on and no
     library on disk yet, returns the function itself at once and calls ``on_ready(compiled)``
-    from a worker thread when the library is built."""
+    from a worker thread when the library is built. ``index``: a file to note the library
+    in once it exists (see :func:`compiled_cached`)."""
     if os.environ.get("MPCLAB_NO_COMPILE"):
         return function
     cc = _compiler()
@@ -129,7 +130,10 @@ def compiled(function: ca.Function, on_ready=None) -> ca.Function:
         with _lock:
             if key not in _loaded:
                 _loaded[key] = ca.external(name, str(so))
-            return _loaded[key]
+            fn = _loaded[key]
+        if index is not None:
+            _write_index(index, name, so)
+        return fn
 
     with _lock:
         if key in _loaded:
@@ -239,22 +243,100 @@ class Buffered:
 
 
 _CACHED: dict[tuple, list] = {}
+_code_digest: str | None = None
+
+#: The modules whose code shapes the generated functions: an index entry is only trusted
+#: for the same code (a changed builder must never load an old library).
+_BUILDER_MODULES = (
+    "native.py",
+    "kinematics_casadi.py",
+    "dynamics_casadi.py",
+    "controllers/codegen.py",
+    "controllers/numeric.py",
+)
+
+
+def _builders_digest() -> str:
+    global _code_digest
+    if _code_digest is None:
+        from importlib import resources
+
+        root = resources.files("mpclab.core")
+        h = hashlib.sha256(ca.CasadiMeta.version().encode() + " ".join(CFLAGS).encode())
+        for rel in _BUILDER_MODULES:
+            item = root.joinpath(*rel.split("/"))
+            h.update(item.read_bytes() if item.is_file() else rel.encode())
+        _code_digest = h.hexdigest()
+    return _code_digest
+
+
+def index_path(key: tuple) -> Path:
+    """Where the library of the function of ``key`` is noted on disk (a key of stable
+    values: names, sizes, a model digest; never an object id)."""
+    digest = hashlib.sha256((repr(key) + _builders_digest()).encode()).hexdigest()[:24]
+    return cache_dir() / "index" / digest
+
+
+def _write_index(index: Path, name: str, so: Path) -> None:
+    try:
+        index.parent.mkdir(parents=True, exist_ok=True)
+        tmp = index.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(f"{name}\n{so.name}\n")
+        os.replace(tmp, index)
+    except OSError:
+        pass  # the index only saves time
+
+
+def _from_index(index: Path) -> ca.Function | None:
+    """The compiled library noted for a key, loaded without building the function."""
+    if os.environ.get("MPCLAB_NO_COMPILE"):
+        return None
+    try:
+        name, so_name = index.read_text().split()
+    except (OSError, ValueError):
+        return None
+    so = cache_dir() / so_name
+    if not so.exists():
+        return None
+    with _lock:
+        if so_name not in _loaded:
+            try:
+                _loaded[so_name] = ca.external(name, str(so))
+            except RuntimeError:
+                return None
+        return _loaded[so_name]
+
+
+def is_built(key: tuple) -> bool:
+    """Whether the function of ``key`` is at hand without building it: in this process,
+    or compiled on disk (another process built it: a worker, an earlier server)."""
+    with _lock:
+        if key in _CACHED:
+            return True
+    return _from_index(index_path(key)) is not None
 
 
 def compiled_cached(key: tuple, build) -> ca.Function:
     """The function ``build()`` makes, compiled (:func:`compiled`) once per process for
-    ``key``: later calls return the cached one. While a background compile runs the
-    virtual-machine function is returned; calls after it finishes get the compiled one."""
+    ``key``: later calls return the cached one. A library compiled before for the same key
+    (by this code, in any process) is loaded from its on-disk index without building the
+    function. While a background compile runs the virtual-machine function is returned;
+    calls after it finishes get the compiled one."""
     with _lock:
         entry = _CACHED.get(key)
     if entry is None:
-        entry = [None]
+        index = index_path(key)
+        fn = _from_index(index)
+        if fn is None:
+            entry = [None]
 
-        def on_ready(fn):
-            with _lock:
-                _CACHED[key][0] = fn
+            def on_ready(fn):
+                with _lock:
+                    _CACHED[key][0] = fn
 
-        entry[0] = compiled(build(), on_ready)
+            entry[0] = compiled(build(), on_ready, index)
+        else:
+            entry = [fn]
         with _lock:
             entry = _CACHED.setdefault(key, entry)
     return entry[0]

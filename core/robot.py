@@ -97,6 +97,15 @@ class RobotModel:
             arr.setflags(write=False)
 
     @cached_property
+    def digest(self) -> str:
+        """A stable name of this model (its URDF's bytes and tool frame): what compiled
+        functions of the model are keyed by, across processes."""
+        import hashlib
+
+        h = hashlib.sha256(self.urdf_path.read_bytes() + self.tool_frame.encode())
+        return h.hexdigest()[:16]
+
+    @cached_property
     def chain(self) -> list[tuple[np.ndarray, np.ndarray, str]]:
         """The kinematic chain as read by Pinocchio: per joint (rotation (3,3), translation
         (3,) of the joint frame in its parent, axis letter 'x'|'y'|'z'), then the tool frame

@@ -312,7 +312,7 @@ def qp_functions(
     """(builder, post), compiled and cached per (kind, p, m, bounded channels, orientation).
     While a background compile runs, the virtual-machine functions are returned; controllers
     built after it finishes get the compiled ones."""
-    key = (id(model), kind, p, m, bounded, orientation)
+    key = (model.digest, kind, p, m, bounded, orientation)
     builder = compiled_cached(
         ("qp", *key), lambda: build_qp_function(model, kind, p, m, bounded, orientation)
     )

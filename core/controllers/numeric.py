@@ -26,19 +26,33 @@ import math
 
 import casadi as ca
 import numpy as np
-import scipy.linalg as sla
 from mpclab.core.controllers.codegen import (
     INF,
     KINDS,
     ORIENTATIONS,
     PARAM_SLICES,
     _structure,
+    _wrap,
     stage_function,
 )
+from mpclab.core.kinematics_casadi import exp3_expression, rpy_expression, rpy_to_matrix_expression
 from mpclab.core.native import Buffered, compiled_cached, single_threaded_blas
 from mpclab.core.robot import RobotModel
+from scipy.linalg import lapack
 
 _P = PARAM_SLICES
+
+
+def _pose_function(orientation: str) -> ca.Function:
+    """(y (6,), e (6,), r (6,)) -> the predicted pose (6,) as x, y, z, roll, pitch, yaw, the
+    angles wrapped; for "log", the rotation exp(-e) R_target of the predicted rotation error
+    (as :func:`core.controllers.codegen.build_post_function` does stage by stage)."""
+    y, e, r = ca.SX.sym("y", 6), ca.SX.sym("e", 6), ca.SX.sym("r", 6)
+    if orientation == "rpy":
+        angles = _wrap(y[3:])
+    else:
+        angles = rpy_expression(exp3_expression(-e[3:]) @ rpy_to_matrix_expression(r[3:]))
+    return ca.Function(f"mpclab_pose_{orientation}", [y, e, r], [ca.vertcat(y[:3], angles)])
 
 
 def _dense_stage_function(model: RobotModel, orientation: str) -> ca.Function:
@@ -51,7 +65,7 @@ def stage_kernel(model: RobotModel, orientation: str) -> ca.Function:
     """The compiled per-stage function, dense outputs (cached per model and orientation,
     not per horizon)."""
     return compiled_cached(
-        ("stage", id(model), orientation), lambda: _dense_stage_function(model, orientation)
+        ("stage", model.digest, orientation), lambda: _dense_stage_function(model, orientation)
     )
 
 
@@ -119,7 +133,11 @@ class NumericBuilder:
         self._S4 = self.S.reshape(p, 6, m, 6)
         self._Huu = np.zeros((n_u, n_u))
         self._JtQ = np.zeros((1, 6, 6))
-        self._factor: tuple[np.ndarray, bool] | None = None
+        self._factor: np.ndarray | None = None  # the lower Cholesky factor of Huu
+        self._zz = np.zeros(len(self.bu))  # [z; A z]
+        channel = self.b_rows % 6
+        self._yhi_index = _P["yhi"].start + channel
+        self._ylo_index = _P["ylo"].start + channel
         self._key = np.zeros(36 + len(self.params))  # LMPC: (B, params) of the structure
         self._key_built = np.full_like(self._key, np.nan)
         self._steps = np.zeros((p + 1, 6))
@@ -197,12 +215,9 @@ class NumericBuilder:
         r0, nb = self.n_rate, self.nb
         self.A[r0 : r0 + nb, :n_u] = Sb
         self.A[r0 + nb :, :n_u] = Sb
-        try:
-            self._factor = sla.cho_factor(Huu, lower=True, check_finite=False)
-        except (np.linalg.LinAlgError, ValueError):
-            self._factor = None
-        if self._factor is not None and not np.isfinite(self._factor[0]).all():
-            self._factor = None  # LAPACK does not always refuse NaN input
+        factor, info = lapack.dpotrf(Huu, lower=1, clean=0)
+        # not positive definite (info > 0), or NaN input that LAPACK did not refuse
+        self._factor = factor if info == 0 and math.isfinite(factor.diagonal().sum()) else None
 
     def _nmpc_hessian_blocks(self, G: np.ndarray, H4: np.ndarray) -> None:
         """H4[j, :, k, :] = sum_i Lc_ij Lc_ik G_i, from suffix sums over the stages: columns
@@ -242,12 +257,10 @@ class NumericBuilder:
             bl[o : o + n_rate].reshape(m - 1, 6)[:] = -dumax
         o += n_rate
         cb = self.c[self.b_rows]
-        yhi = np.tile(prm[_P["yhi"]], self.p)[self.b_rows]
-        ylo = np.tile(prm[_P["ylo"]], self.p)[self.b_rows]
-        bu[o : o + nb] = yhi - cb
+        bu[o : o + nb] = prm[self._yhi_index] - cb
         bl[o : o + nb] = -INF
         bu[o + nb :] = INF
-        bl[o + nb :] = ylo - cb
+        bl[o + nb :] = prm[self._ylo_index] - cb
 
     def _unconstrained(self, fu: np.ndarray) -> None:
         """The unconstrained minimiser (Cholesky) and its largest constraint violation
@@ -257,13 +270,12 @@ class NumericBuilder:
         if self._factor is None:
             z[:n_u] = math.nan
         else:
-            z[:n_u] = sla.cho_solve(self._factor, -fu, check_finite=False)
+            z[:n_u] = lapack.dpotrs(self._factor, -fu, lower=1)[0]
         z[n_u] = 0.0
-        Az = self.A @ z
-        n = n_u + 1
-        v = max(np.max(self.bl[:n] - z), np.max(z - self.bu[:n]))
-        if len(Az):
-            v = max(v, np.max(self.bl[n:] - Az), np.max(Az - self.bu[n:]))
+        zz = self._zz
+        zz[: n_u + 1] = z
+        np.matmul(self.A, z, out=zz[n_u + 1 :])
+        v = max(float((self.bl - zz).max()), float((zz - self.bu).max()))
         self.violation[0] = v if math.isfinite(v) else math.nan
 
 
@@ -279,6 +291,14 @@ class NumericPost:
         self.outputs = outputs
         self.cost, self.pred, self.counts = outputs
         self.block_index = np.minimum(np.arange(p), m - 1)
+        self._y = np.zeros(6 * p)  # predicted outputs c + S u
+        self._e = np.zeros(6 * p)  # predicted tracking errors error0 - S u
+        kernel = compiled_cached(("pose", orientation), lambda: _pose_function(orientation))
+        self._pose = Buffered(
+            kernel.map("poses", "serial", p, [2], []),
+            inputs=[self._y, self._e, self.r],
+            outputs=[self.pred],
+        )
 
     def trigger(self) -> None:
         p, m = self.p, self.m
@@ -296,52 +316,9 @@ class NumericPost:
         self.cost[1] = np.sum((wu * U[self.block_index]) ** 2)
         self.cost[2] = np.sum((wdu * du) ** 2)
         self.cost[3] = prm[_P["rho"]][0] * self.z[n_u] ** 2
-        y = (self.c + Su).reshape(p, 6)
-        pred = self.pred
-        pred[:, :3] = y[:, :3]
-        if self.orientation == "rpy":
-            a = y[:, 3:]
-            pred[:, 3:] = np.arctan2(np.sin(a), np.cos(a))
-        else:  # predicted rotation exp(-e) R_target from the predicted rotation error e
-            R = _exp3(-e[:, 3:]) @ _rpy_matrix(self.r[3:])
-            pred[:, 3:] = _rpy(R)
+        np.add(self.c, Su, out=self._y)
+        self._e[:] = e.ravel()
+        self._pose.trigger()
         cmd = self.command
         self.counts[0] = np.count_nonzero(np.abs(cmd) >= prm[_P["umax"]] - 1e-6)
         self.counts[1] = np.count_nonzero(np.abs(cmd - self.u_prev) >= prm[_P["dumax"]] - 1e-6)
-
-
-def _rot(axis: int, a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    if axis == 0:
-        return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-    if axis == 1:
-        return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def _rpy_matrix(rpy: np.ndarray) -> np.ndarray:
-    """Rz(yaw) Ry(pitch) Rx(roll), as :func:`core.kinematics_casadi.rpy_to_matrix_expression`."""
-    return _rot(2, rpy[2]) @ _rot(1, rpy[1]) @ _rot(0, rpy[0])
-
-
-def _exp3(w: np.ndarray) -> np.ndarray:
-    """Rodrigues for each row of w (k, 3), as :func:`core.kinematics_casadi.exp3_expression`."""
-    theta2 = np.einsum("ij,ij->i", w, w)
-    theta = np.sqrt(theta2 + 1e-30)
-    small = theta2 < 1e-10
-    with np.errstate(invalid="ignore", divide="ignore"):
-        a = np.where(small, 1.0 - theta2 / 6.0, np.sin(theta) / theta)
-        b = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(theta)) / theta2)
-    K = np.zeros((len(w), 3, 3))
-    K[:, 0, 1], K[:, 0, 2] = -w[:, 2], w[:, 1]
-    K[:, 1, 0], K[:, 1, 2] = w[:, 2], -w[:, 0]
-    K[:, 2, 0], K[:, 2, 1] = -w[:, 1], w[:, 0]
-    return np.eye(3) + a[:, None, None] * K + b[:, None, None] * (K @ K)
-
-
-def _rpy(R: np.ndarray) -> np.ndarray:
-    """URDF roll, pitch, yaw (k, 3) of rotations (k, 3, 3), as ``rpy_expression``."""
-    roll = np.arctan2(R[:, 2, 1], R[:, 2, 2])
-    pitch = np.arctan2(-R[:, 2, 0], np.sqrt(R[:, 0, 0] ** 2 + R[:, 1, 0] ** 2))
-    yaw = np.arctan2(R[:, 1, 0], R[:, 0, 0])
-    return np.stack([roll, pitch, yaw], axis=1)
