@@ -296,6 +296,23 @@ def details(response: httpx.Response) -> dict[str, dict]:
     return {d["field"]: d for d in envelope(response, 422, allowed_key=True)}
 
 
+#: What the server's log says when a request or a thread of the app failed: uvicorn's
+#: "Exception in ASGI application", the app's own loggers (the scheduler, the metrics...).
+#: (Not the handshake errors of the websockets library: the launcher's readiness probe
+#: connects to the Viser port and closes.)
+SERVER_ERROR_MARKERS = ("Exception in ASGI application", "ERROR mpclab", "ERROR:    Exception")
+
+
+def server_errors(log: str) -> list[str]:
+    """The failures in a server's log (with the lines after each), [] when none."""
+    lines = log.splitlines()
+    return [
+        "\n".join(lines[i : i + 40])
+        for i, line in enumerate(lines)
+        if any(marker in line for marker in SERVER_ERROR_MARKERS)
+    ]
+
+
 def close(a, b, tol: float) -> bool:
     return all(abs(x - y) <= tol for x, y in zip(a, b, strict=True))
 

@@ -18,12 +18,12 @@ import time
 import pytest
 import requests
 import schemathesis
-from helpers import running_server
+from helpers import running_server, server_errors
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis.errors import Unsatisfiable
 from schemathesis import GenerationMode
 
-MAX_EXAMPLES = 16  # per operation: half positive, half negative (fewer when fewer exist)
+MAX_EXAMPLES = 30  # per operation: half positive, half negative (fewer when fewer exist)
 
 
 @pytest.fixture(scope="module")
@@ -149,8 +149,7 @@ def test_schemathesis_finds_no_server_error(fuzz_server):
     assert not errors, errors[:5]
     assert counts["cases"] >= 5 * len(operations)
     assert sum(n for code, n in counts["by_status"].items() if code < 300) >= len(operations)
-    log = fuzz_server.log_text()
-    assert "Traceback" not in log, log[log.find("Traceback") - 300 :][:3000]
+    assert not server_errors(fuzz_server.log_text()), server_errors(fuzz_server.log_text())[:3]
     # and the live loops still run: the shared arm and the fuzzed session
     for scope in (fuzz_server.shared, lab):
         scope.standard()

@@ -560,8 +560,10 @@ def _seats_full(srv, own):
 
 def _rate_limited(srv, own):
     with client_from(srv.base, "127.0.0.42") as http:
-        for _ in range(11):
-            r = http.post(f"/api/sessions/{own.id}/replay", content=b"{")
+        for _ in range(21):  # new sessions: 20 a minute per address
+            r = http.post("/api/sessions")
+            if r.status_code == 201:
+                http.delete(f"/api/sessions/{r.json()['id']}")
         return r
 
 

@@ -20,6 +20,7 @@ from helpers import (
     envelope,
     read_stream,
     running_server,
+    server_errors,
     strict_json,
     ws_handshake_status,
 )
@@ -183,6 +184,29 @@ def test_the_unscoped_routes_act_on_the_shared_default_session(srv, sessions):
     srv.standard()
 
 
+def test_a_script_on_the_unscoped_routes_keeps_the_shared_arm_awake_and_its_metrics_live(
+    tmp_path,
+):
+    """A script that only polls /api/state and sets targets (no stream, no 3D view) is a
+    viewer of the shared arm: it is not idle-paused under it, and its metrics and
+    diagnostics follow the moves. (A server of its own: idle pause after 2 s.)"""
+    env = {"MPCLAB_IDLE_PAUSE_S": "2", "MPCLAB_IDLE_REAP_S": "60"}
+    with running_server(tmp_path, env, viser=False) as server:
+        far = {"x": 0.55, "y": 0.35, "z": 0.35, "roll": 180.0, "pitch": 0.0, "yaw": 180.0}
+        assert server.post("/api/target", far).status_code == 200
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline:  # a script polling at 5 Hz
+            s = server.state()
+            time.sleep(0.2)
+        assert not s["idle_paused"] and s["t"] > 4.0, (s["idle_paused"], s["t"])
+        d = s["diagnostics"]
+        assert d and d["target"]["reachable"] is False, d  # of the target just set
+        assert s["metrics"] and s["metrics"]["move_start_s"] == pytest.approx(s["move_start_s"]), (
+            s["metrics"],
+            s["move_start_s"],
+        )
+
+
 def test_get_server_reports_seats_and_the_schedulers_counters(srv, sessions):
     s0 = srv.get("/api/server").json()
     for key in ("seats_used", "seats_allowed", "steps", "late_steps", "resyncs", "max_lag_s"):
@@ -215,7 +239,7 @@ def test_an_unknown_session_is_404_in_the_envelope(srv):
         assert d[0]["field"] == "session" and "no such session" in d[0]["msg"], (path, d)
     url = srv.base.replace("http://", "ws://") + "/api/sessions/nope/stream"
     assert ws_handshake_status(url) in (403, 404)
-    assert "Traceback" not in srv.log_text()
+    assert not server_errors(srv.log_text()), server_errors(srv.log_text())[:3]
 
 
 # --------------------------------------------------------------------------- teacher

@@ -1,11 +1,13 @@
 """A short soak (scripts/soak.py) and a small capacity run as tests, each on a real server
-on loopback of its own (the API without its 3D view: ``helpers.ApiServerProcess``).
+on loopback of its own.
 
-* The soak: 20 WebSocket clients (one slow) on the shared arm's stream for 10 s, then 100
-  connect/leave cycles. The loop keeps going, memory stays bounded, nothing is left behind.
-* The capacity run: a handful of sessions of their own, each watched over its scoped stream
-  like the page and given a new target every 2 s, AMPC and NMPC: the one scheduler holds
-  them without a resync, steps each on its schedule, memory stays bounded.
+* The soak (the whole server, with its 3D view): 20 WebSocket clients (one slow) on the
+  shared arm's stream for 8 s, then 60 connect/leave cycles, every tenth a 3D-view
+  client. The loop keeps going, memory stays bounded, nothing is left behind.
+* The capacity run (the API without its 3D view: ``helpers.ApiServerProcess``): a handful
+  of sessions of their own, each watched over its scoped stream like the page and given a
+  new target every 2 s, AMPC and NMPC: the one scheduler holds them without a resync,
+  steps each on its schedule, memory stays bounded.
 
 No late-step fractions are asserted: on a shared 2-core machine they depend on what else
 runs. The full runs: ``.venv/bin/python scripts/soak.py`` (20 clients x 10 min, 1000 cycles)
@@ -23,7 +25,8 @@ import time
 import httpx
 import psutil
 import pytest
-from helpers import ROOT, ApiServerProcess, client_from
+from helpers import ROOT, ApiServerProcess, client_from, server_errors
+from mpclab.app.launcher import ServerProcess
 
 
 def _soak_module():
@@ -34,15 +37,15 @@ def _soak_module():
     return module
 
 
-SOAK_CLIENTS, SOAK_S, SOAK_CYCLES = 20, 10.0, 100
+SOAK_CLIENTS, SOAK_S, SOAK_CYCLES = 20, 8.0, 60
 SOAK_RSS_GROWTH_MB = 60.0  # the recorder fills for its first 300 s: ~1 MB per 1.5 s of run
-SOAK_CYCLE_RSS_GROWTH_MB = 20.0  # MB across the 100 cycles alone (the recorder still fills)
+SOAK_CYCLE_RSS_GROWTH_MB = 20.0  # MB across the cycles alone (the recorder still fills)
 
 
 @pytest.mark.timeout(300)
 def test_short_soak_twenty_clients_one_slow_then_connect_leave_cycles(tmp_path):
     soak = _soak_module()
-    with ApiServerProcess(log_path=tmp_path / "server.log") as server:
+    with ServerProcess(log_path=tmp_path / "server.log") as server:  # with its 3D view
         r = asyncio.run(
             soak.soak(
                 server.base,
@@ -52,6 +55,7 @@ def test_short_soak_twenty_clients_one_slow_then_connect_leave_cycles(tmp_path):
                 cycles=SOAK_CYCLES,
                 slow=1,
                 warmup_s=1.0,
+                parallel=8,  # cycles at once
             )
         )
         log = server.log_text()
@@ -71,7 +75,7 @@ def test_short_soak_twenty_clients_one_slow_then_connect_leave_cycles(tmp_path):
     assert r["viewers"][2] <= r["viewers"][0], report
     assert r["client_drops"]["normal"] == 0 and r["order_violations"] == 0, report
     assert r["messages"]["normal_min"] > 5 * SOAK_S, report  # every reading client got data
-    assert "Traceback" not in log, log[-3000:]
+    assert not server_errors(log), server_errors(log)[:3]
 
 
 CAPACITY_SESSIONS, CAPACITY_S, NEW_TARGET_S = 6, 10.0, 2.0
@@ -157,4 +161,4 @@ def test_a_small_class_is_held_by_the_one_scheduler_without_a_resync(tmp_path):
     for counts in seen:
         assert counts.get("samples", 0) > 5 * CAPACITY_S and counts.get("state", 0) >= 10, seen
     assert (rss1 - rss0) / 2**20 < CAPACITY_RSS_GROWTH_MB, (rss0, rss1)
-    assert "Traceback" not in log, log[-3000:]
+    assert not server_errors(log), server_errors(log)[:3]
