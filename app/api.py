@@ -46,7 +46,16 @@ from mpclab.core.simulation import STANDARD_DURATION_S, SimulationConfig
 from pydantic import AliasChoices, BaseModel, ConfigDict, Field
 
 from .errors import ApiError, FieldError, field_constraints
-from .sessions import MODES, SPEEDS, SeatsFull, Session, clean_json, json_bytes
+from .sessions import (
+    LIVE_MAX_CONTROL_HORIZON,
+    LIVE_MAX_PREDICTION_HORIZON,
+    MODES,
+    SPEEDS,
+    SeatsFull,
+    Session,
+    clean_json,
+    json_bytes,
+)
 from .workers import UPLOAD_DEADLINE_S, parse_replay
 
 DEG = math.pi / 180.0
@@ -107,9 +116,17 @@ class MPCConfigIn(BaseModel):
 
     model_config = _EDGE
     sample_time_s: float | None = Field(None, description="s; fixed at 0.01 s live")
-    prediction_horizon: int | None = Field(None, ge=1, le=100, description="samples")
+    prediction_horizon: int | None = Field(
+        None,
+        ge=1,
+        le=LIVE_MAX_PREDICTION_HORIZON,
+        description="samples (the live lab's range; offline runs take up to 100)",
+    )
     control_horizon: int | None = Field(
-        None, ge=1, le=100, description="samples, <= prediction_horizon"
+        None,
+        ge=1,
+        le=LIVE_MAX_CONTROL_HORIZON,
+        description="samples, <= prediction_horizon (the live lab's range)",
     )
     output_weights: _vec(6, ge=0, le=1e4) | None = Field(
         None, description="x, y, z, roll, pitch, yaw [-] (cost (w e)^2)"
@@ -259,9 +276,9 @@ def core_error(exc: ValueError) -> ApiError:
 
 
 _CROSS_FIELD_ALLOWED = {
-    "mpc.control_horizon": "an integer in [1, prediction_horizon]",
     "mpc.position_min_m": "each below the matching position_max_m",
     "mpc.nmpc_method": "rti or sqp in the live lab (ipopt offline)",
+    "mpc.control_horizon": "an integer in [1, min(prediction_horizon, 10)] in the live lab",
 }
 
 
@@ -865,7 +882,9 @@ def make_router(ctx) -> APIRouter:
     router = APIRouter(prefix="/api")
 
     def default_ref() -> SessionRef:
-        return SessionRef(manager.default_session(), "leader")
+        session = manager.default_session()
+        session.touch()  # a script on the unscoped routes keeps the shared arm awake
+        return SessionRef(session, "leader")
 
     def scoped_ref(
         key: str = Path(min_length=1, max_length=64, description="session id or follow token"),

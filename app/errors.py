@@ -145,7 +145,14 @@ def _describe(annotation, metadata: list, item: bool = False) -> str | None:
         for name, cls in (("ge", at.Ge), ("gt", at.Gt), ("le", at.Le), ("lt", at.Lt)):
             if isinstance(meta, cls):
                 ctx[name] = getattr(meta, name)
-    what = {int: "an integer", float: "a finite number", bool: "true or false", str: "text"}
+    if annotation is str:
+        n_hi = next((m.max_length for m in metadata if isinstance(m, at.MaxLen)), None)
+        pattern = next(
+            (getattr(m, "pattern", None) for m in metadata if hasattr(m, "pattern")), None
+        )
+        text = f"text of at most {n_hi} characters" if n_hi is not None else "text"
+        return text + (f" matching {pattern}" if pattern else "")
+    what = {int: "an integer", float: "a finite number", bool: "true or false"}
     kind = what.get(annotation)
     if kind is None:
         return None
@@ -218,7 +225,13 @@ async def http_error_handler(request: Request, exc: StarletteHTTPException):
     detail = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
     return envelope(
         exc.status_code,
-        [{"field": "path" if exc.status_code in (404, 405) else "body", "msg": detail}],
+        [
+            {
+                "field": "path" if exc.status_code in (404, 405) else "body",
+                "msg": detail,
+                "allowed": None,
+            }
+        ],
         headers=getattr(exc, "headers", None),
     )
 

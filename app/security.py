@@ -156,25 +156,29 @@ class RateLimits:
 
     def limit(self, name: str, rate: str, exempt=None):
         """A FastAPI dependency; ``exempt(request) -> bool`` lets some requests through (the
-        teacher's)."""
+        teacher's). A request the route refuses (an error raised through the dependency)
+        costs nothing."""
         item = parse(rate)
         self.rules[name] = item
 
-        def check(request: Request) -> None:
+        def check(request: Request):
             if exempt is not None and exempt(request):
+                yield
                 return
             client = request.client.host if request.client else "?"
-            if self.limiter.hit(item, name, client):
-                return
-            self.stats.rate_limited += 1
-            reset = self.limiter.get_window_stats(item, name, client).reset_time
-            retry = max(1, math.ceil(reset - time.time()))
-            raise ApiError(
-                429,
-                "body",
-                f"too many {name} requests from this client: at most {item}; retry in {retry} s",
-                headers={"Retry-After": str(retry)},
-            )
+            if not self.limiter.test(item, name, client):
+                self.stats.rate_limited += 1
+                reset = self.limiter.get_window_stats(item, name, client).reset_time
+                retry = max(1, math.ceil(reset - time.time()))
+                raise ApiError(
+                    429,
+                    "body",
+                    f"too many {name} requests from this client: at most {item}; "
+                    f"retry in {retry} s",
+                    headers={"Retry-After": str(retry)},
+                )
+            yield  # the route runs; only a call that succeeds pays (a 409 or 422 does not)
+            self.limiter.hit(item, name, client)
 
         return Depends(check)
 
@@ -232,8 +236,9 @@ def _headers(scope) -> dict[str, str]:
     return out
 
 
-def _envelope_bytes(detail: str) -> bytes:
-    return json.dumps({"detail": [{"field": "request", "msg": detail}]}).encode()
+def _envelope_bytes(detail: str, field: str = "request") -> bytes:
+    """The API's one error envelope (mpclab.app.errors), for answers given here."""
+    return json.dumps({"detail": [{"field": field, "msg": detail, "allowed": None}]}).encode()
 
 
 async def _respond(send, status: int, detail: str, headers: dict | None = None) -> None:
@@ -505,6 +510,43 @@ def declared_body_limits(app) -> list[tuple[frozenset, re.Pattern, int]]:
     return out
 
 
+class TrustedHost(TrustedHostMiddleware):
+    """Starlette's TrustedHostMiddleware, its refusal given in the API's error envelope
+    (JSON) instead of its plain "Invalid host header"."""
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] not in ("http", "websocket"):
+            return await super().__call__(scope, receive, send)
+        state = {"refusing": False}
+
+        async def enveloped(message):
+            kind = message["type"]
+            if kind.endswith("http.response.start") and message.get("status") == 400:
+                headers = dict(message.get("headers") or [])
+                if headers.get(b"content-type", b"").startswith(b"text/plain"):
+                    state["refusing"] = True
+                    body = _envelope_bytes(
+                        "Host refused: this server listens on loopback only and answers "
+                        "requests for 127.0.0.1, [::1] or localhost",
+                        "host",
+                    )
+                    message = {
+                        **message,
+                        "headers": [
+                            (b"content-type", b"application/json"),
+                            (b"content-length", str(len(body)).encode()),
+                        ],
+                    }
+                    await send(message)
+                    await send({"type": kind.replace(".start", ".body"), "body": body})
+                    return
+            if state["refusing"] and kind.endswith("http.response.body"):
+                return  # the plain text body: replaced above
+            await send(message)
+
+        await super().__call__(scope, receive, enveloped)
+
+
 def install(app, ctx, settings: Settings | None = None) -> GuardStats:
     """Put the guards in front of ``app`` (after its routes are added) and add
     ``/api/health``. Loopback-only Host checking follows the bind address ``ctx.host``."""
@@ -515,6 +557,6 @@ def install(app, ctx, settings: Settings | None = None) -> GuardStats:
     settings.body_limits = declared_body_limits(app)
     app.add_middleware(Guard, settings=settings, stats=stats)
     if settings.loopback_only:
-        app.add_middleware(TrustedHostMiddleware, allowed_hosts=list(LOOPBACK_HOSTS))
+        app.add_middleware(TrustedHost, allowed_hosts=list(LOOPBACK_HOSTS))
     app.state.guard_stats = stats
     return stats

@@ -128,7 +128,9 @@ class ServerContext:
         return scene + self.guard_stats.stream_clients
 
     def is_teacher_token(self, token: str | None) -> bool:
-        return bool(token) and secrets.compare_digest(str(token), self.teacher_token)
+        return bool(token) and secrets.compare_digest(
+            str(token).encode("utf-8", "surrogatepass"), self.teacher_token.encode()
+        )
 
     def scene_visibility(self, session) -> dict:
         return self.scene.visibility(session.id) if self.scene is not None else {}

@@ -71,6 +71,12 @@ FALLBACK_CODES = {None: 0, "shifted": 1, "decelerate": 2}
 FALLBACK_NAMES = np.array([None, "shifted", "decelerate"], dtype=object)  # by code
 
 
+#: The live lab's horizons: a step stays under ~0.5 ms (measured here, AMPC: 0.23 ms at
+#: p = 50, m = 10; 11.5 ms at m = 25), so one session cannot take the loop from the others.
+LIVE_MAX_PREDICTION_HORIZON = 50
+LIVE_MAX_CONTROL_HORIZON = 10
+
+
 def ALLOW_SLOW_LIVE() -> bool:
     return os.environ.get("MPCLAB_ALLOW_SLOW_LIVE") == "1"
 
@@ -422,6 +428,21 @@ class Session:
         them all, and a controller step holds it (IPOPT holds the GIL ~50 ms a step, five
         sample periods). ``MPCLAB_ALLOW_SLOW_LIVE=1`` (a lab of one) lets it run behind real
         time instead, which the session's ``realtime`` then says."""
+        mpc = config.mpc
+        if mpc.control_horizon > LIVE_MAX_CONTROL_HORIZON:
+            raise ConfigError(
+                "control_horizon",
+                f"at most {LIVE_MAX_CONTROL_HORIZON} in the live lab: the QP grows with 6 m "
+                f"variables and a step at m = {mpc.control_horizon} would take more of the one "
+                "loop than a class can spare (measured: 11 ms at m = 25, 0.6 s at m = 100). "
+                "Larger horizons run offline: Compare, `mpclab run`, `mpclab tune`",
+            )
+        if mpc.prediction_horizon > LIVE_MAX_PREDICTION_HORIZON:
+            raise ConfigError(
+                "prediction_horizon",
+                f"at most {LIVE_MAX_PREDICTION_HORIZON} in the live lab; larger horizons run "
+                "offline: Compare, `mpclab run`, `mpclab tune`",
+            )
         nmpc = config.controller == "nmpc" or self.mode == "race"
         if nmpc and config.mpc.nmpc_method == "ipopt" and not ALLOW_SLOW_LIVE():
             raise ConfigError(

@@ -456,6 +456,8 @@ def html_report(
     figs.append((hist, ""))
 
     def metrics_table(rec):
+        if not rec.get("metrics"):
+            return "<p class='note'>No samples yet: nothing to measure (the run has not run).</p>"
         rows = []
         for ch, m in rec["metrics"]["channels"].items():
             if ch in ("x", "y", "z"):
@@ -519,7 +521,10 @@ def html_report(
             + f"<details><summary>Raw configuration (JSON, SI units)</summary><pre>{raw}</pre>"
             "</details>"
         )
-    t3 = "<h2>Table 3: ours beside the paper's</h2>" + table3_html(records)
+    measured = {n: r for n, r in records.items() if r.get("metrics")}
+    t3 = "<h2>Table 3: ours beside the paper's</h2>" + (
+        table3_html(measured) if measured else "<p class='note'>No samples yet.</p>"
+    )
     parts = []
     for i, (fig, caption) in enumerate(figs):
         parts.append(fig.to_html(full_html=False, include_plotlyjs=(i == 0)))

@@ -62,3 +62,10 @@ def test_angles_are_drawn_without_a_wrap_spike():
     drawn = _deg_near(roll, math.pi)
     assert np.max(np.abs(np.diff(drawn))) < 2.0
     np.testing.assert_allclose(drawn, [179.427, 180.573, 178.854, 180.286], atol=1e-3)
+
+
+def test_a_run_with_no_samples_still_has_a_report():
+    sim = Simulation(SimulationConfig(controller="ampc", plant="ideal"))
+    page = html_report({"ampc": make_run_record(sim)}, who="Bo")
+    assert "No samples yet" in page
+    assert "<b>Bo</b>" in page

@@ -19,6 +19,8 @@ Calls go through preallocated buffers (``Function.buffer()``): no per-call conve
 
 from __future__ import annotations
 
+import math
+
 import casadi as ca
 import numpy as np
 from mpclab.core.kinematics_casadi import (
@@ -33,6 +35,7 @@ from mpclab.core.native import (  # noqa: F401  (Buffered, cache_dir, set_backgr
     cache_dir,
     cholesky_solve,
     compiled_cached,
+    is_built,
     set_background_compile,
 )
 from mpclab.core.robot import RobotModel
@@ -318,6 +321,28 @@ def qp_functions(
     )
     post = compiled_cached(("post", *key), lambda: build_post_function(p, m, orientation))
     return builder, post
+
+
+def bounded_channels(config) -> tuple[int, ...]:
+    """The output channels with a soft bound (as CondensedQP keeps them): x, y, z, and the
+    rpy angles only where their bounds are narrower than the circle."""
+    lo, hi = config.output_min, config.output_max
+    return tuple(
+        j
+        for j in range(6)
+        if j < 3 or (config.orientation_error == "rpy" and (hi[j] - lo[j]) < 2.0 * math.pi - 1e-9)
+    )
+
+
+def functions_ready(model: RobotModel, kind: str, config) -> bool:
+    """Whether a controller of this kind and config can be built without compiling anything
+    (its compiled functions are in this process or on disk; the numeric path needs none of
+    its own): else a build is a job for a worker process."""
+    p, m = config.prediction_horizon, config.control_horizon
+    if not compiled_fits(kind, p, m):
+        return True
+    key = (model.digest, kind, p, m, bounded_channels(config), config.orientation_error)
+    return is_built(("qp", *key)) and is_built(("post", *key))
 
 
 def prewarm(model: RobotModel, configs) -> None:
