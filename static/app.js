@@ -27,6 +27,20 @@ const POS = [0, 1, 2];
 const ANG = [3, 4, 5];
 
 const el = (id) => document.getElementById(id);
+/* Writes only what changed: a repaint of text costs a lot in a software-rendered browser,
+ * and most of the page's words stay the same between two state messages. */
+const htmlCache = new WeakMap();
+function setHtml(node, html) {
+  if (htmlCache.get(node) === html) return;
+  htmlCache.set(node, html);
+  node.innerHTML = html;
+}
+function setText(node, text) {
+  if (node.textContent !== text) node.textContent = text;
+}
+function setClass(node, cls) {
+  if (node.className !== cls) node.className = cls;
+}
 const params = new URLSearchParams(location.search);
 
 // ------------------------------------------------------------------ page state
@@ -377,7 +391,8 @@ function renderConfig(cfg, opts = {}) {
   document.querySelectorAll("select[data-path]").forEach((s) => {
     if (s === active && !force) return;
     if (pending.has(s.dataset.path)) return;
-    const v = getPath(cfg, s.dataset.path);
+    let v = getPath(cfg, s.dataset.path);
+    if (s.id === "controller" && lastState && lastState.mode === "race") v = "race";
     if (v !== undefined && v !== null) s.value = String(v);
   });
   document.querySelectorAll("input[data-path], input[data-vpath]").forEach((input) => {
@@ -468,6 +483,8 @@ async function sendConfig(path, value, inputs = []) {
     renderConfig(cfg);
     renderConfigPath(cfg, path);
     say(path, `applied: ${describeChange(path, value)}`, "info");
+    // an m typed while p was too small for it goes now that p allows it
+    if (path === "mpc.prediction_horizon" && el("horizon-m").dataset.dirty === "1") commitConfig("mpc.control_horizon");
   } catch (e) {
     clearTimeout(slow);
     pending.delete(path);
@@ -536,7 +553,8 @@ function wireControls() {
   el("horizon-p").addEventListener("input", () => {
     const m = el("horizon-m");
     const r = validate(m);
-    if (r.ok) clearInvalid(m); else if (m.dataset.dirty === "1" || m.classList.contains("invalid")) markInvalid(m, r.msg);
+    if (r.ok) { clearInvalid(m); unsay("mpc.control_horizon"); }
+    else if (m.dataset.dirty === "1" || m.classList.contains("invalid")) markInvalid(m, r.msg);
   });
   document.querySelectorAll("select[data-path]").forEach((sel) => {
     sel.addEventListener("change", () => {
@@ -685,8 +703,8 @@ function setTargetFromFields() {
 function targetStatus(lines) {
   const box = el("target-status");
   const worst = lines.some(([k]) => k === "bad") ? "bad" : lines.some(([k]) => k === "warn") ? "warn" : "";
-  box.className = `status ${worst}`;
-  box.innerHTML = lines.map(([, text]) => `<span class="line">${escapeHtml(text)}</span>`).join("");
+  setClass(box, `status ${worst}`);
+  setHtml(box, lines.map(([, text]) => `<span class="line">${escapeHtml(text)}</span>`).join(""));
 }
 
 function rpyMatrix(r, p, y) {
@@ -742,13 +760,13 @@ function renderTargetState(s) {
 // ------------------------------------------------------------------ header chips
 let rtHist = [];
 function renderChips(s) {
-  el("st-t").textContent = `t = ${fmt(s.t, 2)} s`;
+  setText(el("st-t"), `t = ${fmt(s.t, 2)} s`);
   const L = s.loop || {};
   const loop = el("st-loop");
-  loop.textContent = `loop: ${L.late_steps ?? "–"} late of ${L.steps ?? "–"}`;
+  setText(loop, `loop: ${L.late_steps ?? "–"} late of ${L.steps ?? "–"}`);
   loop.title = `this session since its last reset: ${L.late_steps} of ${L.steps} steps started more than one 10 ms period late; ` +
     `max lag ${fmt((L.max_lag_s || 0) * 1e3, 1)} ms; ${L.resyncs} resyncs; ${L.deadline_misses} steps took longer than 10 ms (deadline misses). Reset starts them from zero.`;
-  loop.className = `chip num ${L.late_fraction > 0.01 || L.resyncs > 0 ? "bad" : ""}`;
+  setClass(loop, `chip num ${L.late_fraction > 0.01 || L.resyncs > 0 ? "bad" : ""}`);
   // simulated time against wall time, over the last 3 s
   const now = performance.now() / 1000;
   const prev = rtHist[rtHist.length - 1];
@@ -760,41 +778,41 @@ function renderChips(s) {
   const ratio = span > 0.9 ? (s.t - first.t) / span : null;
   stats.realtimeRatio = ratio;
   const rt = el("st-rt");
-  if (s.paused) { rt.textContent = "paused"; rt.className = "chip warn"; rt.title = "paused: Resume goes on"; }
-  else if (s.idle_paused) { rt.textContent = "paused while idle"; rt.className = "chip warn"; rt.title = "nobody watched this lab for a while: it goes on when watched"; }
+  if (s.paused) { setText(rt, "paused"); setClass(rt, "chip warn"); rt.title = "paused: Resume goes on"; }
+  else if (s.idle_paused) { setText(rt, "paused while idle"); setClass(rt, "chip warn"); rt.title = "nobody watched this lab for a while: it goes on when watched"; }
   else if (s.realtime && isNum(s.realtime.factor)) {
     // the server measures its own pace (simulated s per wall s at the loop)
     const R = s.realtime;
     stats.realtimeRatio = R.factor;
-    if (s.speed === "fast") { rt.textContent = `fast (×${fmtSig(R.factor, 2)})`; rt.className = "chip info"; rt.title = "as fast as the server can: simulated time runs this many times faster than the clock"; }
+    if (s.speed === "fast") { setText(rt, `fast (×${fmtSig(R.factor, 2)})`); setClass(rt, "chip info"); rt.title = "as fast as the server can: simulated time runs this many times faster than the clock"; }
     else if (R.behind) {
       const short = /deadline/.test(R.cause || "") ? "deadline misses" : /overload/.test(R.cause || "") ? "server overloaded" : "slow loop";
-      rt.textContent = `behind real time (×${fmt(R.factor, 2)}): ${short}`;
-      rt.className = "chip bad";
+      setText(rt, `behind real time (×${fmt(R.factor, 2)}): ${short}`);
+      setClass(rt, "chip bad");
       rt.title = `${R.cause || "the loop cannot keep up"}; the simulation runs at ×${fmt(R.factor, 2)} of real time`;
-    } else { rt.textContent = `real time (×${fmt(R.factor, 2)})`; rt.className = "chip good"; rt.title = "simulated time keeps up with the clock"; }
+    } else { setText(rt, `real time (×${fmt(R.factor, 2)})`); setClass(rt, "chip good"); rt.title = "simulated time keeps up with the clock"; }
   }
-  else if (ratio === null || !rtHist.every((h) => h.live)) { rt.textContent = s.speed === "fast" ? "fast" : "real time"; rt.className = "chip"; rt.title = "measuring…"; }
-  else if (s.speed === "fast") { rt.textContent = `fast (×${fmtSig(ratio, 2)})`; rt.className = "chip info"; rt.title = "as fast as the server can: simulated time runs this many times faster than the clock"; }
+  else if (ratio === null || !rtHist.every((h) => h.live)) { setText(rt, s.speed === "fast" ? "fast" : "real time"); setClass(rt, "chip"); rt.title = "measuring…"; }
+  else if (s.speed === "fast") { setText(rt, `fast (×${fmtSig(ratio, 2)})`); setClass(rt, "chip info"); rt.title = "as fast as the server can: simulated time runs this many times faster than the clock"; }
   else if (ratio < 0.9) {
     const misses = (L.deadline_misses || 0) - first.misses;
     const late = (L.late_steps || 0) - first.late;
     const cause = misses > 0 ? "deadline misses" : late > 0 ? "server overloaded" : "slow loop";
-    rt.textContent = `behind real time (×${fmt(ratio, 2)}): ${cause}`;
-    rt.className = "chip bad";
+    setText(rt, `behind real time (×${fmt(ratio, 2)}): ${cause}`);
+    setClass(rt, "chip bad");
     rt.title = misses > 0
       ? `${misses} steps in the last ${fmt(span, 0)} s took longer than the 10 ms sample time (the controller's solve: see the controller-time plot); the simulation runs at ×${fmt(ratio, 2)} of real time.`
       : `the server's loop is late (${late} late steps in ${fmt(span, 0)} s): too many sessions for this machine?`;
-  } else { rt.textContent = `real time (×${fmt(ratio, 2)})`; rt.className = "chip good"; rt.title = "simulated time keeps up with the clock"; }
+  } else { setText(rt, `real time (×${fmt(ratio, 2)})`); setClass(rt, "chip good"); rt.title = "simulated time keeps up with the clock"; }
   const d = s.diagnostics || {};
   const arm = el("st-arm");
-  if (d.target && d.target.reachable === false) { arm.textContent = "target unreachable"; arm.className = "chip bad"; }
-  else if (d.near_singular) { arm.textContent = "near singular"; arm.className = "chip warn"; }
-  else { arm.textContent = "arm ok"; arm.className = "chip good"; }
+  if (d.target && d.target.reachable === false) { setText(arm, "target unreachable"); setClass(arm, "chip bad"); }
+  else if (d.near_singular) { setText(arm, "near singular"); setClass(arm, "chip warn"); }
+  else { setText(arm, "arm ok"); setClass(arm, "chip good"); }
   arm.title = `Jacobian condition number ${fmtSig(d.condition_number, 3)}${d.target ? `; target ${d.target.reachable ? "reachable" : "unreachable"}` : ""} (details under the target fields)`;
-  el("st-viewers").textContent = `${s.viewers} viewer${s.viewers === 1 ? "" : "s"}`;
+  setText(el("st-viewers"), `${s.viewers} viewer${s.viewers === 1 ? "" : "s"}`);
   const pr = stats.plotRate();
-  el("st-plots").textContent = `plots ${fmt(pr, 0)}/s`;
+  setText(el("st-plots"), `plots ${fmt(pr, 0)}/s`);
   el("st-plots").title = `live plot redraws per second in this page (new data drawn ${fmt(stats.dataRate(), 1)} times a second)`;
 }
 
@@ -807,9 +825,12 @@ function renderState(s) {
   renderChips(s);
   if (document.activeElement !== el("mode")) el("mode").value = s.mode;
   if (document.activeElement !== el("speed")) el("speed").value = s.speed;
-  if (document.activeElement !== el("controller") && !pending.has("controller")) { el("controller").value = s.controller; renderOptionNotes(); }
+  if (document.activeElement !== el("controller") && !pending.has("controller")) {
+    const v = s.mode === "race" ? "race" : s.controller;
+    if (el("controller").value !== v) { el("controller").value = v; renderOptionNotes(); }
+  }
   el("controller").title = s.mode === "race" ? "a race runs all three: choosing one here leaves the race" : "";
-  el("btn-pause").textContent = s.paused ? "Resume" : "Pause";
+  setText(el("btn-pause"), s.paused ? "Resume" : "Pause");
   if (document.activeElement !== el("label") && S.role !== "shared" && s.label !== undefined && el("label").dataset.dirty !== "1") el("label").value = s.label || "";
   renderTargetFields(s);
   renderTargetState(s);
@@ -817,7 +838,7 @@ function renderState(s) {
     renderCards(s);
     if (tabShown("equations")) renderEquations(s);
   }
-  el("move-since").textContent = replay ? "replay: the frame under the slider" : `since t = ${fmt(s.move_start_s, 2)} s (the last set-point; a drag counts from where it ended)`;
+  setText(el("move-since"), replay ? "replay: the frame under the slider" : `since t = ${fmt(s.move_start_s, 2)} s (the last set-point; a drag counts from where it ended)`);
   for (const name of names) {
     const ls = s.lanes[name].last_step;
     predicted[name] = ls && ls.predicted ? { t0: s.t, rows: ls.predicted } : null;
@@ -825,7 +846,7 @@ function renderState(s) {
   renderLesson(s);
   renderRuns(s.runs || []);
   renderCompareStatus(s.compare);
-  if (s.mode !== "race") el("table3").innerHTML = '<p class="note">Choose Mode: race to run LMPC, AMPC and NMPC side by side; Table 3 of their current move shows here, updated every second.</p>';
+  if (s.mode !== "race") setHtml(el("table3"), '<p class="note">Choose Mode: race to run LMPC, AMPC and NMPC side by side; Table 3 of their current move shows here, updated every second.</p>');
 }
 
 // ------------------------------------------------------------------ metric cards
@@ -873,8 +894,8 @@ function renderCards(s) {
   const m = lane.metrics;
   const cards = el("cards");
   if (!m || !m.channels) {
-    cards.innerHTML = cardsShell("", CHANNELS.map((ch, j) => channelCard(ch, j, "waiting…", ROW_NAMES.map(() => [null, "", "no samples yet"]))).join("") +
-      sideCard("orientation", "orientation", "", []) + sideCard("solver", "solve time", "", []));
+    setHtml(cards, cardsShell("", CHANNELS.map((ch, j) => channelCard(ch, j, "waiting…", ROW_NAMES.map(() => [null, "", "no samples yet"]))).join("") +
+      sideCard("orientation", "orientation", "", []) + sideCard("solver", "solve time", "", [])));
     return;
   }
   const naStep = "not applicable: this channel's step is below 1 cm or 1 deg";
@@ -903,7 +924,7 @@ function renderCards(s) {
   parts.push(sideCard("solver", "solve time", ctrlLabel(lane.controller || s.controller), [
     ["median", ms(st.median_s), "ms"], ["p99", ms(st.p99_s), "ms"], ["max", ms(st.max_s), "ms"],
     ["over 10 ms", cnt(st.deadline_misses), ""], ["fallbacks", cnt(m.fallbacks), ""], ["failed solves", cnt(m.failed_solves), ""]]));
-  cards.innerHTML = cardsShell("", parts.join(""));
+  setHtml(cards, cardsShell("", parts.join("")));
 }
 
 // ------------------------------------------------------------------ live plots (uPlot)
@@ -1222,7 +1243,9 @@ function drawOverlay(u, p) {
       ctx.fillStyle = color;
       ctx.font = `${Math.round(10 * dpr)}px system-ui, sans-serif`;
       ctx.textAlign = "left";
-      ctx.fillText(label, left + (4 + slot * 62) * dpr, y - 3 * dpr);
+      ctx.textBaseline = "alphabetic";
+      // above the line, or below it when the line runs along the top edge
+      ctx.fillText(label, left + (4 + slot * 62) * dpr, y - top > 13 * dpr ? y - 3 * dpr : y + 11 * dpr);
     }
   };
   const cfg = config && config.mpc;
@@ -1446,7 +1469,7 @@ function renderEquations(s) {
     el("bounds-text").textContent = "";
     return;
   }
-  el("eq-source").textContent = `The applied plan's terms at t = ${fmt(s.t, 2)} s (4 updates per second).`;
+  setText(el("eq-source"), `The applied plan's terms at t = ${fmt(s.t, 2)} s (4 updates per second).`);
   const names = lanes.length ? lanes : [s.controller];
   const laneOf = (n) => (s.lanes && s.lanes[n]) || s;
   const cfg = config ? config.mpc : null;
@@ -1466,17 +1489,17 @@ function renderEquations(s) {
     const sum = ls && ls.cost ? COST_TERMS.reduce((a, k) => a + (ls.cost[k] || 0), 0) : null;
     return `<td><b>${fmtSci(sum, 2)}</b></td>`;
   }).join("")}</tr>`;
-  el("cost-table").innerHTML = head + rows + total;
+  setHtml(el("cost-table"), head + rows + total);
   const cell = (cls, text) => `<td class="${cls}">${text}</td>`;
   const crow = (label, f) => `<tr><td>${label}</td>${names.map((n) => f(laneOf(n).last_step || {})).join("")}</tr>`;
-  el("constraint-table").innerHTML = `<tr><th>constraint</th>${names.map((n) => `<th style="color:${ctrlColor(n)}">${ctrlLabel(n)}</th>`).join("")}</tr>` +
+  setHtml(el("constraint-table"), `<tr><th>constraint</th>${names.map((n) => `<th style="color:${ctrlColor(n)}">${ctrlLabel(n)}</th>`).join("")}</tr>` +
     crow("MV bounds |u<sub>j</sub>| ≤ u<sub>max,j</sub>", (ls) => (ls.mv_at_bound > 0 ? cell("active", `active: ${ls.mv_at_bound} of 6 joints`) : cell("okc", "inactive"))) +
     crow("MV-rate bounds |Δu<sub>j</sub>| ≤ Δu<sub>max,j</sub>", (ls) => (ls.rate_at_bound > 0 ? cell("active", `active: ${ls.rate_at_bound} of 6 joints`) : cell("okc", "inactive"))) +
     crow("soft output bounds y<sub>min</sub> − ε ≤ y ≤ y<sub>max</sub> + ε", (ls) => (ls.slack > 1e-9 ? cell("violated", `softened: ε = ${fmtSci(ls.slack, 2)}`) : cell("okc", "met, ε = 0"))) +
-    crow("solver", (ls) => `<td>${escapeHtml(ls.status || "–")}${ls.fallback ? ` · fallback: ${escapeHtml(ls.fallback)}` : ""}<br>${isNum(ls.iterations) ? `${ls.iterations} iterations · ` : ""}${isNum(ls.solve_time_s) ? `${fmtSig(ls.solve_time_s * 1e3, 3)} ms` : ""}</td>`);
+    crow("solver", (ls) => `<td>${escapeHtml(ls.status || "–")}${ls.fallback ? ` · fallback: ${escapeHtml(ls.fallback)}` : ""}<br>${isNum(ls.iterations) ? `${ls.iterations} iterations · ` : ""}${isNum(ls.solve_time_s) ? `${fmtSig(ls.solve_time_s * 1e3, 3)} ms` : ""}</td>`));
   if (cfg) {
-    el("bounds-text").textContent = `u_max = ${vecText(cfg.mv_max_deg_s, fmtInput)} deg/s · Δu_max = ${vecText(cfg.mv_rate_max_deg, fmtInput)} ${rateUnit()} · ` +
-      `position in [${cfg.position_min_m.map(fmtInput).join(", ")}] .. [${cfg.position_max_m.map(fmtInput).join(", ")}] m (x, y, z)`;
+    setText(el("bounds-text"), `u_max = ${vecText(cfg.mv_max_deg_s, fmtInput)} deg/s · Δu_max = ${vecText(cfg.mv_rate_max_deg, fmtInput)} ${rateUnit()} · ` +
+      `position in [${cfg.position_min_m.map(fmtInput).join(", ")}] .. [${cfg.position_max_m.map(fmtInput).join(", ")}] m (x, y, z)`);
   }
 }
 
@@ -1486,7 +1509,7 @@ function renderTable3(rows) {
     el("table3").innerHTML = '<p class="note">Replay: Table 3 is of the live race; back to live to see it.</p>';
     return;
   }
-  el("table3").innerHTML = table3Html(rows, lanes, { caption: "ours over the current move beside the paper's (15 s in MATLAB/Simulink); RMSE in m as in the paper", empty: "Table 3 needs a few samples of the move first." });
+  setHtml(el("table3"), table3Html(rows, lanes, { caption: "ours over the current move beside the paper's (15 s in MATLAB/Simulink); RMSE in m as in the paper", empty: "Table 3 needs a few samples of the move first." }));
 }
 
 // ------------------------------------------------------------------ lessons
@@ -1676,7 +1699,7 @@ function renderReplayCards(i) {
   const yr = ANG.map((j) => b.y[j][i] / DEG), tr = ANG.map((j) => b.tg[j][i] / DEG);
   parts.push(sideCard("orientation", "orientation", "rotation angle", [["error", fmtSig(rotationAngleDeg(yr, tr), 3), "deg"]], " replay"));
   parts.push(sideCard("solver", "solve time", "", [["not in a run record", null, ""]], " replay"));
-  el("cards").innerHTML = cardsShell("", parts.join(""), names);
+  setHtml(el("cards"), cardsShell("", parts.join(""), names));
 }
 
 function cursorShape(t) {
