@@ -37,7 +37,7 @@ from .security import (
 )
 from .security import install as install_guards
 from .sessions import SessionManager
-from .workers import Workers
+from .workers import BuildCancelled, BuildFailed, Workers
 
 log = logging.getLogger("mpclab.server")
 
@@ -201,6 +201,17 @@ def create_app(
         return await api_error_handler(request, core_error(exc))
 
     app.add_exception_handler(ConfigError, config_error)
+
+    async def build_cancelled(request, exc: BuildCancelled):
+        return await api_error_handler(request, ApiError(409, "config", f"not applied: {exc}"))
+
+    async def build_failed(request, exc: BuildFailed):
+        return await api_error_handler(
+            request, ApiError(422, "config", f"the controller could not be built: {exc}")
+        )
+
+    app.add_exception_handler(BuildCancelled, build_cancelled)
+    app.add_exception_handler(BuildFailed, build_failed)
     app.include_router(make_router(ctx))
 
     @app.get("/", include_in_schema=False)

@@ -36,6 +36,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import orjson
 from mpclab.core.controllers import CONTROLLER_NAMES, MPCConfig, make_controller
+from mpclab.core.controllers.codegen import functions_ready
 from mpclab.core.errors import ConfigError
 from mpclab.core.metrics import run_metrics
 from mpclab.core.plant import PIDGains
@@ -47,6 +48,8 @@ from mpclab.core.simulation import (
     Simulation,
     SimulationConfig,
 )
+
+from .workers import ControllerBuilds
 
 log = logging.getLogger("mpclab.sessions")
 
@@ -304,6 +307,8 @@ class Session:
         self._reach: dict | None = None
         self._build_robot = Robot(self.model)  # a workspace of its own for prebuilds
         self._build_lock = threading.Lock()
+        self.builder = None  # ControllerBuilds of the manager: new compiles in a worker
+        self.build_state: dict | None = None  # {status, what, since_s} while one runs
         self.runs: collections.deque = collections.deque(maxlen=RUNS_KEEP)
         self._run_ids = itertools.count(1)
         self.lesson: dict | None = None  # {id, schedule, end_s, done}
@@ -414,11 +419,26 @@ class Session:
             self._table = None
 
     def prebuild(self, config: SimulationConfig) -> None:
-        """Build the controllers of a configuration once, outside the session's lock, so that
-        a first use of new horizons (core compiles its QP function and caches it) never
-        stalls the loop; the build under the lock then reuses the compiled function.
-        Raises ValueError (core's ConfigError) for an invalid configuration."""
+        """Build the controllers of a configuration outside the session's lock. What needs a
+        compile (new horizons on the compiled path) is built in a worker process first
+        (``self.builder``: a deadline, a memory limit; a newer change cancels it), so the
+        symbolic build never holds this process: the build here then loads the compiled
+        library. Meanwhile the arm keeps its controller and the state says ``build``.
+        Raises core's ConfigError for an invalid configuration."""
         names = CONTROLLER_NAMES if self.mode == "race" else (config.controller,)
+        need = [n for n in names if not functions_ready(self.model, n, config.mpc)]
+        if need and self.builder is not None:
+            what = ", ".join(n.upper() for n in need)
+            mpc = config.mpc
+            self.build_state = {
+                "status": "building",
+                "what": f"{what} with p = {mpc.prediction_horizon}, m = {mpc.control_horizon}",
+                "since_s": time.time(),
+            }
+            try:
+                self.builder.build(self.id, need, mpc)
+            finally:
+                self.build_state = None
         with self._build_lock:
             for name in names:
                 make_controller(name, self._build_robot, config.mpc)
@@ -787,6 +807,7 @@ class Session:
                 "diagnostics": self._diagnostics,
                 "lesson": self.lesson_state(),
                 "realtime": self.realtime(),
+                "build": self.build_state,
                 "runs": [{"id": r["id"], "label": r["label"]} for r in self.runs],
                 "idle_s": time.monotonic() - self.last_seen,
                 "lanes": lanes,
@@ -1108,6 +1129,7 @@ class SessionManager:
         )
         self.model = model if model is not None else default_model()
         self.scheduler = Scheduler()
+        self.builder = ControllerBuilds()
         self._sessions: dict[str, Session] = {}
         self._followers: dict[str, str] = {}
         self._lock = threading.Lock()
@@ -1129,6 +1151,7 @@ class SessionManager:
 
     def stop(self) -> None:
         self._stop.set()
+        self.builder.stop()
         self.scheduler.stop()
         for thread in self._threads:
             thread.join(2.0)
@@ -1156,9 +1179,11 @@ class SessionManager:
             return self.default
 
     def _new(self, **kwargs) -> Session:
-        return Session(
+        session = Session(
             secrets.token_urlsafe(12), secrets.token_urlsafe(12), model=self.model, **kwargs
         )
+        session.builder = self.builder
+        return session
 
     def seats_used(self) -> int:
         with self._lock:

@@ -106,3 +106,105 @@ def _terminate(pool: cf.ProcessPoolExecutor) -> None:
             p.terminate()
     for p in processes:
         p.join(2.0)
+
+
+BUILD_DEADLINE_S = 90.0  # s a controller build may take in its worker
+BUILD_MEMORY_BYTES = 3 << 30  # address space of a build worker (its compiler included)
+
+
+class BuildCancelled(RuntimeError):
+    """A build was cancelled: a newer change to the same session, or the server stopping."""
+
+
+class BuildFailed(RuntimeError):
+    """A build did not finish: over its deadline or memory limit, or the builder failed."""
+
+
+def _build_job(conn, names, mpc, memory_limit_bytes) -> None:
+    """In a build worker: build (and compile, on disk) the controllers of a configuration,
+    so that the server process then loads them without building anything."""
+    try:
+        _limit_memory(memory_limit_bytes)
+        from mpclab.core.controllers import make_controller
+        from mpclab.core.controllers.codegen import set_background_compile
+        from mpclab.core.robot import Robot
+
+        set_background_compile(False)  # compile here and now: that is this process's job
+        robot = Robot()
+        for name in names:
+            make_controller(name, robot, mpc)
+        conn.send(("ok", None))
+    except MemoryError:
+        conn.send(("error", "the build ran out of its memory limit"))
+    except Exception as exc:  # reported to the request, never raised in the server
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+    finally:
+        conn.close()
+
+
+class ControllerBuilds:
+    """Controller builds in worker processes, one at a time per session: each with a
+    deadline and a memory limit; a newer build for the same session cancels the older one
+    (its process is terminated), and so does the server stopping."""
+
+    def __init__(self, deadline_s: float = BUILD_DEADLINE_S, memory_limit_bytes=BUILD_MEMORY_BYTES):
+        self.deadline_s = deadline_s
+        self.memory_limit_bytes = memory_limit_bytes
+        self._lock = threading.Lock()
+        self._jobs: dict[str, mp.Process] = {}
+        self._stopping = False
+        self.builds = 0
+        self.cancelled = 0
+        self.timeouts = 0
+
+    def build(self, owner: str, names, mpc) -> None:
+        """Build ``names`` for ``mpc`` in a worker; blocks the calling (request) thread only.
+        Raises BuildCancelled, or BuildFailed with the worker's message or the deadline."""
+        ctx = mp.get_context("spawn")
+        parent, child = ctx.Pipe(duplex=False)
+        proc = ctx.Process(
+            target=_build_job,
+            args=(child, tuple(names), mpc, self.memory_limit_bytes),
+            name=f"mpclab-build-{owner[:6]}",
+            daemon=True,
+        )
+        with self._lock:
+            if self._stopping:
+                raise BuildCancelled("the server is stopping")
+            older = self._jobs.pop(owner, None)
+            self._jobs[owner] = proc
+            self.builds += 1
+        if older is not None and older.is_alive():
+            self.cancelled += 1
+            older.terminate()
+        proc.start()
+        child.close()
+        try:
+            if not parent.poll(self.deadline_s):
+                self.timeouts += 1
+                raise BuildFailed(f"the build took more than {self.deadline_s:g} s")
+            try:
+                kind, message = parent.recv()
+            except EOFError:  # the process ended without a word: cancelled, or killed
+                raise BuildCancelled("a newer change to this session replaced it") from None
+            if kind != "ok":
+                raise BuildFailed(message)
+        finally:
+            if proc.is_alive():
+                proc.terminate()
+            proc.join(2.0)
+            parent.close()
+            with self._lock:
+                if self._jobs.get(owner) is proc:
+                    del self._jobs[owner]
+
+    def stop(self) -> None:
+        with self._lock:
+            self._stopping = True
+            jobs = list(self._jobs.values())
+            self._jobs.clear()
+        for proc in jobs:
+            if proc.is_alive():
+                proc.terminate()
+        for proc in jobs:
+            proc.join(2.0)

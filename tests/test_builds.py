@@ -1,0 +1,83 @@
+"""Controller builds that need a compile run in a worker process: with a deadline, one at a
+time per session (a newer change cancels the older build), while the arm keeps its
+controller; the server process then loads the compiled library without building it."""
+
+import threading
+import time
+
+import pytest
+from mpclab.app.sessions import SessionManager
+from mpclab.app.workers import BuildCancelled, BuildFailed, ControllerBuilds
+from mpclab.core import native
+from mpclab.core.controllers import MPCConfig
+from mpclab.core.controllers.codegen import functions_ready
+from mpclab.core.robot import default_model
+from mpclab.core.simulation import SimulationConfig
+
+pytestmark = pytest.mark.skipif(native._compiler() is None, reason="needs a C compiler")
+
+
+@pytest.fixture
+def fresh_cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("MPCLAB_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(native, "_CACHED", {})
+    return tmp_path
+
+
+def test_a_worker_build_leaves_the_functions_ready_for_this_process(fresh_cache):
+    mpc = MPCConfig(prediction_horizon=6, control_horizon=2)
+    assert not functions_ready(default_model(), "lmpc", mpc)
+    builds = ControllerBuilds(deadline_s=120)
+    builds.build("s1", ["lmpc"], mpc)
+    assert functions_ready(default_model(), "lmpc", mpc)  # through the on-disk index
+
+
+def test_a_newer_build_cancels_the_older_and_the_deadline_holds(fresh_cache):
+    builds = ControllerBuilds(deadline_s=120)
+    outcome = {}
+
+    def first():
+        try:
+            builds.build("s1", ["ampc"], MPCConfig(prediction_horizon=9, control_horizon=3))
+            outcome["first"] = "built"
+        except BuildCancelled as exc:
+            outcome["first"] = exc
+
+    thread = threading.Thread(target=first)
+    thread.start()
+    time.sleep(0.5)
+    builds.build("s1", ["lmpc"], MPCConfig(prediction_horizon=5, control_horizon=2))
+    thread.join(30)
+    assert isinstance(outcome["first"], BuildCancelled)
+    assert builds.cancelled == 1
+    quick = ControllerBuilds(deadline_s=0.2)  # a worker cannot even start that fast
+    with pytest.raises(BuildFailed, match=r"more than 0\.2 s"):
+        quick.build("s2", ["nmpc"], MPCConfig(prediction_horizon=4, control_horizon=2))
+
+
+def test_the_session_keeps_its_controller_while_a_build_runs(fresh_cache):
+    manager = SessionManager(max_sessions=2, max_per_client=2)
+    session = manager.create(owner="t", mode="ampc")
+    manager.start()
+    try:
+        before = session.primary.sim.controller
+        seen = []
+
+        def watch():
+            for _ in range(200):
+                seen.append((session.build_state, session.primary.sim.controller is before))
+                time.sleep(0.02)
+
+        watcher = threading.Thread(target=watch)
+        watcher.start()
+        cfg = SimulationConfig(
+            controller="ampc", mpc=MPCConfig(prediction_horizon=8, control_horizon=2)
+        )
+        session.configure(cfg)
+        watcher.join()
+        building = [same for state, same in seen if state is not None]
+        assert building and all(building)  # the old controller ran during the whole build
+        assert session.build_state is None
+        assert session.config.mpc.prediction_horizon == 8
+    finally:
+        manager.stop()
