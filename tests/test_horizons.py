@@ -20,6 +20,9 @@ ROBOT = Robot()
 Q_TEST = np.radians([10.0, 15.0, -20.0, 30.0, 70.0, -40.0])
 # narrower angle bounds so that the rpy QP carries soft bounds on every channel
 RPY_BOUNDS = dict(output_min=(-0.56, -0.58, -0.112, -3.0, -1.4, -3.0))
+# the standard settings with a solve time limit no busy machine reaches: a solve cut short
+# on one path and not on the other would tell nothing about the QPs
+SLOW_OK = MPCConfig(solve_time_limit_s=5.0)
 RTOL = 1e-9  # relative, on max(1, |entry|): the sums run in another order, nothing else
 
 
@@ -92,7 +95,7 @@ def test_numeric_qp_equals_the_compiled_one(kind, orientation, p, m):
 def test_numeric_and_compiled_steps_give_the_same_commands(kind):
     """A closed loop of 60 steps on the kinematic model, both paths side by side (the rate
     bounds are active at the start: the QP solver runs)."""
-    compiled, numeric = _pair(kind, 5, 3, "log")
+    compiled, numeric = _pair(kind, 5, 3, "log", solve_time_limit_s=SLOW_OK.solve_time_limit_s)
     q = np.radians([0.0, 0.0, 0.0, 0.0, 90.0, 0.0])
     target = ROBOT.pose(q) + np.array([0.1, 0.2, -0.15, 0.0, 0.0, 0.5])
     compiled.reset(q)
@@ -120,7 +123,7 @@ def standard_pairs():
             fits = base.compiled_fits
             base.compiled_fits = lambda *_a, path=path: path == codegen.QP_PATH_COMPILED
             try:
-                sim = Simulation(SimulationConfig(controller=kind, plant="dynamic"))
+                sim = Simulation(SimulationConfig(controller=kind, plant="dynamic", mpc=SLOW_OK))
                 assert sim.controller.qp_path == path
                 sim.run(15.0)
             finally:
@@ -182,7 +185,7 @@ def test_numeric_qp_at_large_horizons_equals_the_numpy_reference(kind, orientati
 
 @pytest.mark.parametrize("kind", list(REGISTRY))
 def test_a_large_horizon_reaches_the_standard_move(kind):
-    cfg = MPCConfig(prediction_horizon=40, control_horizon=10)
+    cfg = SLOW_OK.replace(prediction_horizon=40, control_horizon=10)
     sim = Simulation(SimulationConfig(controller=kind, plant="dynamic", mpc=cfg))
     assert sim.controller.qp_path == codegen.QP_PATH_NUMERIC
     sim.run(8.0)

@@ -16,10 +16,13 @@ RATE_BOUND_READINGS = (RATE_PER_INTERVAL, RATE_PER_SECOND_SQUARED)
 QP_SOLVERS = ("daqp", "osqp")
 ORIENTATION_ERRORS = ("log", "rpy")
 NMPC_METHODS = ("rti", "sqp", "ipopt")
-#: The accepted horizons [samples]; every one builds in well under 10 s and 500 MB (large
-#: horizons take the numeric condensing, :mod:`core.controllers.numeric`).
+#: The accepted horizons [samples]. Every one builds in well under 10 s and 500 MB (large
+#: horizons take the numeric condensing, :mod:`core.controllers.numeric`: 0.2-0.6 s here,
+#: cold). The control horizon is bounded by the step time: at p = 100 an AMPC step took
+#: 1.0 ms median and 8.3 ms at p99 (CPU) at m = 30, but 6 ms median and 160 ms at p99 at
+#: m = 100, where a QP of 601 variables is solved in every transient.
 MAX_PREDICTION_HORIZON = 100
-MAX_CONTROL_HORIZON = 100
+MAX_CONTROL_HORIZON = 30
 
 
 @dataclass(frozen=True)
