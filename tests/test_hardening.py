@@ -335,7 +335,11 @@ class SigtermCase:
         cache_left = sorted(
             str(p.relative_to(self.cache))
             for p in self.cache.rglob("*")
+            # compiled libraries and their index (core.native) are the cache itself; an
+            # index entry is one small file, never a temporary (".tmp")
             if not (p.parent == self.cache and p.suffix == ".so")
+            and not (p == self.cache / "index")
+            and not (p.parent == self.cache / "index" and p.suffix != ".tmp")
         )
         return {
             "stop_s": round(stop_s, 2),
