@@ -1400,8 +1400,11 @@ function displayTime(now) {
   const ahead = Math.min(((now - buf.lastWall) / 1000) * Math.max(0, ratio), 0.06);
   return buf.lastT - 0.05 + ahead;
 }
+let lastRaf = 0, rafEma = 0;
 function frame(now) {
   requestAnimationFrame(frame);
+  if (lastRaf) rafEma = rafEma ? 0.9 * rafEma + 0.1 * (now - lastRaf) : now - lastRaf;
+  lastRaf = now;
   if (document.hidden || replay || !plots.length || stats.noDraw) return;
   // on the frame rate's grid: animation frames at 30-60 per second give redraws at FRAME_HZ
   if (now < nextDue - 1) return;
@@ -1410,6 +1413,9 @@ function frame(now) {
   const fresh = buf.version !== drawnVersion;
   const tx = Math.max(td, drawnX !== null && td > drawnX - 1 ? drawnX : -Infinity);
   if (!fresh && drawnX !== null && Math.abs(tx - drawnX) < 1e-4) return;
+  // a browser that makes fewer than ~22 frames a second (software compositing under load)
+  // draws only new data: a frame only to scroll costs it as much as one with news
+  if (!fresh && rafEma > 45) return;
   nextDue = Math.max(nextDue + frameMin, now - frameMin);
   const future = futureSpan();
   xMax = Math.max(tx + future, WINDOW_S + future); // from t = 0 until the window is full
