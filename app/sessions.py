@@ -39,6 +39,7 @@ from mpclab.core.controllers import CONTROLLER_NAMES, MPCConfig, make_controller
 from mpclab.core.controllers.codegen import functions_ready
 from mpclab.core.errors import ConfigError
 from mpclab.core.metrics import run_metrics
+from mpclab.core.native import single_threaded_blas
 from mpclab.core.plant import PIDGains
 from mpclab.core.report import COST_TERMS, make_run_record, table3_rows
 from mpclab.core.robot import Robot, default_model
@@ -1018,6 +1019,7 @@ class Scheduler:
         # software on the same machine); allowed for root, quietly refused otherwise.
         with contextlib.suppress(OSError, AttributeError):
             os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), LOOP_NICE)
+        single_threaded_blas()  # at these sizes BLAS threads only wait for each other
         while not self._stop.is_set():
             try:
                 delay = self.turn()
@@ -1157,6 +1159,7 @@ class SessionManager:
             thread.join(2.0)
 
     def _metrics_loop(self) -> None:
+        single_threaded_blas()
         while not self._stop.wait(METRICS_PERIOD_S):
             now = time.monotonic()
             for s in self.sessions():
