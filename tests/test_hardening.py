@@ -469,11 +469,14 @@ def test_sigterm_during_an_upload(tmp_path, record30):
 
 
 @pytest.mark.timeout(180)
-@pytest.mark.parametrize("horizons", [(40, 20), (100, 100)], ids=["40-20", "100-100"])
+# (9, 3): a new horizon on the compiled path, built (and compiled) in a worker process for
+# seconds; (50, 10): the live lab's largest, on the numeric path (built in well under 1 s)
+@pytest.mark.parametrize("horizons", [(9, 3), (50, 10)], ids=["9-3", "50-10"])
 def test_sigterm_during_a_configuration_change_that_builds_a_controller(tmp_path, horizons):
     """PUT .../config with new horizons (a new controller to build) sent just before
-    SIGTERM. (40, 20) builds in well under a second here, so SIGTERM may come after its
-    answer; (100, 100) took ~2 s to build here: SIGTERM must come before its answer."""
+    SIGTERM. (50, 10) builds in well under a second here, so SIGTERM may come after its
+    answer; (9, 3) compiles in a worker process for seconds: SIGTERM must come before its
+    answer, and the worker must go with the server."""
     p, m = horizons
     change = {"mpc": {"prediction_horizon": p, "control_horizon": m}}
     with SigtermCase(tmp_path) as case:
@@ -501,7 +504,7 @@ def test_sigterm_during_a_configuration_change_that_builds_a_controller(tmp_path
         r = case.sigterm()
         putter.join(60)
     check_sigterm(f"build {p}/{m}", r, put=outcome, put_answered_before_sigterm=answered_before)
-    if horizons == (100, 100):
+    if horizons == (9, 3):
         assert not answered_before, "the build was over before SIGTERM: not this state"
 
 

@@ -29,7 +29,8 @@ MAX_EXAMPLES = 30  # per operation: half positive, half negative (fewer when few
 @pytest.fixture(scope="module")
 def fuzz_server(tmp_path_factory):
     # sessions made by the fuzzer pause soon, so their races stop using the CPU
-    env = {"MPCLAB_IDLE_PAUSE_S": "3", "MPCLAB_IDLE_REAP_S": "30"}
+    # idle sessions pause after 3 s (exercised); none is reaped while the fuzzing runs
+    env = {"MPCLAB_IDLE_PAUSE_S": "3", "MPCLAB_IDLE_REAP_S": "600"}
     with running_server(tmp_path_factory.mktemp("mpclab-fuzz"), env, viser=False) as server:
         yield server
 

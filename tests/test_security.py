@@ -420,7 +420,7 @@ RANGES = [
     ("/target", _t(x=0.7), "x", "[-0.56, 0.58]"),
     ("/target", _t(z=-0.2), "z", "[-0.112, 0.85]"),
     ("/target", _t(roll=181), "roll", "[-180, 180]"),
-    ("/config", '{"mpc": {"prediction_horizon": 0}}', "mpc.prediction_horizon", "[1, 100]"),
+    ("/config", '{"mpc": {"prediction_horizon": 0}}', "mpc.prediction_horizon", "[1, 50]"),
     ("/config", '{"mpc": {"control_horizon": 6}}', "mpc.control_horizon", "prediction_horizon"),
     ("/config", '{"mpc": {"ecr": NaN}}', "mpc.ecr", "[0, 1e+06]"),
     (
@@ -834,7 +834,9 @@ def test_one_comparison_at_a_time_and_compare_is_rate_limited_by_its_starts(srv,
                 codes.append(r.status_code)
                 if r.status_code == 409:
                     assert "already running" in envelope(r, 409)[0]["msg"], r.text
-            assert codes == [202, 202, 409] * 3, codes
+            # the two busy answers (409) cost nothing: six starts went through; the next call
+            # finds the budget used, so it is 429 before the route could say busy
+            assert codes == [202, 202, 409] * 2 + [202, 202, 429], codes
             for scope in (own, other):
                 assert _wait_compare(srv, scope.prefix)["status"] == "done"
             r = http.post(own.url("/compare"), json={"duration_s": 0.5})
