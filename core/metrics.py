@@ -225,3 +225,239 @@ def run_metrics(
         and orientation["final_error_deg"] < 0.1
     )
     return out
+
+
+# -- is the closed loop stable? -------------------------------------------------------------
+#: The recent stretch of a run that :func:`stability` judges [s].
+STABILITY_WINDOW_S = 2.0
+#: A joint whose torque sits at its limit for more than this fraction of the window is
+#: saturated.
+SATURATED_FRACTION = 0.5
+#: Hysteresis of the reversal count: a joint's acceleration reverses when it swings from
+#: above +h to below -h (or back), h the larger of REVERSAL_ACCELERATION [rad/s^2] and
+#: REVERSAL_FRACTION of its largest magnitude in that half of the window. Smaller wobbles
+#: (the jitter on a move's acceleration) are not counted.
+REVERSAL_ACCELERATION = 0.3
+REVERSAL_FRACTION = 0.1
+#: Oscillations are judged over at least this stretch of a run [s] (a move's first second
+#: can ring).
+MIN_OSCILLATION_SPAN_S = 1.5
+#: Oscillations are looked for above this frequency [Hz] (a move's own back and forth is
+#: slower).
+OSCILLATION_MIN_HZ = 5.0
+#: An oscillation whose amplitude in the second half of the window is below this fraction
+#: of the first half's dies out: a lightly damped loop ringing after a change, not
+#: sustained.
+DECAY_RATIO = 0.5
+#: Reversals per second, in each half of the window, from which a joint oscillates.
+OSCILLATION_REVERSALS_PER_S = 2 * 5.0
+#: A joint at its range limit within this [rad] is held at its hard stop.
+HARD_STOP_TOLERANCE = 1e-6
+#: The joint's speed oscillates this many times more than the MPC's command to it at the
+#: oscillation's frequency: the joint's own speed loop makes the oscillation.
+LOOP_AMPLIFICATION = 2.0
+
+
+def _reversals(a: np.ndarray, threshold: float) -> int:
+    """Alternations of a (n,) between > threshold and < -threshold."""
+    s = np.where(a > threshold, 1, np.where(a < -threshold, -1, 0))
+    s = s[s != 0]
+    return int(np.count_nonzero(s[1:] != s[:-1]))
+
+
+def _verdict(verdict: str, reason: str, joint=None, frequency_hz=None, **extra) -> dict:
+    return {
+        "verdict": verdict,
+        "reason": reason,
+        "joint": joint,
+        "frequency_hz": frequency_hz,
+        **extra,
+    }
+
+
+def stability(
+    t,
+    q,
+    qd,
+    u,
+    target,
+    y,
+    *,
+    tau=None,
+    limits=None,
+    window_s: float = STABILITY_WINDOW_S,
+) -> dict:
+    """Is the closed loop stable, judged over the last ``window_s`` of a run, in words.
+
+    ``t`` (N,) s; ``q``, ``qd`` (N, 6) joints [rad, rad/s] at each sample; ``u`` (N, 6) the
+    joint-speed command applied from that sample on [rad/s]; ``target`` (6,) or (N, 6) and
+    ``y`` (N, 6) poses (m, rad). Optional: ``tau`` (N, 6) the joint torques [N m] (the
+    dynamic plant's ``tau`` after each control period), and ``limits`` (a
+    :class:`core.robot.JointLimits`: ``lower``, ``upper`` [rad], ``velocity`` [rad/s],
+    ``effort`` [N m]) for the hard stops, the torque limits and the joint speeds' scale.
+
+    Returns ``{"verdict", "reason", "joint", "frequency_hz", "window_s"}``; ``joint`` is
+    1-based (or None). The verdict, first that applies:
+
+    * ``"diverging"``: a state that is not a number, or joint speeds beyond twice their
+      limits;
+    * ``"saturated"``: a joint's torque at its limit more than half of the window, or a joint
+      held at its hard stop;
+    * ``"oscillating"``: a joint's acceleration reverses at least 10 times a second in both
+      halves of the window (REVERSAL_ACCELERATION, REVERSAL_FRACTION): a sustained
+      oscillation of the joint speeds, faster than 5 Hz, not the few reversals of a move
+      nor a ringing that dies out (DECAY_RATIO)
+      (``loop_amplification`` is then how many times more the joint's speed swings than
+      its command at that frequency: above 2, its own speed loop). Judged over 1.5 s at
+      least. The joint named is the one that feeds the oscillation most (the largest power
+      its torque puts into it, when ``tau`` is given) or else the one that swings most
+      relative to its speed limit. Its frequency is
+      the peak of the spectrum of the joint accelerations, as sampled (a loop oscillating
+      faster than half the sample rate shows at its alias);
+    * ``"stable"``.
+    """
+    t = np.asarray(t, float).reshape(-1)
+    n_all = len(t)
+    if n_all == 0:
+        return _verdict("stable", "no samples yet", window_s=0.0)
+    keep = t >= t[-1] - window_s - 1e-9
+    sel = np.nonzero(keep)[0]
+    t = t[sel]
+    q, qd, u, y = (np.asarray(a, float).reshape(n_all, 6)[sel] for a in (q, qd, u, y))
+    target = np.asarray(target, float)
+    target = target.reshape(n_all, 6)[sel] if target.ndim == 2 else np.broadcast_to(target, y.shape)
+    tau = None if tau is None else np.asarray(tau, float).reshape(n_all, 6)[sel]
+    span = float(t[-1] - t[0])
+    base = {"window_s": span}
+
+    for name, arr in (("joint angle", q), ("joint speed", qd), ("tool pose", y)):
+        bad = ~np.isfinite(arr)
+        if bad.any():
+            j = int(np.nonzero(bad.any(axis=0))[0][0])
+            return _verdict(
+                "diverging",
+                f"the {name} of joint {j + 1} is no longer a number: the simulation diverged"
+                if name != "tool pose"
+                else "the tool pose is no longer a number: the simulation diverged",
+                j + 1 if name != "tool pose" else None,
+                **base,
+            )
+    if tau is not None and not np.all(np.isfinite(tau)):
+        j = int(np.nonzero((~np.isfinite(tau)).any(axis=0))[0][0])
+        return _verdict(
+            "diverging",
+            f"the torque of joint {j + 1} is no longer a number: the simulation diverged",
+            j + 1,
+            **base,
+        )
+    if limits is not None:
+        vmax = np.asarray(limits.velocity, float)
+        over = np.abs(qd).max(axis=0) / vmax
+        j = int(np.argmax(over))
+        if over[j] > 2.0:
+            return _verdict(
+                "diverging",
+                f"joint {j + 1} spins at {math.degrees(np.abs(qd[:, j]).max()):.0f} deg/s, "
+                f"{over[j]:.0f} times its speed limit: its speed loop has run away",
+                j + 1,
+                **base,
+            )
+        if tau is not None:
+            effort = np.asarray(limits.effort, float)
+            at_limit = np.mean(np.abs(tau) >= effort * (1 - 1e-6), axis=0)
+            j = int(np.argmax(at_limit))
+            if at_limit[j] > SATURATED_FRACTION:
+                return _verdict(
+                    "saturated",
+                    f"joint {j + 1}'s torque is at its limit ({effort[j]:g} N m) "
+                    f"{100 * at_limit[j]:.0f} % of the last {span:.1f} s: its PID gains are "
+                    "too high (kp or kd) for its inertia, or the move asks more than its "
+                    "motor gives",
+                    j + 1,
+                    **base,
+                )
+        lower, upper = np.asarray(limits.lower, float), np.asarray(limits.upper, float)
+        held = ((q <= lower + HARD_STOP_TOLERANCE) | (q >= upper - HARD_STOP_TOLERANCE)).any(axis=0)
+        if held.any():
+            j = int(np.nonzero(held)[0][0])
+            side = lower[j] if q[-1, j] <= (lower[j] + upper[j]) / 2 else upper[j]
+            return _verdict(
+                "saturated",
+                f"joint {j + 1} hit its hard stop at {math.degrees(side):.0f} deg",
+                j + 1,
+                **base,
+            )
+
+    if len(t) < 8 or span < MIN_OSCILLATION_SPAN_S:
+        return _verdict(
+            "stable", f"no saturation; too short a stretch ({span:.1f} s) to judge yet", **base
+        )
+    dt = span / (len(t) - 1)
+    acc = np.diff(qd, axis=0) / dt  # (n-1, 6) rad/s^2
+    half = len(acc) // 2
+    need = OSCILLATION_REVERSALS_PER_S * span / 2
+    rev = np.array(
+        [
+            [
+                _reversals(
+                    part[:, j],
+                    max(REVERSAL_ACCELERATION, REVERSAL_FRACTION * np.abs(part[:, j]).max()),
+                )
+                for j in range(6)
+            ]
+            for part in (acc[:half], acc[half:])
+        ]
+    )
+    oscillating = (rev >= need).all(axis=0)
+    if oscillating.any():
+        w = np.hanning(len(acc))[:, None]
+        spec_q = np.fft.rfft((acc - acc.mean(axis=0)) * w, axis=0)
+        freqs = np.fft.rfftfreq(len(acc), dt)
+        above = np.nonzero(freqs >= OSCILLATION_MIN_HZ)[0]
+        k = int(above[np.argmax(np.abs(spec_q[above][:, oscillating]).sum(axis=1))])
+        f = float(freqs[k])
+        # sustained, or dying out: each half's amplitude at that frequency
+        halves = []
+        for part in (acc[:half], acc[half:]):
+            probe = np.exp(-2j * math.pi * f * dt * np.arange(len(part))) * np.hanning(len(part))
+            halves.append(np.abs(probe @ (part - part.mean(axis=0))))
+        oscillating &= halves[1] >= DECAY_RATIO * halves[0]
+    if oscillating.any():
+        speed_amplitude = np.abs(spec_q[k]) / (2 * math.pi * max(f, 1e-9)) * 4 / len(acc)
+        if tau is not None:  # the joint whose torque feeds the oscillation most
+            band = slice(max(k - 2, 1), k + 3)
+            d = (qd[1:] - qd[1:].mean(axis=0)) * w
+            g = (tau[:-1] - tau[:-1].mean(axis=0)) * w
+            power = np.real(np.fft.rfft(g, axis=0)[band] * np.conj(np.fft.rfft(d, axis=0)[band]))
+            score = np.where(oscillating, power.sum(axis=0), -np.inf)
+        else:
+            scale = np.asarray(limits.velocity, float) if limits is not None else np.ones(6)
+            score = np.where(oscillating, speed_amplitude / scale, -np.inf)
+        j = int(np.argmax(score))
+        du = np.diff(u[:, j]) / dt  # the command's rate, as the joint's acceleration
+        spec_u = np.fft.rfft((du - du.mean()) * w[:, 0])
+        gain = float(np.abs(spec_q[k, j]) / max(np.abs(spec_u[k]), 1e-12))
+        size = f"{math.degrees(speed_amplitude[j]):.2g} deg/s"
+        if gain >= LOOP_AMPLIFICATION:
+            reason = (
+                f"the joint-speed loop of joint {j + 1} oscillates at {f:.0f} Hz ({size}, "
+                f"{gain:.0f} times the command it follows): its PID loop is underdamped, "
+                "its kp too low for its ki or its ki too high"
+            )
+        else:
+            reason = (
+                f"the speed command to joint {j + 1} oscillates at {f:.0f} Hz ({size}) and "
+                "the joint follows it: the MPC and the joint-speed loops oscillate together "
+                "(a speed loop too slow for the MPC, its kp too low; or the MPC's weights)"
+            )
+        return _verdict("oscillating", reason, j + 1, f, loop_amplification=gain, **base)
+
+    error_mm = 1000 * float(np.linalg.norm(target[-1, :3] - y[-1, :3]))
+    speed = float(np.abs(qd[-1]).max())
+    state = "at rest" if speed < 1e-3 else "moving"
+    return _verdict(
+        "stable",
+        f"no oscillation, no saturation over the last {span:.1f} s; the tool is {state}, "
+        f"{error_mm:.1f} mm from its target",
+        **base,
+    )
