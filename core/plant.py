@@ -33,6 +33,26 @@ from mpclab.core.robot import Robot
 PLANT_KINDS = ("dynamic", "ideal")
 MAX_STEPS_PER_CALL = 100  # plant steps per compiled call (longer holds are split)
 
+PID_UNITS = {"kp": "N m s/rad", "ki": "N m/rad", "kd": "N m s^2/rad"}
+#: The joint-speed PID gains accepted, per gain a (6,) lower and a (6,) upper bound, found by
+#: measurement (``scripts/pid_sweep.py`` prints this table; ``--check`` checks it): AMPC and
+#: NMPC on six moves (the standard scenario, the arm unfolding from its most folded pose,
+#: held folded, a fast base turn, a base turn stretched out, a wrist turn) stay stable (no
+#: NaN, hard stop, held torque limit or sustained oscillation: a ringing that dies out is
+#: allowed) and on target at the defaults, at every corner of the box with all joints at
+#: once and one joint at a time, at 32 random corners of the 18 gains and at 16 random
+#: inner points. Each joint alone was measured stable over a wider range (kp of joint 1:
+#: 53 to 100); the box keeps a margin of 1.3 on those, and its bounds trade off: the damping
+#: kp / (2 sqrt(ki M)) limits ki at kp's low end, the explicit 1 kHz loop
+#: (kp dt + 2 kd) / M < 2 limits kd at kp's top (and kp of joint 1 itself: its inertia falls
+#: to 0.052 kg m^2 with the arm folded). ki and kd may be 0 (gravity is compensated); kp may
+#: not (no damping then). For the default MPC settings (100 Hz) and the 1 kHz plant.
+PID_LIMITS: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {
+    "kp": ((80.0, 170.0, 30.0, 0.65, 0.46, 0.17), (90.0, 210.0, 40.0, 2.0, 1.0, 0.5)),
+    "ki": ((0.0, 0.0, 0.0, 0.0, 0.0, 0.0), (24000.0, 68000.0, 19000.0, 380.0, 130.0, 68.0)),
+    "kd": ((0.0, 0.0, 0.0, 0.0, 0.0, 0.0), (0.0033, 0.015, 0.0033, 0.0012, 0.0007, 0.00026)),
+}
+
 
 @dataclass(frozen=True)
 class PIDGains:
@@ -44,6 +64,10 @@ class PIDGains:
     than the MPC's own closed loop: at 50 rad/s the loop limit-cycles. Joint 1's gain is
     held lower because its inertia falls to 0.053 kg m^2 with the arm folded, where a
     stiffer gain would make the 1 kHz explicit integration unstable (kp dt / M < 2).
+
+    Each gain of each joint must lie in :data:`PID_LIMITS` (the range measured stable with
+    every other gain in its range); outside, a :class:`ConfigError` names the gain
+    (``pid.kp``), the joint and the range.
     """
 
     kp: tuple[float, ...] = (90.0, 200.0, 36.0, 1.0, 0.5, 0.2)
@@ -55,6 +79,14 @@ class PIDGains:
             v = getattr(self, name)
             if len(v) != 6 or not all(np.isfinite(v)) or min(v) < 0:
                 raise ConfigError(f"pid.{name}", "expected 6 finite values >= 0")
+            lo, hi = PID_LIMITS[name]
+            for i, (x, a, b) in enumerate(zip(v, lo, hi, strict=True)):
+                if not a <= x <= b:
+                    raise ConfigError(
+                        f"pid.{name}",
+                        f"joint {i + 1}: {x:g} outside [{a:g}, {b:g}] {PID_UNITS[name]}, the "
+                        "range in which the arm was measured stable with every other gain",
+                    )
 
     def to_dict(self) -> dict:
         return asdict(self)

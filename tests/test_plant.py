@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from mpclab.core.plant import DynamicPlant, IdealPlant, PIDGains
+from mpclab.core.plant import PID_LIMITS, DynamicPlant, IdealPlant, PIDGains
 from mpclab.core.robot import Robot
 
 ROBOT = Robot()
@@ -94,11 +94,11 @@ def test_newton_euler_dynamics_equal_pinocchio_at_random_states():
         np.testing.assert_allclose(acc.ravel(), pin.aba(pm, data, a, b, c), atol=1e-8)
 
 
-@pytest.mark.parametrize("kd", [0.0, 0.02])
+@pytest.mark.parametrize("kd", [(0.0,) * 6, PID_LIMITS["kd"][1]])  # none, the largest accepted
 def test_compiled_period_equals_the_python_steps(kd):
     """The compiled control period against ten Python steps with Pinocchio's ABA, through
     torque saturation, the anti-windup, hard stops and a derivative term."""
-    gains = PIDGains(kd=(kd,) * 6)
+    gains = PIDGains(kd=kd)
     fast, ref = DynamicPlant(ROBOT, gains), DynamicPlant(ROBOT, gains, compiled=False)
     for p in (fast, ref):
         p.reset(Q0)
@@ -118,7 +118,7 @@ def test_compiled_period_equals_the_python_steps(kd):
 
 def test_compiled_period_follows_a_gain_and_step_change():
     fast, ref = DynamicPlant(ROBOT), DynamicPlant(ROBOT, compiled=False)
-    gains = PIDGains(kp=(50.0, 120.0, 20.0, 0.8, 0.4, 0.1), ki=(1000.0,) * 6)
+    gains = PIDGains(kp=PID_LIMITS["kp"][0], ki=PID_LIMITS["ki"][1])  # a corner of the box
     for p in (fast, ref):
         p.reset(Q0)
         p.set_gains(gains)
