@@ -32,7 +32,7 @@ from mpclab.core.controllers import CONTROLLER_NAMES, MPCConfig
 from mpclab.core.controllers.config import NMPC_METHODS, QP_SOLVERS, RATE_BOUND_READINGS
 from mpclab.core.errors import ConfigError
 from mpclab.core.lessons import lessons, run_variant
-from mpclab.core.plant import PLANT_KINDS, PIDGains
+from mpclab.core.plant import PID_LIMITS, PLANT_KINDS, PIDGains
 from mpclab.core.report import (
     COST_TERMS,
     MAX_REPLAY_SAMPLES,
@@ -175,9 +175,11 @@ class PIDIn(BaseModel):
     """Joint-speed PID gains per joint: kp [N m s/rad], ki [N m/rad], kd [N m s^2/rad]."""
 
     model_config = _EDGE
-    kp: _vec(6, ge=0, le=1e5) | None = None
-    ki: _vec(6, ge=0, le=1e6) | None = None
-    kd: _vec(6, ge=0, le=1e3) | None = None
+    # each list within the widest joint's range here; each joint's own range (core's
+    # PID_LIMITS, measured stable: scripts/pid_sweep.py) is checked by core, per joint
+    kp: _vec(6, ge=0, le=max(PID_LIMITS["kp"][1])) | None = None
+    ki: _vec(6, ge=0, le=max(PID_LIMITS["ki"][1])) | None = None
+    kd: _vec(6, ge=0, le=max(PID_LIMITS["kd"][1])) | None = None
 
 
 class ConfigIn(BaseModel):
@@ -272,10 +274,22 @@ def core_error(exc: ValueError) -> ApiError:
         else name,
     )
     allowed = _CROSS_FIELD_ALLOWED.get(api) or field_constraints(ConfigIn, api.split("."))
-    return FieldError(api, f"{exc.field}: {exc.message}", allowed)
+    return FieldError(api, exc.message, allowed)
+
+
+def _pid_allowed(name: str) -> str:
+    lo, hi = PID_LIMITS[name]
+    unit = {"kp": "N m s/rad", "ki": "N m/rad", "kd": "N m s^2/rad"}[name]
+    ranges = ", ".join(
+        f"joint {i + 1} [{a:g}, {b:g}]" for i, (a, b) in enumerate(zip(lo, hi, strict=True))
+    )
+    return f"per joint, in {unit}: {ranges} (measured stable together)"
 
 
 _CROSS_FIELD_ALLOWED = {
+    "pid.kp": _pid_allowed("kp"),
+    "pid.ki": _pid_allowed("ki"),
+    "pid.kd": _pid_allowed("kd"),
     "mpc.position_min_m": "each below the matching position_max_m",
     "mpc.nmpc_method": "rti or sqp in the live lab (ipopt offline)",
     "mpc.control_horizon": "an integer in [1, min(prediction_horizon, 10)] in the live lab",
@@ -371,13 +385,15 @@ def merged_config(current: SimulationConfig, change: ConfigIn, robot) -> Simulat
         if c.mv_max_deg_s is not None:
             limit = np.degrees(robot.limits.velocity)
             for i, v in enumerate(c.mv_max_deg_s):
-                if v > limit[i] + 1e-9:
+                if v > limit[i] + 1e-3:  # the URDF's 4.3633 rad/s reads 249.9987 deg/s
                     raise FieldError(
                         f"mpc.mv_max_deg_s[{i}]",
                         f"{v:g} deg/s is above joint {i + 1}'s speed limit",
-                        f"a finite number in (0, {limit[i]:.4g}]",
+                        f"a finite number in (0, {limit[i]:.1f}]",
                     )
-            kw["mv_max"] = tuple(np.radians(c.mv_max_deg_s))
+            kw["mv_max"] = tuple(
+                np.minimum(np.radians(c.mv_max_deg_s), robot.limits.velocity)  # 250 -> limit
+            )
         if c.mv_rate_max_deg is not None:
             kw["mv_rate_max"] = tuple(np.radians(c.mv_rate_max_deg))
         lo, hi = list(m.output_min), list(m.output_max)
@@ -746,6 +762,7 @@ def session_routes(ctx, resolve) -> APIRouter:
         last_state = 0.0
         states = 0
         loop = asyncio.get_running_loop()
+        next_tick = loop.time()
         try:
             while True:
                 ep, seq, items = session.stream_since(seq)
@@ -776,7 +793,10 @@ def session_routes(ctx, resolve) -> APIRouter:
                     if len(session.lanes) > 1 and states % TABLE_EVERY == 0:
                         table = await asyncio.to_thread(session.table)
                         await send({"type": "table", "table": table})
-                await asyncio.sleep(STREAM_PERIOD_S)
+                next_tick += STREAM_PERIOD_S  # a fixed 20 Hz schedule, not a sleep after work
+                await asyncio.sleep(max(0.0, next_tick - loop.time()))
+                if loop.time() - next_tick > STREAM_PERIOD_S:
+                    next_tick = loop.time()  # fell behind: no burst
         except (WebSocketDisconnect, RuntimeError):
             return
 

@@ -43,7 +43,8 @@ def _get(base: str, path: str) -> dict:
 
 
 def measure(duration_s: float, browser: bool, tall: bool, chromium: str, browsers: int = 1) -> dict:
-    with ServerProcess() as server:
+    # each page (browser context) opens a session of its own from this one address
+    with ServerProcess(env={"MPCLAB_MAX_SESSIONS_PER_CLIENT": "40"}) as server:
         base = server.base
         pages = []
         pw = chrome = None

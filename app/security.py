@@ -152,6 +152,8 @@ class RateLimits:
     def __init__(self, stats: GuardStats | None = None):
         self.limiter = MovingWindowRateLimiter(MemoryStorage())
         self.stats = stats or GuardStats()
+        self._pending: dict[tuple, int] = {}
+        self._pending_lock = threading.Lock()
         self.rules: dict[str, RateLimitItem] = {}
 
     def limit(self, name: str, rate: str, exempt=None):
@@ -166,7 +168,13 @@ class RateLimits:
                 yield
                 return
             client = request.client.host if request.client else "?"
-            if not self.limiter.test(item, name, client):
+            key = (name, client)
+            with self._pending_lock:  # calls let through whose charge is still to come
+                pending = self._pending.get(key, 0)
+                free = self.limiter.get_window_stats(item, name, client).remaining - pending
+                if free > 0:
+                    self._pending[key] = pending + 1
+            if free <= 0:
                 self.stats.rate_limited += 1
                 reset = self.limiter.get_window_stats(item, name, client).reset_time
                 retry = max(1, math.ceil(reset - time.time()))
@@ -177,8 +185,16 @@ class RateLimits:
                     f"retry in {retry} s",
                     headers={"Retry-After": str(retry)},
                 )
-            yield  # the route runs; only a call that succeeds pays (a 409 or 422 does not)
-            self.limiter.hit(item, name, client)
+            try:
+                yield  # the route runs; only a call that succeeds pays (a 409 or 422 does not)
+                self.limiter.hit(item, name, client)
+            finally:
+                with self._pending_lock:
+                    left = self._pending.get(key, 1) - 1
+                    if left > 0:
+                        self._pending[key] = left
+                    else:
+                        self._pending.pop(key, None)
 
         return Depends(check)
 

@@ -891,7 +891,7 @@ class Session:
         if key != self._reach_key:
             self._reach = self._diag_robot.reach(target, q)
             self._reach_key = key
-        d["target"] = self._reach
+        d["target"] = {**(self._reach or {}), "pose": target}  # the pose this verdict is of
         self._diagnostics = clean_json(d)
         return self._diagnostics
 

@@ -155,6 +155,9 @@ class ViserGuard:
     def frame_ancestors(self) -> str:
         """The Content-Security-Policy that lets only the page origins embed the client."""
         origins = sorted(self.page_origins())
+        # Chrome rejects an IPv6 literal as a CSP source (a console error on every load):
+        # the [::1] origin is left out of the header (its handshake Origin check stays)
+        origins = [o for o in origins if "[" not in o]
         return "frame-ancestors " + (" ".join(origins) if origins else "'none'")
 
     def host_refused(self, headers: Headers) -> str | None:

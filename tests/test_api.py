@@ -126,14 +126,14 @@ def test_config_get_and_put(lab):
                 "prediction_horizon": 8,
                 "control_horizon": 4,
             },
-            "pid": {"kd": [0.1, 0, 0, 0, 0, 0]},
+            "pid": {"kd": [0.003, 0, 0, 0, 0, 0]},
         },
     )
     assert r.status_code == 200, r.text
     c = lab.config()
     assert c["mpc"]["output_weights"] == [80, 90, 90, 50, 50, 40]
     assert (c["mpc"]["prediction_horizon"], c["mpc"]["control_horizon"]) == (8, 4)
-    assert c["pid"]["kd"][0] == 0.1
+    assert c["pid"]["kd"][0] == 0.003
     assert lab.state()["config_version"] == version + 1
     r = lab.put("/config", {"mpc": {"orientation_error": "rpy"}})
     assert r.status_code == 200 and r.json()["mpc"]["orientation_error"] == "rpy"

@@ -353,7 +353,7 @@ BAD = [
     ("PUT", "/config", '{"plant": "rigid"}', "plant", True),
     ("PUT", "/config", '{"pid": {"kp": [1, 1, 1, 1, 1, -1]}}', "pid.kp[5]", True),
     ("PUT", "/config", '{"pid": {"ki": [1e7, 1, 1, 1, 1, 1]}}', "pid.ki[0]", True),
-    ("PUT", "/config", '{"pid": {"kd": [1, 1, 1, 1, 1]}}', "pid.kd", True),
+    ("PUT", "/config", '{"pid": {"kd": [0, 0, 0, 0, 0]}}', "pid.kd", True),
     ("PUT", "/config", '{"pid": {"kd": [1, 1, 1, 1, 1, NaN]}}', "pid.kd[5]", True),
     ("PUT", "/config", '{"everything": true}', "everything", False),
 ]
@@ -444,7 +444,7 @@ RANGES = [
     ("/config", '{"mpc": {"nmpc_max_iterations": 0}}', "mpc.nmpc_max_iterations", "[1, 100]"),
     ("/config", '{"mpc": {"solve_time_limit_s": 0.5}}', "mpc.solve_time_limit_s", "[0.001, 0.1]"),
     ("/config", '{"mpc": {"sample_time_s": 0.02}}', "mpc.sample_time_s", "0.01"),
-    ("/config", '{"pid": {"ki": [1e7, 1, 1, 1, 1, 1]}}', "pid.ki[0]", "[0, 1e+06]"),
+    ("/config", '{"pid": {"ki": [1e7, 1, 1, 1, 1, 1]}}', "pid.ki[0]", "[0, 68000]"),
     ("/config", '{"mpc": {"qp_solver": "cplex"}}', "mpc.qp_solver", "daqp"),
     ("/reset", '{"start_deg": [0, 0, 0, 0, 0, 401]}', "start_deg[5]", "[-400, 400]"),
     ("/compare", '{"duration_s": 61}', "duration_s", "[0.5, 60]"),

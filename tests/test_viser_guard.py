@@ -131,7 +131,9 @@ def test_the_client_page_is_served_on_loopback_with_frame_ancestors(scene):
     assert b"<html" in response.body.lower()
     csp = response.getheader("Content-Security-Policy")
     assert csp.split()[0] == "frame-ancestors"
-    assert set(csp.split()[1:]) == set(loopback_page_origins(PAGE_PORT))
+    # every page origin but the IPv6 literal, which Chrome refuses as a CSP source
+    expected = {o for o in loopback_page_origins(PAGE_PORT) if "[" not in o}
+    assert set(csp.split()[1:]) == expected
     assert response.getheader("X-Content-Type-Options") == "nosniff"
     assert http_get(scene.port, f"localhost:{scene.port}").status == 200
 
