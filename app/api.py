@@ -61,6 +61,19 @@ from .workers import UPLOAD_DEADLINE_S, parse_replay
 DEG = math.pi / 180.0
 STREAM_PERIOD_S = 0.05  # the WebSocket pushes increments at 20 Hz
 STATE_PERIOD_S = 0.25  # and the state (with the metrics) at 4 Hz
+#: With more live streams than this on the server, each stream halves its rates (10 Hz
+#: samples, 2 Hz state): the same samples in fewer messages, so a class of 40 fits the
+#: loop; one page (or a few) keeps 20 Hz for its plots.
+BUSY_STREAMS = 16
+
+
+def stream_periods(streams: int) -> tuple[float, float]:
+    """(samples period, state period) [s] for a server with this many live streams."""
+    if streams > BUSY_STREAMS:
+        return 2 * STREAM_PERIOD_S, 2 * STATE_PERIOD_S
+    return STREAM_PERIOD_S, STATE_PERIOD_S
+
+
 TABLE_EVERY = 4  # and a race's Table 3 with every 4th state (1 Hz)
 STREAM_CHUNK = 100  # samples per message at most (a catch-up goes in several)
 LABEL_MAX = 40
@@ -776,7 +789,8 @@ def session_routes(ctx, resolve) -> APIRouter:
                     await send(samples_message(ep, items[k : k + STREAM_CHUNK]))
                     await asyncio.sleep(0)
                 now = loop.time()
-                if now - last_state >= STATE_PERIOD_S:
+                period, state_period = stream_periods(ctx.guard_stats.stream_clients)
+                if now - last_state >= state_period:
                     last_state = now
                     session.touch()
                     st = state_of(ctx, session, ref.role)
@@ -793,9 +807,9 @@ def session_routes(ctx, resolve) -> APIRouter:
                     if len(session.lanes) > 1 and states % TABLE_EVERY == 0:
                         table = await asyncio.to_thread(session.table)
                         await send({"type": "table", "table": table})
-                next_tick += STREAM_PERIOD_S  # a fixed 20 Hz schedule, not a sleep after work
+                next_tick += period  # a fixed schedule (20 Hz), not a sleep after the work
                 await asyncio.sleep(max(0.0, next_tick - loop.time()))
-                if loop.time() - next_tick > STREAM_PERIOD_S:
+                if loop.time() - next_tick > period:
                     next_tick = loop.time()  # fell behind: no burst
         except (WebSocketDisconnect, RuntimeError):
             return

@@ -50,7 +50,9 @@ def plotly_js_path() -> Path:
 
 
 GRACEFUL_SHUTDOWN_S = 2.0  # s open connections get on SIGTERM before they are closed
-SWITCH_INTERVAL_S = 0.0005  # the GIL is handed over this often: the loop thread waits less
+#: The GIL's switch interval: Python's default 5 ms. Shorter (0.5 ms measured) made a class
+#: of sessions later, not sooner: the loop thread then gave the GIL up within every tick.
+SWITCH_INTERVAL_S = 0.005
 MAX_COMPARISONS = 2  # comparisons running at once, server-wide (each in its own process)
 
 
@@ -292,7 +294,7 @@ def serve(host: str = "127.0.0.1", port: int = 8000, viser_port: int = 8081) -> 
     import uvicorn
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    sys.setswitchinterval(float(os.environ.get("MPCLAB_SWITCH_INTERVAL_S", SWITCH_INTERVAL_S)))
     for name, value in (("--port", port), ("--viser-port", viser_port)):
         if not 0 <= value <= 65535:
             log.error("%s: %s is not a port (0-65535)", name, value)

@@ -65,6 +65,7 @@ STREAM_KEEP = 4000  # streamed samples kept per session (40 s at 100 Hz)
 FAST_BATCH = 20  # steps of a "fast" session per turn of the scheduler
 METRICS_PERIOD_S = 0.25  # s between metric computations of a watched session (4 Hz)
 WATCHED_S = 2.0  # a session seen (stream, state, 3D view) this recently is watched
+BUSY_WATCHED = 16  # more watched sessions than this: metrics at half the rate
 TABLE_PERIOD_S = 1.0  # s between Table 3 computations of a race
 RUNS_KEEP = 6  # saved runs kept per session
 MAX_STORED_SAMPLES = 1_500_000  # samples of kept runs on the whole server (~160 MB)
@@ -895,11 +896,11 @@ class Session:
         self._diagnostics = clean_json(d)
         return self._diagnostics
 
-    def update_metrics(self, force: bool = False) -> None:
-        """Recompute every lane's metrics of the current move, at most every
-        METRICS_PERIOD_S (off the loop: only a copy of the move is taken under the lock)."""
+    def update_metrics(self, force: bool = False, period_s: float = METRICS_PERIOD_S) -> None:
+        """Recompute every lane's metrics of the current move, at most every ``period_s``
+        (off the loop: only a copy of the move is taken under the lock)."""
         now = time.perf_counter()
-        if not force and now - self._metrics_time < METRICS_PERIOD_S:
+        if not force and now - self._metrics_time < period_s - 0.01:
             return
         self._metrics_time = now
         self.update_diagnostics()
@@ -1162,11 +1163,11 @@ class SessionManager:
         single_threaded_blas()
         while not self._stop.wait(METRICS_PERIOD_S):
             now = time.monotonic()
-            for s in self.sessions():
-                if not s.live or now - s.last_seen > WATCHED_S:
-                    continue  # nobody looks at it: its metrics can wait
+            watched = [s for s in self.sessions() if s.live and now - s.last_seen <= WATCHED_S]
+            busy = len(watched) > BUSY_WATCHED  # a class: every other turn (2 Hz)
+            for s in watched:  # sessions nobody looks at: their metrics can wait
                 try:
-                    s.update_metrics()
+                    s.update_metrics(period_s=2 * METRICS_PERIOD_S if busy else METRICS_PERIOD_S)
                 except Exception:  # keep the others going: log and go on
                     log.exception("metrics of session %s failed", s.id[:6])
 

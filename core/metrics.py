@@ -154,14 +154,23 @@ def solve_time_summary(solve_time_s, sample_time_s: float) -> dict:
             "max_s": None,
             "deadline_misses": 0,
         }
+    ordered = np.sort(st)  # one sort for both quantiles (np.percentile cost ~5x more here)
     return {
         "steps": len(st),
         "total_s": float(st.sum()),
-        "median_s": float(np.median(st)),
-        "p99_s": float(np.percentile(st, 99)),
-        "max_s": float(st.max()),
-        "deadline_misses": int(np.sum(st > sample_time_s)),
+        "median_s": _quantile(ordered, 0.5),
+        "p99_s": _quantile(ordered, 0.99),
+        "max_s": float(ordered[-1]),
+        "deadline_misses": int(np.count_nonzero(st > sample_time_s)),
     }
+
+
+def _quantile(ordered: np.ndarray, q: float) -> float:
+    """The q-quantile of sorted values, linearly interpolated (numpy's default method)."""
+    pos = q * (len(ordered) - 1)
+    lo = int(np.floor(pos))
+    hi = min(lo + 1, len(ordered) - 1)
+    return float(ordered[lo] + (ordered[hi] - ordered[lo]) * (pos - lo))
 
 
 def run_metrics(

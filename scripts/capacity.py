@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import secrets
 import time
 
 import httpx
@@ -37,11 +38,17 @@ TARGETS = (  # m and deg, as POST .../target takes them
     {"x": 0.35, "y": -0.15, "z": 0.45, "roll": 170.0, "pitch": 20.0, "yaw": -160.0},
 )
 MAX_SESSIONS = 100
+TEACHER_TOKEN = secrets.token_urlsafe(16)
 PERIOD_S = 0.01
 
 
 async def _session(client: httpx.AsyncClient, mode: str) -> str:
-    r = await client.post("/api/sessions", json={"mode": mode, "label": "capacity"})
+    # as the teacher (exempt from the per-client rate and seat caps): one client opens all
+    r = await client.post(
+        "/api/sessions",
+        json={"mode": mode, "label": "capacity"},
+        headers={"X-Teacher-Token": TEACHER_TOKEN},
+    )
     r.raise_for_status()
     return r.json()["id"]
 
@@ -132,6 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--window", type=float, default=60.0, help="s measured per count")
     p.add_argument("--move-every", type=float, default=5.0, help="s between target changes")
     p.add_argument("--max-late-fraction", type=float, default=0.01)
+    p.add_argument("--switch-interval", help="the server's GIL switch interval [s] (a trial)")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     if not all(1 <= n <= MAX_SESSIONS for n in a.sessions):
@@ -141,7 +149,8 @@ def main(argv: list[str] | None = None) -> int:
     results = []
     env = {
         "MPCLAB_MAX_SESSIONS": str(max(a.sessions)),
-        "MPCLAB_MAX_SESSIONS_PER_CLIENT": str(max(a.sessions)),  # one client opens them all
+        "MPCLAB_TEACHER_TOKEN": TEACHER_TOKEN,
+        **({"MPCLAB_SWITCH_INTERVAL_S": a.switch_interval} if a.switch_interval else {}),
     }
     with ServerProcess(env=env) as server:
         for n in a.sessions:

@@ -155,3 +155,13 @@ def test_orientation_angle_is_exact_at_small_angles(angle_rad):
         rpy = pin.rpy.matrixToRpy(R)
         got = orientation_metrics(rpy[None, :], target)["final_error_deg"]
         assert got == pytest.approx(math.degrees(angle_rad), rel=0, abs=1e-12)
+
+
+def test_solve_time_quantiles_equal_numpys():
+    rng = np.random.default_rng(7)
+    for n in (1, 2, 3, 10, 101, 1000):
+        st = rng.exponential(2e-5, n)
+        s = solve_time_summary(st, 0.01)
+        assert s["median_s"] == pytest.approx(float(np.median(st)), rel=1e-12)
+        assert s["p99_s"] == pytest.approx(float(np.percentile(st, 99)), rel=1e-12)
+        assert s["max_s"] == float(st.max())
