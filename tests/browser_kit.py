@@ -227,8 +227,9 @@ def gizmo_x_arrow(box: dict) -> tuple[float, float]:
     return cx + 0.8 * GIZMO_SCALE * px_per_m(box), cy
 
 
-def drag(page, x: float, y: float, dx: float, steps: int = 8) -> None:
-    """A person's drag: onto (x, y), press, move right by dx in small steps, release."""
+def drag(page, x: float, y: float, dx: float, steps: int = 8, held=None) -> None:
+    """A person's drag: onto (x, y), press, move right by dx in small steps, release.
+    ``held()``: called while the button is still down, after the last move."""
     page.mouse.move(x - 6, y)
     page.wait_for_timeout(150)
     page.mouse.move(x, y)
@@ -239,7 +240,11 @@ def drag(page, x: float, y: float, dx: float, steps: int = 8) -> None:
         page.mouse.move(x + dx * (i + 1) / steps, y)
         page.wait_for_timeout(60)
     page.wait_for_timeout(200)
-    page.mouse.up()
+    try:
+        if held is not None:
+            held()
+    finally:
+        page.mouse.up()
 
 
 # ----------------------------------------------------------------------------- page geometry

@@ -20,15 +20,37 @@ KEYS = ("x", "y", "z", "roll", "pitch", "yaw")
 
 #: Every label drawn on the page's canvases (uPlot draws its ticks with fillText), by the
 #: plot element that holds the canvas; ``align`` "right": the ticks of a left y axis.
+#: ``__canvasLabels``: the left-aligned labels (the page's own: bounds, limits, deadline)
+#: of each canvas's latest frame, where they were drawn (canvas pixels).
 CANVAS_TEXTS = """(() => {
   if (window.top !== window) return;
   const texts = new WeakMap();
+  const last = new WeakMap();  // canvas -> text -> where it was drawn last (canvas px)
   const fill = CanvasRenderingContext2D.prototype.fillText;
-  CanvasRenderingContext2D.prototype.fillText = function (text, ...rest) {
+  CanvasRenderingContext2D.prototype.fillText = function (text, x, y, ...rest) {
     let seen = texts.get(this.canvas);
-    if (!seen) { seen = new Set(); texts.set(this.canvas, seen); }
+    if (!seen) { seen = new Set(); texts.set(this.canvas, seen); last.set(this.canvas, new Map()); }
     if (seen.size < 4000) seen.add(`${this.textAlign}|${text}`);
-    return fill.call(this, text, ...rest);
+    if (this.textAlign === "left" && this.textBaseline === "alphabetic") {
+      const h = parseFloat(this.font) || 10;
+      const w = this.measureText(String(text)).width;
+      last.get(this.canvas).set(String(text), {text: String(text), x, y: y - 0.8 * h, w, h});
+    }
+    return fill.call(this, text, x, y, ...rest);
+  };
+  const clear = CanvasRenderingContext2D.prototype.clearRect;
+  CanvasRenderingContext2D.prototype.clearRect = function (x, y, w, h) {
+    // a whole-canvas clear starts a new frame: the labels of the last frame only
+    if (w >= this.canvas.width && h >= this.canvas.height && last.get(this.canvas)) {
+      last.get(this.canvas).clear();
+    }
+    return clear.call(this, x, y, w, h);
+  };
+  window.__canvasLabels = (sel) => {
+    const out = [];
+    const shown = (c) => (last.get(c) ? [...last.get(c).values()] : []);
+    document.querySelectorAll(`${sel} canvas`).forEach((c) => out.push(...shown(c)));
+    return out;
   };
   window.__canvasTexts = (sel, align) => {
     const out = [];
@@ -370,9 +392,8 @@ def test_reset_restarts_the_loop_counters(lab):
     assert s["loop"]["late_steps"] <= s["loop"]["steps"]
 
 
-def test_a_lesson_runs_to_finished_and_reaches_the_horizon_control(lab):
-    """issue 11, defects 12 (its status stayed "running live") and 13 (a lesson asks for
-    the prediction horizon, which the lesson panel must offer or lead to)."""
+def test_a_lesson_runs_live_until_its_status_says_finished(lab):
+    """issue 11, defect 12: after a lesson ended, its status stayed "running live"."""
     page = lab.page
     lab.tab("lessons")
     page.select_option("#lesson-select", "horizon")
@@ -386,7 +407,16 @@ def test_a_lesson_runs_to_finished_and_reaches_the_horizon_control(lab):
     )
     state = lab.scope.state()
     assert state["lesson"]["status"] == "finished" and state["lesson"]["done"] is True
-    # defect 13: from the lesson panel, a horizon control (or a link to it)
+    assert "running live" not in page.inner_text("#lesson-status")
+
+
+def test_the_horizon_lesson_reaches_a_horizon_control(lab):
+    """issue 11, defect 13: a lesson asks the student to set the prediction horizon to 30;
+    the lesson panel offers that control, or leads to it."""
+    page = lab.page
+    lab.tab("lessons")
+    page.select_option("#lesson-select", "horizon")
+    assert "prediction horizon to 30" in page.inner_text("#lesson-text")
     panel = page.locator("#tp-lessons")
     control = panel.locator('input[data-path="mpc.prediction_horizon"]:visible')
     if not control.count():
@@ -549,6 +579,21 @@ def test_numbers_show_no_minus_zero_no_mixed_prefixes_and_250_not_249_999(lab):
         assert not [t for t in labels if re.fullmatch(r"[-−]0(\.0+)?", t)], (plot, labels)
         assert not [t for t in labels if re.search(r"\d[munpfkµ]$", t)], (plot, labels)
     lab.tab("controls")
+
+
+def test_the_plots_labels_of_bounds_and_limits_do_not_overlap(lab):
+    """The joint-speed plot wrote "q1,2,3 limit 250" over "q4,5 limit 320" (both at the
+    plot's top edge)."""
+    lab.tab("controls")
+    lab.page.wait_for_timeout(500)
+    for plot in ("plot-position", "plot-orientation", "plot-speed", "plot-solve"):
+        labels = lab.page.evaluate(f"() => window.__canvasLabels('#{plot}')")
+        labels = [b for b in labels if b["text"].strip()]
+        for i, a in enumerate(labels):
+            for b in labels[i + 1 :]:
+                w = min(a["x"] + a["w"], b["x"] + b["w"]) - max(a["x"], b["x"])
+                h = min(a["y"] + a["h"], b["y"] + b["h"]) - max(a["y"], b["y"])
+                assert w <= 0 or h <= 0, (plot, a, b)
 
 
 def test_durations_are_said_without_60_s_or_60_min(lab):

@@ -238,11 +238,21 @@ def test_a_real_gizmo_drag_in_a_moves_a_only_and_its_move_starts_at_the_release(
     b_before = sb.state()["target"]
     sent_before = len(a.wire.sent_updates)
     x, y = gizmo_x_arrow(view_box(a.page))
-    drag(a.page, x, y, DRAG_PX)
+    while_held = {}
+
+    def held() -> None:  # the gizmo is away from home, the button still down
+        a.page.wait_for_timeout(400)  # (updates sent reach the server)
+        while_held["updates"] = len(a.wire.sent_updates) - sent_before
+        while_held["target"] = sa.state()["target"]
+
+    drag(a.page, x, y, DRAG_PX, held=held)
     t_release = sa.state()["t"]
     s1 = sa.wait_for(lambda s: s["target"][0] > home[0] + 0.03, timeout=10)
     updates = a.wire.sent_updates[sent_before:]
     assert updates, "the 3D client sent no gizmo update: the drag did not catch the arrow"
+    # while the gizmo was held away from home, the target stayed (one set-point, at release)
+    assert while_held["updates"] > 0, while_held
+    assert while_held["target"] == pytest.approx(home, abs=1e-9), while_held
     dx = s1["target"][0] - home[0]
     assert dx > 0.05, f"A's target x moved by {dx:.3f} m for a {DRAG_PX} px drag along the x arrow"
     assert abs(s1["target"][1] - home[1]) < 2e-3 and abs(s1["target"][2] - home[2]) < 2e-3
