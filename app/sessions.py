@@ -93,8 +93,10 @@ def _env_number(name: str, default: float) -> float:
         return default
 
 
-#: Sessions held in real time on the project's 2-core machine (scripts/capacity.py).
-DEFAULT_MAX_SESSIONS = 40
+#: Seats by default: below what scripts/capacity.py held on the project's 2-core machine
+#: with the following clients on the same machine (20 AMPC sessions: 1.3 % late steps, no
+#: resync; 30: 11 %); raise it with MPCLAB_MAX_SESSIONS where the browsers run elsewhere.
+DEFAULT_MAX_SESSIONS = 16
 
 
 _JSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS

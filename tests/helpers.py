@@ -246,6 +246,8 @@ def running_server(
     sets it), stopped on exit. ``viser=False``: without the 3D view."""
     env = dict(env or {})
     env.setdefault("MPCLAB_TEACHER_TOKEN", secrets.token_urlsafe(16))
+    # a whole test run shares these servers: more seats than the machine's class default
+    env.setdefault("MPCLAB_MAX_SESSIONS", "40")
     kind = ServerProcess if viser else ApiServerProcess
     process = kind(env=env, log_path=tmp_dir / "server.log", cwd=ROOT).start()
     server = LiveServer(process, env["MPCLAB_TEACHER_TOKEN"])
