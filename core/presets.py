@@ -47,7 +47,7 @@ class Preset:
 
 def tuned_preset_path(controller: str) -> Path:
     """The shipped tuned preset of a controller (package data of ``mpclab.core``)."""
-    return Path(str(resources.files("mpclab.core") / "presets" / f"tuned-{controller}.json"))
+    return Path(str(resources.files("mpclab.core") / "tuned_presets" / f"tuned-{controller}.json"))
 
 
 def mpc_from_dict(fields: Any, where: str = "mpc") -> MPCConfig:
