@@ -218,6 +218,23 @@ class MoveBuffer:
         return {name: getattr(self, name)[: self.n].copy() for name in self._FIELDS}
 
 
+def move_metrics(data: dict[str, np.ndarray], sample_time_s: float) -> dict:
+    """core's run metrics of a MoveBuffer copy (the current move of one lane)."""
+    return run_metrics(
+        data["t"],
+        data["y"],
+        data["target"],
+        data["solve_time_s"],
+        sample_time_s,
+        ok=data["ok"],
+        fallback=FALLBACK_NAMES[data["fallback"]],
+        slack=data["slack"],
+        mv_at_bound=data["mv_at_bound"],
+        rate_at_bound=data["rate_at_bound"],
+        start=0,
+    )
+
+
 class Lane:
     """One closed loop of a session (its controller, plant and recorder), with the buffer
     of its current move and its latest sample."""
@@ -912,20 +929,7 @@ class Session:
                 name: lane.move.copy() for name, lane in self.lanes.items() if lane.move.n >= 2
             }
         for name, data in moves.items():
-            fallback = FALLBACK_NAMES[data["fallback"]]
-            m = run_metrics(
-                data["t"],
-                data["y"],
-                data["target"],
-                data["solve_time_s"],
-                T,
-                ok=data["ok"],
-                fallback=fallback,
-                slack=data["slack"],
-                mv_at_bound=data["mv_at_bound"],
-                rate_at_bound=data["rate_at_bound"],
-                start=0,
-            )
+            m = move_metrics(data, T)
             m["samples"] = len(data["t"])
             with self.lock:
                 lane = self.lanes.get(name)
@@ -944,24 +948,7 @@ class Session:
                 return None
             moves = {name: lane.move.copy() for name, lane in lanes.items()}
         T = self.sample_time_s
-        records = {}
-        for name, data in moves.items():
-            fallback = FALLBACK_NAMES[data["fallback"]]
-            records[name] = {
-                "metrics": run_metrics(
-                    data["t"],
-                    data["y"],
-                    data["target"],
-                    data["solve_time_s"],
-                    T,
-                    ok=data["ok"],
-                    fallback=fallback,
-                    slack=data["slack"],
-                    mv_at_bound=data["mv_at_bound"],
-                    rate_at_bound=data["rate_at_bound"],
-                    start=0,
-                )
-            }
+        records = {name: {"metrics": move_metrics(data, T)} for name, data in moves.items()}
         self._table, self._table_time = clean_json(table3_rows(records)), now
         return self._table
 

@@ -21,20 +21,14 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 
 import httpx
+from mpclab.app import loadcheck
 from mpclab.app.launcher import _OPENER, ServerProcess
 
 ROOT = Path(__file__).resolve().parent.parent
 OUTPUT = ROOT / "test-output"
 CHROMIUM = os.environ.get("MPCLAB_CHROMIUM", "/usr/bin/chromium")
 CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-    "--use-gl=angle",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
+    *loadcheck.CHROMIUM_ARGS,  # Debian's Chromium, headless, software WebGL
     # offline: no host name resolves (the page and the 3D view are on 127.0.0.1)
     "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1",
 ]
