@@ -495,6 +495,7 @@ def test_the_compare_plot_fills_its_pane_with_titled_subplots(lab):
     page.fill("#compare-duration", "2")
     page.click("#btn-compare")
     page.wait_for_selector("#compare-plot .main-svg", timeout=90000)
+    first = page.locator("#compare-plot .main-svg").first.bounding_box()["width"]  # as drawn
     page.wait_for_timeout(500)
     titles = []
 
@@ -508,7 +509,8 @@ def test_the_compare_plot_fills_its_pane_with_titled_subplots(lab):
     # the plot fills its pane, and no more (it was 700 px wide in any pane)
     pane = page.evaluate("() => document.getElementById('compare-plot').parentElement.clientWidth")
     plot = page.locator("#compare-plot .main-svg").first.bounding_box()
-    assert 0.9 * (pane - 20) <= plot["width"] <= pane + 1, (plot["width"], pane)
+    for width in (first, plot["width"]):
+        assert 0.9 * (pane - 20) <= width <= pane + 1, (first, plot["width"], pane)
     assert page.locator("#compare-table table.table3").count() == 1
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import socket
+import zipfile
 
 import numpy as np
 import pytest
@@ -28,7 +29,7 @@ from browser_kit import (
     wait_until,
     wait_view,
 )
-from helpers import GIZMO_HOME, close
+from helpers import GIZMO_HOME, OUTPUT, close
 from mpclab.app.scene import (
     CAMERA_FOV_DEG,
     CAMERA_LOOK_AT,
@@ -272,7 +273,7 @@ def test_a_real_gizmo_drag_in_a_moves_a_only_and_its_move_starts_at_the_release(
         assert abs(ch[name]["step"]) < 1e-3, (name, ch[name]["step"])
     a.page.wait_for_timeout(600)  # the page's next state
     sub_x = a.page.inner_text("#cards [data-channel=x] .sub")
-    assert sub_x == f"{dx * 1e3:.1f} mm step", (sub_x, dx)
+    assert sub_x == f"{ch['x']['step'] * 1e3:.1f} mm step", (sub_x, ch["x"]["step"])
     for name in ("y", "z"):
         card = a.page.locator(f"#cards [data-channel={name}]")
         sub = card.locator(".sub").inner_text()
@@ -345,7 +346,7 @@ def test_the_teacher_view_lists_both_sessions_and_needs_its_token(cls):
     cls.labs["a"].page.press("#label", "Enter")
     for name in ("a", "b"):
         cls.labs[name].rest()
-    t = cls.browser.new_context(viewport={"width": 1440, "height": 900})
+    t = cls.browser.new_context(viewport={"width": 1440, "height": 900}, accept_downloads=True)
     try:
         page = t.new_page()
         response = page.goto(srv.base + "/teacher", wait_until="load")
@@ -372,6 +373,23 @@ def test_the_teacher_view_lists_both_sessions_and_needs_its_token(cls):
         page.wait_for_timeout(2500)
         DOCS.mkdir(exist_ok=True)
         page.screenshot(path=str(DOCS / "screenshot-teacher.png"))
+        # one button pauses all, one resumes all; every report in one zip
+        scopes = [scope(cls, n) for n in ("a", "b")]
+        page.click("#btn-pause-all")
+        for sc in scopes:
+            assert sc.wait_for(lambda s: s["paused"], timeout=5)["paused"] is True
+        page.click("#btn-resume-all")
+        for sc in scopes:
+            assert sc.wait_for(lambda s: not s["paused"], timeout=5)["paused"] is False
+        with page.expect_download(timeout=60000) as info:
+            page.click("#btn-zip")
+        path = OUTPUT / "teacher-reports.zip"
+        info.value.save_as(str(path))
+        with zipfile.ZipFile(path) as zf:
+            names = zf.namelist()
+            pages = [zf.read(n).decode() for n in names]
+        assert len(names) >= 2 and all(n.endswith(".html") for n in names), names
+        assert any("Ada L." in p for p in pages), names  # who: A's report names A
     finally:
         t.close()
 

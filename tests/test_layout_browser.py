@@ -113,6 +113,20 @@ def test_nothing_on_the_page_covers_the_3d_view(lab, size):
     at_size(lab, *size)
     over = lab.page.evaluate(OVERLAPS_JS, "#viser")
     assert over == [], over
+    # (the check sees a box put over the view: a probe in the view's middle)
+    lab.page.evaluate(
+        """() => {
+          const v = document.getElementById('viser').getBoundingClientRect();
+          const d = document.createElement('div');
+          d.id = 'probe';
+          Object.assign(d.style, {position: 'fixed', left: `${v.x + v.width / 2}px`,
+            top: `${v.y + v.height / 2}px`, width: '20px', height: '20px'});
+          document.body.appendChild(d);
+        }"""
+    )
+    probe = lab.page.evaluate(OVERLAPS_JS, "#viser")
+    lab.page.evaluate("() => document.getElementById('probe').remove()")
+    assert [p for p in probe if p.startswith("div#probe")], probe
 
 
 def test_viser_s_own_panel_and_notices_do_not_cover_the_3d_view(lab, size):
