@@ -1231,7 +1231,8 @@ function drawOverlay(u, p) {
     ctx.fillRect(left, y1, width, y0 - y1);
     ctx.globalAlpha = 1;
   };
-  const hline = (v, color, dash, label, slot = 0) => {
+  const placed = [];  // label rows drawn: {y, x of the next free place}
+  const hline = (v, color, dash, label) => {
     if (!(v >= yr[0] && v <= yr[1])) return;
     const y = Y(v);
     ctx.strokeStyle = color;
@@ -1244,8 +1245,14 @@ function drawOverlay(u, p) {
       ctx.font = `${Math.round(10 * dpr)}px system-ui, sans-serif`;
       ctx.textAlign = "left";
       ctx.textBaseline = "alphabetic";
-      // above the line, or below it when the line runs along the top edge
-      ctx.fillText(label, left + (4 + slot * 62) * dpr, y - top > 13 * dpr ? y - 3 * dpr : y + 11 * dpr);
+      // above the line, or below it when the line runs along the top edge; labels whose
+      // lines lie within a text height of each other go side by side, never over each other
+      const ty = y - top > 13 * dpr ? y - 3 * dpr : y + 11 * dpr;
+      const row = placed.find((r) => Math.abs(r.y - ty) < 12 * dpr);
+      const x = row ? row.x : left + 4 * dpr;
+      ctx.fillText(label, x, ty);
+      const next = x + ctx.measureText(label).width + 8 * dpr;
+      if (row) row.x = next; else placed.push({ y: ty, x: next });
     }
   };
   const cfg = config && config.mpc;
@@ -1258,8 +1265,8 @@ function drawOverlay(u, p) {
       const c = p.names.length > 1 ? "#6b7280" : CHANNEL_COLORS[j];
       // angle bounds at ±180° bound nothing (the angles wrap there): not drawn
       const open = p.kind === "orientation" ? [lo[k] <= -179.9, hi[k] >= 179.9] : [false, false];
-      if (!open[0]) { band(-1e9, lo[k], c, 0.1); hline(lo[k], c, [2, 3], `${CHANNELS[j]} min`, k); }
-      if (!open[1]) { band(hi[k], 1e9, c, 0.1); hline(hi[k], c, [2, 3], `${CHANNELS[j]} max`, k); }
+      if (!open[0]) { band(-1e9, lo[k], c, 0.1); hline(lo[k], c, [2, 3], `${CHANNELS[j]} min`); }
+      if (!open[1]) { band(hi[k], 1e9, c, 0.1); hline(hi[k], c, [2, 3], `${CHANNELS[j]} max`); }
     });
   }
   // MV bounds (joint-speed limits): lines at each limit, shaded beyond the largest and
@@ -1875,6 +1882,15 @@ function updateExportLinks() {
 }
 
 // ------------------------------------------------------------------ tabs
+// a lesson that asks for another horizon leads to the control (issue 11, defect 13)
+document.getElementById("lesson-horizons")?.addEventListener("click", () => {
+  selectTab("controls");
+  const p = document.getElementById("horizon-p");
+  p?.closest("details")?.setAttribute("open", "");
+  p?.scrollIntoView({ block: "center" });
+  p?.focus();
+});
+
 function selectTab(name, focus = false) {
   document.querySelectorAll("#tabs [role=tab]").forEach((t) => {
     const on = t.dataset.tab === name;

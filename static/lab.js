@@ -117,9 +117,11 @@ export function escapeHtml(s) {
 /** Seconds as people say them: 42 s, 3 min 5 s, 2 h 4 min. */
 export function fmtDuration(s) {
   if (!isNum(s)) return "–";
-  if (s < 60) return `${Math.round(s)} s`;
-  if (s < 3600) return `${Math.floor(s / 60)} min ${Math.round(s % 60)} s`;
-  return `${Math.floor(s / 3600)} h ${Math.round((s % 3600) / 60)} min`;
+  const whole = Math.round(s);  // round once, then split: never "1 min 60 s"
+  if (whole < 60) return `${whole} s`;
+  if (whole < 3600) return `${Math.floor(whole / 60)} min ${whole % 60} s`;
+  const minutes = Math.round(whole / 60);
+  return `${Math.floor(minutes / 60)} h ${minutes % 60} min`;
 }
 
 // ------------------------------------------------------------------ fetch

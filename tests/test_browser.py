@@ -328,6 +328,7 @@ def test_two_changes_in_flight_keep_their_own_messages(lab):
         building = lab.wait_message("building the controller", timeout_s=5)
         assert "Prediction horizon" in building, building
         field = "#mpc-position_min_m-0"
+        page.eval_on_selector(field, "e => { e.closest('details').open = true; }")  # its group
         page.fill(field, "0.7")
         page.press(field, "Tab")
         refused = lab.wait_message("must be below|Position min")
