@@ -93,7 +93,9 @@ def test_schemathesis_finds_no_server_error(fuzz_server):
     for op in operations:
         for mode in (GenerationMode.POSITIVE, GenerationMode.NEGATIVE):
             real_key = (
-                "{key}" in op.path and not op.path.endswith("/variants") and op.method != "DELETE"
+                "{key}" in op.path
+                and not op.path.endswith("/variants")
+                and op.method.upper() != "DELETE"
             )
             strategy = op.as_strategy(mode, path_parameters={"key": lab.id} if real_key else None)
             if _teacher_op(op.path) and mode is GenerationMode.POSITIVE:
