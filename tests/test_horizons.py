@@ -215,6 +215,12 @@ def test_the_accepted_horizon_range():
 _BUILD_ALL = textwrap.dedent(
     """
     import json, resource, sys, time
+    # Linux carries a process's peak-RSS mark over fork and exec: pytest's own peak would be
+    # read as this builder's. Reset it, and read this process's own peak (VmHWM) at the end.
+    try:
+        open("/proc/self/clear_refs", "w").write("5")
+    except OSError:
+        pass
     import numpy as np
     from mpclab.core.controllers import REGISTRY, MPCConfig
     from mpclab.core.robot import Robot
@@ -230,6 +236,11 @@ _BUILD_ALL = textwrap.dedent(
             out[f"{kind} p={p} m={m}"] = time.perf_counter() - t0
             paths[f"{kind} p={p} m={m}"] = ctrl.qp_path
     self_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    try:
+        status = open("/proc/self/status").read()
+        self_kb = int(status.split("VmHWM:")[1].split()[0])  # the peak since the reset
+    except (OSError, IndexError, ValueError):
+        pass
     child_kb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss  # the C compiler
     peak_mb = max(self_kb, child_kb) / 1024
     print(json.dumps({"build_s": out, "paths": paths, "peak_rss_mb": peak_mb}))
