@@ -13,6 +13,7 @@ The standard library only: importable from a script without the web stack.
 from __future__ import annotations
 
 import contextlib
+import ipaddress
 import os
 import socket
 import subprocess
@@ -23,6 +24,7 @@ import urllib.error
 import urllib.request
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from urllib.parse import urlsplit
 
 HOST = "127.0.0.1"
 READY_TIMEOUT_S = 300.0  # a fresh cache compiles the controllers' C first
@@ -178,3 +180,16 @@ class ServerProcess:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+def loopback_url(url: str) -> str:
+    """``http://HOST:PORT`` of a running server the scripts attach to (``--url``), which
+    must be on loopback: their load goes to this machine only. SystemExit otherwise."""
+    parts = urlsplit(url)
+    host = parts.hostname or ""
+    ok = host == "localhost"
+    with contextlib.suppress(ValueError):
+        ok = ok or ipaddress.ip_address(host).is_loopback
+    if parts.scheme != "http" or not ok or parts.port is None:
+        raise SystemExit(f"--url must be http://127.0.0.1:PORT (loopback only), not {url!r}")
+    return f"http://{parts.hostname}:{parts.port}"

@@ -34,7 +34,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
-import ipaddress
 import json
 import socket
 from dataclasses import dataclass, field
@@ -42,24 +41,13 @@ from urllib.parse import urlsplit
 
 import httpx
 import psutil
-from mpclab.app.launcher import ServerProcess
+from mpclab.app.launcher import ServerProcess, loopback_url
 from websockets.asyncio.client import connect
 
 MAX_MINUTES = 24 * 60  # a bound on --minutes
 MAX_CYCLES = 100_000  # and on --cycles
 CYCLE_PARALLEL = 4  # connect/leave cycles at once
 SETTLE_S = 3.0  # s after the cycles before the residue is measured
-
-
-def _loopback_url(url: str) -> str:
-    parts = urlsplit(url)
-    host = parts.hostname or ""
-    ok = host == "localhost"
-    with contextlib.suppress(ValueError):
-        ok = ok or ipaddress.ip_address(host).is_loopback
-    if parts.scheme != "http" or not ok or parts.port is None:
-        raise SystemExit(f"--url must be http://127.0.0.1:PORT (loopback only), not {url!r}")
-    return f"http://{parts.hostname}:{parts.port}"
 
 
 def rss_kb(pid: int) -> int | None:
@@ -421,7 +409,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--minutes in (0, {MAX_MINUTES}], --cycles in [0, {MAX_CYCLES}]")
     with contextlib.ExitStack() as stack:
         if a.url:
-            base, pid = _loopback_url(a.url), None
+            base, pid = loopback_url(a.url), None
         else:  # a real server of its own, stopped at the end
             server = stack.enter_context(ServerProcess())
             base, pid = server.base, server.pid

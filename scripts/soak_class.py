@@ -46,7 +46,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
-import ipaddress
 import json
 import random
 import secrets
@@ -55,7 +54,6 @@ import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from urllib.parse import urlsplit
 
 import httpx
 import numpy as np
@@ -80,17 +78,6 @@ CLIENT_BASE = "127.0.2."  # students' source addresses: 127.0.2.1, 127.0.2.2, ..
 #: so that a request every 5 s never races the server closing its connection (a browser
 #: retries such a request; httpx does not)
 KEEPALIVE_S = 3.0
-
-
-def loopback_url(url: str) -> str:
-    parts = urlsplit(url)
-    host = parts.hostname or ""
-    ok = host == "localhost"
-    with contextlib.suppress(ValueError):
-        ok = ok or ipaddress.ip_address(host).is_loopback
-    if parts.scheme != "http" or not ok or parts.port is None:
-        raise SystemExit(f"--url must be http://127.0.0.1:PORT (loopback only), not {url!r}")
-    return f"http://{parts.hostname}:{parts.port}"
 
 
 # --------------------------------------------------------------------------- records
@@ -644,11 +631,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"making run records of {a.upload_mb} MB with core ...", flush=True)
     records = run_records(a.upload_mb)
     server = None
+    from mpclab.app.launcher import ServerProcess, loopback_url
+
     if a.url:
         base, token = loopback_url(a.url), a.token
     else:
-        from mpclab.app.launcher import ServerProcess
-
         token = secrets.token_urlsafe(16)
         env = {
             "MPCLAB_TEACHER_TOKEN": token,
