@@ -127,11 +127,11 @@ def make_run_record(sim, start: int | None = None, extra: dict | None = None) ->
             for t, i in sim.target_changes
         ],
         "solve_time_s": a["solve_time_s"],
-        "status": list(rec.status),
-        "fallback": list(rec.fallback),
-        "iterations": list(rec.iterations),
+        "status": rec.status.tolist(),
+        "fallback": rec.fallback.tolist(),
+        "iterations": rec.iterations.tolist(),
         "cost": {k: [c.get(k, 0.0) for c in rec.cost] for k in COST_TERMS},
-        "slack": list(rec.slack),
+        "slack": rec.slack.tolist(),
         "metrics": metrics,
         "summary": summary,
     }

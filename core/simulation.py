@@ -88,91 +88,130 @@ class Sample:
     record: StepRecord
 
 
-class RunRecorder:
-    """Accumulates samples into arrays (the run record's body)."""
+#: The recorder's columns: (dtype, shape of one sample). Strings, None and dicts go in
+#: object arrays.
+RECORD_COLUMNS: dict[str, tuple[type, tuple[int, ...]]] = {
+    "t": (float, ()),
+    "q": (float, (6,)),
+    "qd": (float, (6,)),
+    "u": (float, (6,)),
+    "y": (float, (6,)),
+    "target": (float, (6,)),
+    "solve_time_s": (float, ()),
+    "status": (object, ()),
+    "ok": (bool, ()),
+    "fallback": (object, ()),
+    "iterations": (np.int64, ()),
+    "cost": (object, ()),
+    "slack": (float, ()),
+    "mv_at_bound": (np.int64, ()),
+    "rate_at_bound": (np.int64, ()),
+}
 
-    def __init__(self) -> None:
-        self.t: list[float] = []
-        self.q: list[np.ndarray] = []
-        self.qd: list[np.ndarray] = []
-        self.u: list[np.ndarray] = []
-        self.y: list[np.ndarray] = []
-        self.target: list[np.ndarray] = []
-        self.solve_time_s: list[float] = []
-        self.status: list[str] = []
-        self.ok: list[bool] = []
-        self.fallback: list[str | None] = []
-        self.iterations: list[int] = []
-        self.cost: list[dict] = []
-        self.slack: list[float] = []
-        self.mv_at_bound: list[int] = []
-        self.rate_at_bound: list[int] = []
+
+class _Column:
+    """A recorder column as a read-only numpy view of the samples held."""
+
+    def __set_name__(self, owner, name: str) -> None:
+        self.name = name
+
+    def __get__(self, rec: RunRecorder, owner=None) -> np.ndarray:
+        view = rec._columns[self.name][rec._start : rec._stop]
+        view.flags.writeable = False
+        return view
+
+
+class RunRecorder:
+    """Accumulates samples into numpy columns (the run record's body): growable arrays, no
+    Python object per sample. Lists of per-sample arrays made every full collection of the
+    garbage collector walk each element of every list (at 40 live sessions: 20-400 ms of
+    held GIL); numpy arrays are not walked. A column reads as a read-only view
+    (``rec.t``, ``rec.q``, ...); recorded cells are never written again, so a view stays
+    valid while the recorder grows, trims or compacts (those allocate new arrays)."""
+
+    t = _Column()
+    q = _Column()
+    qd = _Column()
+    u = _Column()
+    y = _Column()
+    target = _Column()
+    solve_time_s = _Column()
+    status = _Column()
+    ok = _Column()
+    fallback = _Column()
+    iterations = _Column()
+    cost = _Column()
+    slack = _Column()
+    mv_at_bound = _Column()
+    rate_at_bound = _Column()
+
+    def __init__(self, capacity: int = 256) -> None:
+        self._columns = self._allocate(max(int(capacity), 1))
+        self._start = 0
+        self._stop = 0
+
+    @staticmethod
+    def _allocate(n: int) -> dict[str, np.ndarray]:
+        return {
+            name: np.empty((n, *shape), dtype) for name, (dtype, shape) in RECORD_COLUMNS.items()
+        }
+
+    def _make_room(self) -> None:
+        capacity = len(self._columns["t"])
+        held = self._stop - self._start
+        size = capacity if self._start >= capacity // 2 else 2 * capacity  # compact or grow
+        new = self._allocate(max(size, 2 * held, 1))
+        for name, column in self._columns.items():
+            new[name][:held] = column[self._start : self._stop]
+        self._columns, self._start, self._stop = new, 0, held
 
     def add(self, s: Sample) -> None:
-        r = s.record
-        self.t.append(s.t)
-        self.q.append(s.q)
-        self.qd.append(s.qd)
-        self.u.append(s.u)
-        self.y.append(s.y)
-        self.target.append(s.target)
-        self.solve_time_s.append(r.solve_time_s)
-        self.status.append(r.status)
-        self.ok.append(r.ok)
-        self.fallback.append(r.fallback)
-        self.iterations.append(r.iterations)
-        self.cost.append(r.cost)
-        self.slack.append(r.slack)
-        self.mv_at_bound.append(r.mv_at_bound)
-        self.rate_at_bound.append(r.rate_at_bound)
+        if self._stop == len(self._columns["t"]):
+            self._make_room()
+        i, c, r = self._stop, self._columns, s.record
+        c["t"][i] = s.t
+        c["q"][i] = s.q
+        c["qd"][i] = s.qd
+        c["u"][i] = s.u
+        c["y"][i] = s.y
+        c["target"][i] = s.target
+        c["solve_time_s"][i] = r.solve_time_s
+        c["status"][i] = r.status
+        c["ok"][i] = r.ok
+        c["fallback"][i] = r.fallback
+        c["iterations"][i] = r.iterations
+        c["cost"][i] = r.cost
+        c["slack"][i] = r.slack
+        c["mv_at_bound"][i] = r.mv_at_bound
+        c["rate_at_bound"][i] = r.rate_at_bound
+        self._stop = i + 1
 
-    def __len__(self):
-        return len(self.t)
-
-    _LISTS = (
-        "t",
-        "q",
-        "qd",
-        "u",
-        "y",
-        "target",
-        "solve_time_s",
-        "status",
-        "ok",
-        "fallback",
-        "iterations",
-        "cost",
-        "slack",
-        "mv_at_bound",
-        "rate_at_bound",
-    )
+    def __len__(self) -> int:
+        return self._stop - self._start
 
     def trim(self, n: int) -> None:
         """Drop the first n samples (a bounded recorder for long live runs)."""
         if n > 0:
-            for name in self._LISTS:
-                del getattr(self, name)[:n]
+            self._start = min(self._start + int(n), self._stop)
 
     def window(self, start: int = 0, stop: int | None = None) -> RunRecorder:
-        """A new recorder holding samples [start:stop] (shallow copies of the lists: the
-        samples' arrays are shared and never written after they are recorded)."""
-        out = RunRecorder()
-        for name in self._LISTS:
-            setattr(out, name, getattr(self, name)[start:stop])
+        """A new recorder holding samples [start:stop], sharing this one's cells (which are
+        never written again; the window copies them only if samples are added to it)."""
+        lo, hi, _ = slice(start, stop).indices(len(self))
+        hi = max(hi, lo)
+        out = RunRecorder.__new__(RunRecorder)
+        out._columns = {
+            name: column[self._start + lo : self._start + hi]
+            for name, column in self._columns.items()
+        }
+        out._start, out._stop = 0, hi - lo
         return out
 
     def arrays(self) -> dict[str, np.ndarray]:
-        def arr(x, shape):
-            return np.asarray(x, float) if x else np.zeros(shape)
-
+        """The numeric channels as float arrays (read-only views)."""
         return {
-            "t": arr(self.t, (0,)),
-            "q": arr(self.q, (0, 6)),
-            "qd": arr(self.qd, (0, 6)),
-            "u": arr(self.u, (0, 6)),
-            "y": arr(self.y, (0, 6)),
-            "target": arr(self.target, (0, 6)),
-            "solve_time_s": arr(self.solve_time_s, (0,)),
+            name: getattr(self, name).astype(float, copy=False)
+            for name in ("t", "q", "qd", "u", "y", "target", "solve_time_s")
         }
 
 

@@ -4,7 +4,7 @@ that the web layer never edits core's lists. Oracles: an untrimmed twin simulati
 import numpy as np
 import pytest
 from mpclab.core.report import make_run_record
-from mpclab.core.simulation import Simulation, SimulationConfig
+from mpclab.core.simulation import RunRecorder, Simulation, SimulationConfig
 
 T = 0.01
 
@@ -80,9 +80,16 @@ def test_window_is_a_detached_slice():
         sim.step()
     w = sim.recorder.window(10, 20)
     assert len(w) == 10
-    assert w.t == sim.recorder.t[10:20]
+    before = w.t.copy(), w.y.copy()
+    np.testing.assert_array_equal(w.t, sim.recorder.t[10:20])
     sim.recorder.trim(15)
     assert len(w) == 10 and len(sim.recorder) == 15  # the window kept its samples
+    for _ in range(600):  # the recorder grows and compacts: the window's cells stay
+        sim.step()
+    np.testing.assert_array_equal(w.t, before[0])
+    np.testing.assert_array_equal(w.y, before[1])
+    with pytest.raises(ValueError):  # views are read-only: a recorded cell never changes
+        sim.recorder.y[0, 0] = 1.0
 
 
 def test_record_view_equals_the_live_record_and_stays_fixed():
@@ -109,3 +116,29 @@ def test_record_view_from_a_later_sample_starts_its_own_history():
     assert rec["t"][0] == pytest.approx(0.25)
     assert rec["config"]["start_q"] == pytest.approx(list(sim.recorder.q[25]))
     assert rec["target_history"][0]["sample"] == 0
+
+
+def test_recorder_columns_match_a_list_reference_under_adds_and_trims():
+    """Growth, trims and compaction against plain lists, at random (seeded) sequences."""
+    sim = Simulation(SimulationConfig(controller="lmpc", plant="ideal"))
+    samples = [sim.step() for _ in range(400)]
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        rec, ref = RunRecorder(capacity=int(rng.integers(1, 40))), []
+        for s in samples[: int(rng.integers(1, 400))]:
+            rec.add(s)
+            ref.append(s)
+            if rng.random() < 0.05:
+                n = int(rng.integers(0, len(ref) + 3))
+                rec.trim(n)
+                del ref[:n]
+        assert len(rec) == len(ref)
+        np.testing.assert_array_equal(rec.t, [s.t for s in ref])
+        np.testing.assert_array_equal(rec.q.reshape(-1, 6), np.reshape([s.q for s in ref], (-1, 6)))
+        assert list(rec.status) == [s.record.status for s in ref]
+        assert list(rec.fallback) == [s.record.fallback for s in ref]
+        assert list(rec.cost) == [s.record.cost for s in ref]
+        lo = int(rng.integers(0, len(ref) + 1))
+        w = rec.window(lo)
+        assert len(w) == len(ref) - lo
+        np.testing.assert_array_equal(w.t, [s.t for s in ref[lo:]])
