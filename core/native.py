@@ -129,7 +129,7 @@ def compiled(function: ca.Function, on_ready=None, index: Path | None = None) ->
     def load() -> ca.Function:
         with _lock:
             if key not in _loaded:
-                _loaded[key] = ca.external(name, str(so))
+                _loaded[key] = _external(name, so)
             fn = _loaded[key]
         if index is not None:
             _write_index(index, name, so)
@@ -198,6 +198,70 @@ def single_threaded_blas() -> None:
     _blas_thread.single = True
 
 
+_LIBRARY_ATTR = "_mpclab_library"  # the path of the library a loaded function comes from
+
+
+def _external(name: str, so: Path) -> ca.Function:
+    """A compiled library's function, noted with its library so that :class:`Buffered` can
+    call its C entry point directly (:class:`NativeCall`)."""
+    fn = ca.external(name, str(so))
+    setattr(fn, _LIBRARY_ATTR, str(so))
+    return fn
+
+
+class NativeCall:
+    """The C entry point of a function compiled by :func:`compiled`, called through
+    ``ctypes.PyDLL``: the GIL stays held for the few microseconds of the call. CasADi's own
+    call releases and retakes it, and in a server whose event loop thread is busy each
+    release cost the loop up to a GIL switch interval (5 ms) to get it back: measured, a
+    compiled QP builder's calls ran 400-600x slower beside one busy Python thread, against
+    2x (a fair share) for Python code."""
+
+    def __init__(self, function: ca.Function, inputs: list[np.ndarray], outputs: list[np.ndarray]):
+        name = function.name()
+        lib = ctypes.PyDLL(getattr(function, _LIBRARY_ATTR))
+        int_size = getattr(lib, f"{name}_casadi_int_size")
+        real_size = getattr(lib, f"{name}_casadi_real_size")
+        if int_size() != 8 or real_size() != 8:
+            raise OSError(f"{name}: casadi_int or casadi_real is not 8 bytes")
+        sizes = [ctypes.c_longlong() for _ in range(4)]
+        work = getattr(lib, f"{name}_work")
+        work.restype = ctypes.c_int
+        if work(*[ctypes.byref(v) for v in sizes]):
+            raise OSError(f"{name}_work failed")
+        n_arg, n_res, n_iw, n_w = (v.value for v in sizes)
+        if n_arg < len(inputs) or n_res < len(outputs):
+            raise OSError(f"{name}: the library does not match the function")
+        ptr = ctypes.POINTER(ctypes.c_double)
+        self._arg = (ptr * max(n_arg, 1))()
+        self._res = (ptr * max(n_res, 1))()
+        for i, a in enumerate(inputs):
+            self._arg[i] = a.ctypes.data_as(ptr)
+        for i, a in enumerate(outputs):
+            self._res[i] = a.ctypes.data_as(ptr)
+        self._iw = np.zeros(max(n_iw, 1), dtype=np.int64)
+        self._w = np.zeros(max(n_w, 1))
+        self._arrays = (inputs, outputs)  # kept alive with the pointers to them
+        checkout = getattr(lib, f"{name}_checkout")
+        checkout.restype = ctypes.c_int
+        getattr(lib, f"{name}_incref")()
+        mem = checkout()
+        self.name = name
+        self._fn = getattr(lib, name)
+        self._fn.restype = ctypes.c_int
+        self._args = (
+            self._arg,
+            self._res,
+            ctypes.c_void_p(self._iw.ctypes.data),
+            ctypes.c_void_p(self._w.ctypes.data),
+            ctypes.c_int(mem),
+        )
+
+    def __call__(self) -> None:
+        if self._fn(*self._args):
+            raise RuntimeError(f"{self.name}: evaluation failed")
+
+
 class Buffered:
     """Calls a CasADi function through preallocated numpy buffers. CasADi is column-major:
     an output declared as M^T (b, a) reads here as the C-ordered numpy array M (a, b).
@@ -230,15 +294,17 @@ class Buffered:
             self._buffer.set_arg(i, memoryview(a))  # type: ignore[call-arg, arg-type]
         for i, a in enumerate(self.outputs):
             self._buffer.set_res(i, memoryview(a))  # type: ignore[call-arg, arg-type]  # as above
-
-    def trigger(self) -> None:
-        """Evaluate on the current contents of the input buffers."""
-        self._trigger()
+        self.trigger = self._trigger  # the virtual machine's function, or ...
+        if getattr(function, _LIBRARY_ATTR, None):
+            try:  # ... a compiled one's C entry point, with the GIL held
+                self.trigger = NativeCall(function, self.inputs, self.outputs)
+            except (OSError, AttributeError):
+                pass  # CasADi's call: the same numbers
 
     def __call__(self, *args) -> list[np.ndarray]:
         for dst, src in zip(self.inputs, args, strict=True):
             dst[...] = np.ravel(src)
-        self._trigger()
+        self.trigger()
         return self.outputs
 
 
@@ -301,7 +367,7 @@ def _from_index(index: Path) -> ca.Function | None:
     with _lock:
         if so_name not in _loaded:
             try:
-                _loaded[so_name] = ca.external(name, str(so))
+                _loaded[so_name] = _external(name, so)
             except RuntimeError:
                 return None
         return _loaded[so_name]
