@@ -764,6 +764,7 @@ def session_routes(ctx, resolve) -> APIRouter:
         Table 3) at 1 Hz."""
         session = ref.session
         await ws.accept()
+        session.stream_opened()
 
         async def send(message: dict) -> None:  # orjson: numpy as numbers, NaN as null
             await ws.send_text(json_bytes(message).decode())
@@ -813,6 +814,8 @@ def session_routes(ctx, resolve) -> APIRouter:
                     next_tick = loop.time()  # fell behind: no burst
         except (WebSocketDisconnect, RuntimeError):
             return
+        finally:  # the tab closed (or moved on): its seat is freed soon unless it comes back
+            session.stream_closed()
 
     return router
 

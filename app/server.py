@@ -9,6 +9,7 @@ from the viser package): no CDN, works offline.
 from __future__ import annotations
 
 import contextlib
+import gc
 import logging
 import os
 import secrets
@@ -171,15 +172,24 @@ def create_app(
     sessions: SessionManager | None = None,
     teacher_token: str | None = None,
     api_port: int | None = None,
+    freeze_heap: bool = False,
 ) -> FastAPI:
     """The FastAPI app. ``viser_port=None``: no 3D view (API-only tests); 0: any free port.
     ``api_port``: the port the page is served on (the origins allowed to embed the 3D
-    view). The scheduler, the Viser server and the threads start with the app's lifespan."""
+    view). The scheduler, the Viser server and the threads start with the app's lifespan.
+    ``freeze_heap`` (the server process, not tests): once started, the objects already
+    made are moved out of the cyclic collector's reach (``gc.freeze``)."""
     ctx = ServerContext(host, viser_port, sessions, teacher_token, api_port)
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
         ctx.start()
+        if freeze_heap:
+            # the ~10^5 objects of the imported libraries live as long as the process; left
+            # in the oldest generation, every full collection walked them holding the GIL
+            # (11 ms for 59k objects, measured), and every session stepped late behind it
+            gc.collect()
+            gc.freeze()
         try:
             yield
         finally:
@@ -318,7 +328,7 @@ def serve(host: str = "127.0.0.1", port: int = 8000, viser_port: int = 8081) -> 
     from mpclab.core.dynamics_casadi import plant_function
 
     plant_function(default_model(), 10)  # the dynamic plant's 10 ms period
-    app = create_app(host=host, viser_port=viser_port, api_port=port)
+    app = create_app(host=host, viser_port=viser_port, api_port=port, freeze_heap=True)
     shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
     log.info("MPC Lab dashboard: http://%s:%s  (API docs: /docs)", shown, port)
     token = app.state.ctx.teacher_token
@@ -337,6 +347,9 @@ def serve(host: str = "127.0.0.1", port: int = 8000, viser_port: int = 8081) -> 
             log_level="info",
             http=GuardedH11Protocol,  # a deadline for the request head: app/http_guard.py
             ws_max_size=MAX_WS_MESSAGE_BYTES,
+            # no permessage-deflate: compressing every stream message took half of the event
+            # loop's time at 40 sessions (py-spy), which the loop thread waited for
+            ws_per_message_deflate=False,
             timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S,
         )
     except SystemExit as exc:  # uvicorn exits on a bind failure

@@ -66,7 +66,7 @@ FAST_BATCH = 20  # steps of a "fast" session per turn of the scheduler
 METRICS_PERIOD_S = 0.25  # s between metric computations of a watched session (4 Hz)
 WATCHED_S = 2.0  # a session seen (stream, state, 3D view) this recently is watched
 BUSY_WATCHED = 16  # more watched sessions than this: metrics at half the rate
-TABLE_PERIOD_S = 1.0  # s between Table 3 computations of a race
+GATE_YIELD_S = 0.001  # s the metrics thread sleeps between two jobs (one session each)
 RUNS_KEEP = 6  # saved runs kept per session
 MAX_STORED_SAMPLES = 1_500_000  # samples of kept runs on the whole server (~160 MB)
 RT_EVERY = 25  # steps between two pace samples (0.25 s simulated)
@@ -218,6 +218,33 @@ class MoveBuffer:
         return {name: getattr(self, name)[: self.n].copy() for name in self._FIELDS}
 
 
+#: A stream row of one lane: y (6, m and rad), target (6), u (6, rad/s), the cost terms,
+#: then solve time [s], QP iterations, slack, MV at bound, rate at bound, fallback code.
+STREAM_SCALARS = 18 + len(COST_TERMS)
+STREAM_WIDTH = STREAM_SCALARS + 6
+
+
+def _lanes(names: tuple[str, ...], rows: np.ndarray) -> dict[str, tuple]:
+    """A stream row as the stream's message reads it: per lane (y, target, u, cost terms,
+    solve_time_s, iterations, slack, mv_at_bound, rate_at_bound, fallback code)."""
+    k = STREAM_SCALARS
+    return {
+        name: (
+            row[0:6],
+            row[6:12],
+            row[12:18],
+            tuple(row[18:k].tolist()),
+            float(row[k]),
+            int(row[k + 1]),
+            float(row[k + 2]),
+            int(row[k + 3]),
+            int(row[k + 4]),
+            int(row[k + 5]),
+        )
+        for name, row in zip(names, rows, strict=True)
+    }
+
+
 def move_metrics(data: dict[str, np.ndarray], sample_time_s: float) -> dict:
     """core's run metrics of a MoveBuffer copy (the current move of one lane)."""
     return run_metrics(
@@ -246,6 +273,7 @@ class Lane:
         self.move_changes = len(sim.target_changes)
         self.latest = None  # the latest Sample
         self.metrics: dict | None = None
+        self.metrics_changes = -1  # len(sim.target_changes) when the metrics were computed
 
     def step(self):
         sim = self.sim
@@ -299,6 +327,8 @@ class Session:
         self.lock = threading.RLock()
         self.created_wall = time.time()
         self.last_seen = time.monotonic()
+        self.streams = 0  # live streams open on this session (its tab's, followers')
+        self.left_at: float | None = None  # when its last stream closed (None: one is open)
         self.mode = mode
         base = config if config is not None else SimulationConfig()
         if mode != "race":
@@ -319,9 +349,10 @@ class Session:
         self.config_version = 0  # bumped on every applied configuration change
         self.seq = 0  # sample counter of the stream
         self._stream: collections.deque = collections.deque(maxlen=STREAM_KEEP)
+        self._stream_names: tuple[str, ...] = ()
         self._metrics_time = 0.0
-        self._table = None
-        self._table_time = 0.0
+        #: the scheduler's gate (SessionManager gives it): metrics are computed between turns
+        self.gate = threading.Lock()
         self._diagnostics: dict | None = None
         self._diag_robot = Robot(self.model)
         self._reach_key = None
@@ -388,27 +419,26 @@ class Session:
                     (time.perf_counter(), self.primary.sim.t, self.loop.deadline_misses)
                 )
             first = next(iter(samples.values()))
-            self._stream.append(
-                (
-                    self.seq,
-                    first.t,
-                    {
-                        name: (
-                            s.y,
-                            s.target,
-                            s.u,
-                            tuple(s.record.cost.get(k, 0.0) for k in COST_TERMS),
-                            s.record.solve_time_s,
-                            s.record.iterations,
-                            s.record.slack,
-                            s.record.mv_at_bound,
-                            s.record.rate_at_bound,
-                            FALLBACK_CODES.get(s.record.fallback, 1),
-                        )
-                        for name, s in samples.items()
-                    },
+            # one float row a lane (STREAM_WIDTH), no dict or nested tuple: a dict per
+            # sample stayed tracked by the collector, and 40 sessions' streams made each
+            # full collection ~50-80 ms of held GIL, every session late at once
+            names = tuple(samples)
+            if names != self._stream_names:
+                self._stream_names = names
+            rows = np.empty((len(samples), STREAM_WIDTH))
+            for row, s in zip(rows, samples.values(), strict=True):
+                r = s.record
+                row[0:6], row[6:12], row[12:18] = s.y, s.target, s.u
+                row[18:STREAM_SCALARS] = [r.cost.get(k, 0.0) for k in COST_TERMS]
+                row[STREAM_SCALARS:] = (
+                    r.solve_time_s,
+                    r.iterations,
+                    r.slack,
+                    r.mv_at_bound,
+                    r.rate_at_bound,
+                    FALLBACK_CODES.get(r.fallback, 1),
                 )
-            )
+            self._stream.append((self.seq, first.t, self._stream_names, rows))
             if self.lesson is not None:
                 self._advance_lesson_locked(first.t)
 
@@ -416,6 +446,15 @@ class Session:
         """Advance n control periods at once (tests and tools)."""
         for _ in range(n):
             self.step()
+
+    def stream_opened(self) -> None:
+        self.streams += 1
+        self.left_at = None
+
+    def stream_closed(self) -> None:
+        self.streams = max(0, self.streams - 1)
+        if self.streams == 0:
+            self.left_at = time.monotonic()
 
     def touch(self) -> None:
         """A viewer was seen: an idle-paused session goes on."""
@@ -437,7 +476,6 @@ class Session:
                 self.lesson = None
             for lane in self.lanes.values():
                 lane.sim.set_target(pose)
-            self._table = None
 
     def prebuild(self, config: SimulationConfig) -> None:
         """Build the controllers of a configuration outside the session's lock. What needs a
@@ -519,7 +557,6 @@ class Session:
             if self.mode != "race":
                 self.mode = config.controller
             self.config_version += 1
-            self._table = None
 
     @staticmethod
     def mode_check(name: str) -> None:
@@ -596,7 +633,6 @@ class Session:
         for lane in self.lanes.values():
             lane.clear()
         self._stream.clear()
-        self._table = None
         self.loop = LoopStats()
         self._restart_pace()
         self.epoch += 1
@@ -750,7 +786,7 @@ class Session:
             items = list(itertools.islice(self._stream, start, None))
         if len(items) > limit:
             items = items[-limit:]
-        return epoch, items[-1][0], items
+        return epoch, items[-1][0], [(q, t, _lanes(names, rows)) for q, t, names, rows in items]
 
     def record(self, lane: str | None = None, extra: dict | None = None) -> dict:
         """The run record of a lane (default: the primary one), as core writes it."""
@@ -917,40 +953,49 @@ class Session:
 
     def update_metrics(self, force: bool = False, period_s: float = METRICS_PERIOD_S) -> None:
         """Recompute every lane's metrics of the current move, at most every ``period_s``
-        (off the loop: only a copy of the move is taken under the lock)."""
+        (off the loop: only a copy of the move is taken under the lock; the work is done
+        under the scheduler's gate, between two of its turns)."""
         now = time.perf_counter()
         if not force and now - self._metrics_time < period_s - 0.01:
             return
         self._metrics_time = now
-        self.update_diagnostics()
-        T = self.sample_time_s
-        with self.lock:
-            moves = {
-                name: lane.move.copy() for name, lane in self.lanes.items() if lane.move.n >= 2
-            }
-        for name, data in moves.items():
-            m = move_metrics(data, T)
-            m["samples"] = len(data["t"])
+        with self.gate:
+            self.update_diagnostics()
+            T = self.sample_time_s
             with self.lock:
-                lane = self.lanes.get(name)
-                if lane is not None:
-                    lane.metrics = clean_json(m)
+                moves = {
+                    name: (lane.move.copy(), len(lane.sim.target_changes))
+                    for name, lane in self.lanes.items()
+                    if lane.move.n >= 2
+                }
+            for name, (data, changes) in moves.items():
+                m = move_metrics(data, T)
+                m["samples"] = len(data["t"])
+                with self.lock:
+                    lane = self.lanes.get(name)
+                    if lane is not None:
+                        lane.metrics = clean_json(m)
+                        lane.metrics_changes = changes
 
     def table(self) -> list[dict] | None:
-        """The live Table 3 of the lanes over the current move (a race's comparison),
-        recomputed at most every TABLE_PERIOD_S, off the loop."""
-        now = time.monotonic()
-        if self._table is not None and now - self._table_time < TABLE_PERIOD_S:
-            return self._table
-        with self.lock:
-            lanes = {name: lane for name, lane in self.lanes.items() if lane.move.n >= 2}
-            if len(lanes) != len(self.lanes):
-                return None
-            moves = {name: lane.move.copy() for name, lane in lanes.items()}
-        T = self.sample_time_s
-        records = {name: {"metrics": move_metrics(data, T)} for name, data in moves.items()}
-        self._table, self._table_time = clean_json(table3_rows(records)), now
-        return self._table
+        """The live Table 3 of the lanes over the current move (a race's comparison), from
+        the lanes' metrics (the metrics thread's, or computed now when a lane has none of
+        this move); None while a lane's move is too short."""
+        for attempt in range(2):
+            with self.lock:
+                lanes = self.lanes.values()
+                if any(lane.move.n < 2 for lane in lanes):
+                    return None
+                if all(
+                    lane.metrics is not None
+                    and lane.metrics_changes == len(lane.sim.target_changes)
+                    for lane in lanes
+                ):
+                    records = {name: {"metrics": lane.metrics} for name, lane in self.lanes.items()}
+                    return clean_json(table3_rows(records))
+            if attempt == 0:
+                self.update_metrics(force=True)
+        return None
 
 
 def run_samples(run: dict) -> int:
@@ -975,6 +1020,11 @@ class Scheduler:
         self._wake = threading.Event()
         self._thread: threading.Thread | None = None
         self.busy_s = 0.0  # wall time spent stepping sessions
+        #: Held by a turn; work beside the loop (metrics) takes it for each short job, so
+        #: the two never run at once: a job waits for the end of a turn, and a turn for the
+        #: end of one job, instead of the GIL changing hands every few steps (measured at 40
+        #: sessions: 4.5 % of the steps late with the metrics thread free, and without it)
+        self.gate = threading.Lock()
 
     def add(self, session: Session) -> None:
         with self._lock:
@@ -1012,7 +1062,8 @@ class Scheduler:
         single_threaded_blas()  # at these sizes BLAS threads only wait for each other
         while not self._stop.is_set():
             try:
-                delay = self.turn()
+                with self.gate:
+                    delay = self.turn()
             except Exception:  # a broken session must not stop the others
                 log.exception("scheduler turn failed")
                 delay = self.period_s
@@ -1101,6 +1152,7 @@ class SessionManager:
         max_per_client: int | None = None,
         idle_pause_s: float | None = None,
         idle_reap_s: float | None = None,
+        left_reap_s: float | None = None,
         model=None,
     ):
         self.max_sessions = int(
@@ -1118,6 +1170,9 @@ class SessionManager:
         )
         self.idle_reap_s = (
             idle_reap_s if idle_reap_s is not None else _env_number("MPCLAB_IDLE_REAP_S", 300.0)
+        )
+        self.left_reap_s = (
+            left_reap_s if left_reap_s is not None else _env_number("MPCLAB_LEFT_REAP_S", 30.0)
         )
         self.model = model if model is not None else default_model()
         self.scheduler = Scheduler()
@@ -1157,6 +1212,7 @@ class SessionManager:
             for s in watched:  # sessions nobody looks at: their metrics can wait
                 try:
                     s.update_metrics(period_s=2 * METRICS_PERIOD_S if busy else METRICS_PERIOD_S)
+                    time.sleep(GATE_YIELD_S)  # the lock is not fair: let a waiting turn in
                 except Exception:  # keep the others going: log and go on
                     log.exception("metrics of session %s failed", s.id[:6])
 
@@ -1176,6 +1232,7 @@ class SessionManager:
             secrets.token_urlsafe(12), secrets.token_urlsafe(12), model=self.model, **kwargs
         )
         session.builder = self.builder
+        session.gate = self.scheduler.gate
         return session
 
     def seats_used(self) -> int:
@@ -1245,7 +1302,9 @@ class SessionManager:
         now = time.monotonic()
         for s in self.sessions():
             idle = now - s.last_seen
-            if idle > self.idle_reap_s and not s.shared:  # the shared arm only pauses
+            # a closed tab: its stream went and nothing has seen the session since
+            left = s.left_at is not None and s.streams == 0 and idle > self.left_reap_s
+            if (idle > self.idle_reap_s or left) and not s.shared:  # the shared arm pauses
                 self.remove(s.id)
                 self.reaped += 1
             elif idle > self.idle_pause_s and not s.idle_paused:

@@ -4,6 +4,7 @@ current-move metrics equal those of an untrimmed twin, records built off the loc
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 import threading
@@ -513,3 +514,19 @@ def test_clean_json_drops_non_finite_numbers():
 def test_loopback_detection():
     assert is_loopback("127.0.0.1") and is_loopback("::1") and is_loopback("localhost")
     assert not is_loopback("0.0.0.0") and not is_loopback("192.168.1.5")
+
+
+def test_a_stepping_session_leaves_no_object_for_the_collector_to_walk():
+    """Recorder, move buffer and stream hold numbers in arrays and untracked tuples: the
+    objects the cyclic collector tracks do not grow with the steps (each one it tracks is
+    walked, holding the GIL, by every full collection)."""
+    manager = SessionManager(max_sessions=2, max_per_client=2)
+    s = manager.create(owner="t", mode="race")
+    s.step_now(20)
+    s.set_target(np.array([0.35, -0.15, 0.45, 2.97, 0.35, -2.79]))
+    gc.collect()
+    before = len(gc.get_objects())
+    s.step_now(600)
+    gc.collect()
+    grown = len(gc.get_objects()) - before
+    assert grown < 60, f"{grown} tracked objects more after 600 steps of a race"

@@ -207,6 +207,30 @@ def test_a_script_on_the_unscoped_routes_keeps_the_shared_arm_awake_and_its_metr
         )
 
 
+def test_a_closed_tab_frees_its_seat_and_a_script_keeps_its_own(tmp_path):
+    """A tab's stream closes (the tab closed): its seat is freed once nothing has seen the
+    session for MPCLAB_LEFT_REAP_S; a session that never had a stream (a script) is only
+    closed after MPCLAB_IDLE_REAP_S; a tab that comes back in time keeps its session."""
+    env = {"MPCLAB_LEFT_REAP_S": "2", "MPCLAB_IDLE_REAP_S": "60", "MPCLAB_IDLE_PAUSE_S": "60"}
+    with running_server(tmp_path, env, viser=False) as server:
+        tab, back, script = (server.new_session() for _ in range(3))
+        for scope in (tab, back):
+            assert wait_for_stream(server, scope.prefix, {"state"})
+
+        def listed() -> set[str]:  # the teacher's list, which does not touch the sessions
+            rows = server.get("/api/sessions", headers=server.teacher).json()["sessions"]
+            return {row["id"] for row in rows if not row["shared"]}
+
+        mine = {tab.id, back.id, script.id}
+        assert mine <= listed()
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline and tab.id in listed():
+            wait_for_stream(server, back.prefix, {"state"}, seconds=0.5)  # "back" came back
+            time.sleep(0.5)
+        assert listed() & mine == {back.id, script.id}  # only the closed tab went
+        assert server.get(tab.prefix + "/state").status_code == 404
+
+
 def test_get_server_reports_seats_and_the_schedulers_counters(srv, sessions):
     s0 = srv.get("/api/server").json()
     for key in ("seats_used", "seats_allowed", "steps", "late_steps", "resyncs", "max_lag_s"):
