@@ -38,6 +38,7 @@ from mpclab.core.report import (
     MAX_REPLAY_SAMPLES,
     RunRecordError,
     html_report,
+    make_run_record,
     to_csv,
     to_json,
 )
@@ -76,6 +77,7 @@ def stream_periods(streams: int) -> tuple[float, float]:
 
 TABLE_EVERY = 4  # and a race's Table 3 with every 4th state (1 Hz)
 STREAM_CHUNK = 100  # samples per message at most (a catch-up goes in several)
+REPORT_DEADLINE_S = 120.0  # s a report (or a class's zip) may take in its worker process
 LABEL_MAX = 40
 LABEL_PATTERN = r"^[\w .,'()\-]*$"
 UPLOAD_MAX_BYTES = 32 * 1024 * 1024  # a run record for replay
@@ -651,12 +653,13 @@ def session_routes(ctx, resolve) -> APIRouter:
         summary="Download the run (or comparison) as html, json or csv",
         dependencies=[ctx.rate_limits.limit("report", "30/minute")],
     )
-    def get_report(
+    async def get_report(
         ref: Reader,
         format: Literal["html", "json", "csv"] = Query("html"),
         source: Literal["run", "compare"] = Query("run"),
     ) -> Response:
         session = ref.session
+        views, records = None, None
         if source == "compare":
             records = ctx.comparison_of(session).records
             if not records:
@@ -666,8 +669,9 @@ def session_routes(ctx, resolve) -> APIRouter:
                     "run (or compare after POST compare)",
                 )
         else:
-            records = session.records()
-        body, media, name = report_body(session, records, format, source)
+            views = session.record_views()
+        who = (session.label, session.id)
+        body, media, name = await in_worker(ctx, render_report, who, views, records, format, source)
         return Response(
             content=body,
             media_type=media,
@@ -890,16 +894,20 @@ def replay_of(run: dict, start: int = 0, frames: int = REPLAY_FRAMES) -> dict:
     )
 
 
-def report_body(session: Session, records: dict, format: str, source: str) -> tuple[Any, str, str]:
-    """(body, media type, file name without extension) of a session's report."""
+def report_body(
+    who: tuple[str, str], records: dict, format: str, source: str
+) -> tuple[Any, str, str]:
+    """(body, media type, file name without extension) of a session's report; ``who``: the
+    session's (label, id)."""
+    session_label, session_id = who
     stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    label = session.label or session.id[:6]
+    label = session_label or session_id[:6]
     safe = "".join(c if c.isalnum() or c in "-_" else "-" for c in label)[:40]
     name = f"mpclab-{safe}-{source}-{stamp}"
     title = f"MPC Lab {'comparison' if source == 'compare' or len(records) > 1 else 'run'}: {label}"
     if format == "html":
-        who = session.label or f"session {session.id[:6]}"
-        return html_report(records, title=title, who=who), "text/html", name
+        by = session_label or f"session {session_id[:6]}"
+        return html_report(records, title=title, who=by), "text/html", name
     if format == "json":
         body = to_json(records if len(records) > 1 else next(iter(records.values())))
         return body, "application/json", name
@@ -910,6 +918,38 @@ def report_body(session: Session, records: dict, format: str, source: str) -> tu
             lines = ["controller," + lines[0]] + [f"{ctrl},{ln}" for ln in lines[1:]]
         parts.append("\n".join(lines) if not parts else "\n".join(lines[1:]))
     return "\n".join(parts) + "\n", "text/csv", name
+
+
+async def in_worker(ctx, fn, *args):
+    """``fn(*args)`` in the server's worker process: reports (a class's zip, made here, held
+    the GIL for seconds and resynced every session, measured in the class soak)."""
+    try:
+        return await ctx.workers.run(REPORT_DEADLINE_S, fn, *args)
+    except TimeoutError:
+        raise ApiError(
+            503, "report", f"the report could not be made within {REPORT_DEADLINE_S:g} s"
+        ) from None
+
+
+def render_report(
+    who: tuple[str, str], views: dict | None, records: dict | None, format: str, source: str
+) -> tuple[Any, str, str]:
+    """report_body of a session's record views (or of finished records), in a worker
+    process: the records and the report are made there, off the loop's GIL."""
+    if records is None:
+        records = {name: make_run_record(view) for name, view in (views or {}).items()}
+    return report_body(who, records, format, source)
+
+
+def render_reports_zip(jobs: list[tuple[tuple[str, str], dict]]) -> bytes:
+    """One zip of every session's HTML report (``jobs``: (label, id), record views), in a
+    worker process."""
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
+        for who, views in jobs:
+            body, _, name = render_report(who, views, None, "html", "run")
+            zf.writestr(f"{name}.html", body)
+    return buf.getvalue()
 
 
 def make_router(ctx) -> APIRouter:
@@ -1072,15 +1112,8 @@ def make_router(ctx) -> APIRouter:
         dependencies=[Depends(teacher), ctx.rate_limits.limit("reports zip", "6/minute")],
     )
     async def reports_zip() -> Response:
-        def build() -> bytes:
-            buf = io.BytesIO()
-            with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
-                for s in manager.sessions():
-                    body, _, name = report_body(s, s.records(), "html", "run")
-                    zf.writestr(f"{name}.html", body)
-            return buf.getvalue()
-
-        data = await asyncio.to_thread(build)
+        jobs = [((s.label, s.id), s.record_views()) for s in manager.sessions()]
+        data = await in_worker(ctx, render_reports_zip, jobs)
         stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
         return Response(
             content=data,

@@ -38,7 +38,7 @@ import orjson
 from mpclab.core.controllers import CONTROLLER_NAMES, MPCConfig, make_controller
 from mpclab.core.controllers.codegen import functions_ready
 from mpclab.core.errors import ConfigError
-from mpclab.core.metrics import run_metrics
+from mpclab.core.metrics import STABILITY_WINDOW_S, run_metrics, stability
 from mpclab.core.native import single_threaded_blas
 from mpclab.core.plant import PIDGains
 from mpclab.core.report import COST_TERMS, make_run_record, table3_rows
@@ -46,6 +46,7 @@ from mpclab.core.robot import Robot, default_model
 from mpclab.core.simulation import (
     STANDARD_START_DEG,
     STANDARD_TARGET,
+    RecordView,
     Simulation,
     SimulationConfig,
 )
@@ -245,6 +246,27 @@ def _lanes(names: tuple[str, ...], rows: np.ndarray) -> dict[str, tuple]:
     }
 
 
+def _recent(sim: Simulation) -> dict | None:
+    """core's stability() arguments over the last STABILITY_WINDOW_S (and a margin) of a
+    lane's record; the joint torques only from the dynamic plant (the ideal plant has none).
+    None before 20 samples."""
+    rec = sim.recorder
+    n = round(1.5 * STABILITY_WINDOW_S / sim.config.mpc.sample_time_s)
+    if len(rec) < 20:
+        return None
+    w = rec.window(max(0, len(rec) - n))
+    return {
+        "t": w.t,
+        "q": w.q,
+        "qd": w.qd,
+        "u": w.u,
+        "target": w.target,
+        "y": w.y,
+        "tau": w.tau if sim.config.plant == "dynamic" else None,
+        "limits": sim.robot.limits,
+    }
+
+
 def move_metrics(data: dict[str, np.ndarray], sample_time_s: float) -> dict:
     """core's run metrics of a MoveBuffer copy (the current move of one lane)."""
     return run_metrics(
@@ -274,6 +296,7 @@ class Lane:
         self.latest = None  # the latest Sample
         self.metrics: dict | None = None
         self.metrics_changes = -1  # len(sim.target_changes) when the metrics were computed
+        self.stability: dict | None = None  # core's verdict over the last seconds, in words
 
     def step(self):
         sim = self.sim
@@ -293,6 +316,7 @@ class Lane:
         self.move_changes = len(self.sim.target_changes)
         self.latest = None
         self.metrics = None
+        self.stability = None
 
 
 class Session:
@@ -797,6 +821,12 @@ class Session:
             view = chosen.sim.record_view()  # a detached copy: the record is built unlocked
         return make_run_record(view, extra=extra)
 
+    def record_views(self) -> dict[str, RecordView]:
+        """Every lane's record as a detached, picklable view (what a report is made of, in
+        a worker process: a class's reports built here held the GIL for seconds)."""
+        with self.lock:
+            return {name: lane.sim.record_view() for name, lane in self.lanes.items()}
+
     def current_move(self) -> tuple[np.ndarray, np.ndarray, SimulationConfig]:
         """(joints at the current move's start (6,) rad, target (6,) m and rad, config):
         what a comparison of the three controllers on this move starts from."""
@@ -826,6 +856,7 @@ class Session:
                     "y": latest.y.copy() if latest is not None else None,
                     "u": latest.u.copy() if latest is not None else np.zeros(6),
                     "metrics": lane.metrics,
+                    "stability": lane.stability,
                     "last_step": None,
                 }
                 if latest is not None:
@@ -870,7 +901,7 @@ class Session:
                 "lanes": lanes,
             }
             primary = lanes[next(iter(lanes))]
-            for key in ("q", "qd", "u", "metrics", "last_step"):
+            for key in ("q", "qd", "u", "metrics", "stability", "last_step"):
                 out[key] = primary[key]
             for name, entry in lanes.items():
                 if entry["y"] is None:
@@ -968,6 +999,14 @@ class Session:
                     for name, lane in self.lanes.items()
                     if lane.move.n >= 2
                 }
+                # the last seconds of each record: views of cells never written again
+                recent = {name: _recent(lane.sim) for name, lane in self.lanes.items()}
+            for name, args in recent.items():
+                verdict = clean_json(stability(**args)) if args is not None else None
+                with self.lock:
+                    lane = self.lanes.get(name)
+                    if lane is not None:
+                        lane.stability = verdict
             for name, (data, changes) in moves.items():
                 m = move_metrics(data, T)
                 m["samples"] = len(data["t"])

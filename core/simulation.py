@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field, replace
+from types import SimpleNamespace
 
 import numpy as np
 from mpclab.core.controllers import CONTROLLER_NAMES, MPCConfig, make_controller
@@ -86,6 +87,7 @@ class Sample:
     u: np.ndarray
     target: np.ndarray
     record: StepRecord
+    tau: np.ndarray | None = None  # the plant's joint torques over the period [N m]
 
 
 #: The recorder's columns: (dtype, shape of one sample). Strings, None and dicts go in
@@ -97,6 +99,7 @@ RECORD_COLUMNS: dict[str, tuple[type, tuple[int, ...]]] = {
     "u": (float, (6,)),
     "y": (float, (6,)),
     "target": (float, (6,)),
+    "tau": (float, (6,)),
     "solve_time_s": (float, ()),
     "status": (object, ()),
     "ok": (bool, ()),
@@ -135,6 +138,7 @@ class RunRecorder:
     u = _Column()
     y = _Column()
     target = _Column()
+    tau = _Column()
     solve_time_s = _Column()
     status = _Column()
     ok = _Column()
@@ -175,6 +179,7 @@ class RunRecorder:
         c["u"][i] = s.u
         c["y"][i] = s.y
         c["target"][i] = s.target
+        c["tau"][i] = s.tau if s.tau is not None else np.nan
         c["solve_time_s"][i] = r.solve_time_s
         c["status"][i] = r.status
         c["ok"][i] = r.ok
@@ -312,9 +317,12 @@ class Simulation:
             measured = q.copy()
             measured[self.steps % 6] = float("nan")
         u, record = self.controller.step(measured, self.target)
-        sample = Sample(self.t, q, qd, y, u, self.target.copy(), record)
-        self.recorder.add(sample)
         self.plant.advance(u, self.config.mpc.sample_time_s)
+        tau = getattr(self.plant, "tau", None)
+        sample = Sample(
+            self.t, q, qd, y, u, self.target.copy(), record, None if tau is None else tau.copy()
+        )
+        self.recorder.add(sample)
         self.steps += 1
         self.t = self.steps * self.config.mpc.sample_time_s
         return sample
@@ -386,6 +394,9 @@ class RecordView:
             self.target_changes.insert(0, (self.recorder.t[0] if len(self.recorder) else 0.0, 0))
         self.t = sim.t
         self.wall_time_s = getattr(sim, "wall_time_s", None)
-        self.robot = sim.robot
-        self.controller = sim.controller
-        self.plant = sim.plant
+        # only what a run record reads of them: a view can be pickled (to a worker process)
+        self.robot = SimpleNamespace(limits=sim.robot.limits)
+        self.controller = SimpleNamespace(
+            du_max=np.array(sim.controller.du_max), mv_max=np.array(sim.controller.mv_max)
+        )
+        self.plant = SimpleNamespace(limit_hits=int(getattr(sim.plant, "limit_hits", 0)))

@@ -142,3 +142,17 @@ def test_recorder_columns_match_a_list_reference_under_adds_and_trims():
         w = rec.window(lo)
         assert len(w) == len(ref) - lo
         np.testing.assert_array_equal(w.t, [s.t for s in ref[lo:]])
+
+
+def test_the_record_holds_the_plants_torques_over_each_period():
+    """tau of sample k is the dynamic plant's torque after the period that sample starts
+    (what core's stability() reads); the ideal plant's are its zeros."""
+    sim = Simulation(SimulationConfig(controller="ampc", plant="dynamic"))
+    taus = []
+    for _ in range(30):
+        sim.step()
+        taus.append(sim.plant.tau.copy())
+    np.testing.assert_array_equal(sim.recorder.tau, np.array(taus))
+    ideal = Simulation(SimulationConfig(controller="ampc", plant="ideal"))
+    ideal.step()
+    np.testing.assert_array_equal(ideal.recorder.tau, ideal.plant.tau[None, :])

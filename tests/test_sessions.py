@@ -28,6 +28,7 @@ from mpclab.app.sessions import (
 )
 from mpclab.core.controllers import CONTROLLER_NAMES, MPCConfig
 from mpclab.core.errors import ConfigError
+from mpclab.core.metrics import STABILITY_WINDOW_S
 from mpclab.core.report import make_run_record, table3_rows
 from mpclab.core.robot import Robot, default_model
 from mpclab.core.simulation import RecordView, Simulation, SimulationConfig
@@ -530,3 +531,24 @@ def test_a_stepping_session_leaves_no_object_for_the_collector_to_walk():
     gc.collect()
     grown = len(gc.get_objects()) - before
     assert grown < 60, f"{grown} tracked objects more after 600 steps of a race"
+
+
+def test_a_watched_session_says_whether_its_loop_is_stable():
+    """core's stability verdict over the last seconds of the primary lane's record (with the
+    dynamic plant's torques), in the state; reset clears it."""
+    manager = SessionManager(max_sessions=2, max_per_client=2)
+    s = manager.create(owner="t", mode="ampc")
+    s.step_now(5)
+    s.update_metrics(force=True)
+    assert s.snapshot()["stability"] is None  # fewer than 20 samples
+    s.set_target(np.array([0.35, -0.15, 0.45, 2.97, 0.35, -2.79]))
+    s.step_now(300)
+    s.update_metrics(force=True)
+    snap = s.snapshot()
+    assert snap["stability"]["verdict"] == "stable", snap["stability"]
+    assert snap["stability"]["window_s"] == pytest.approx(STABILITY_WINDOW_S, abs=0.02)
+    assert snap["lanes"]["ampc"]["stability"] == snap["stability"]
+    rec = s.primary.sim.recorder
+    assert np.all(np.isfinite(rec.tau)) and np.abs(rec.tau).max() > 0.1  # N m, recorded
+    s.reset()
+    assert s.snapshot()["stability"] is None
