@@ -112,6 +112,10 @@ RECORD_COLUMNS: dict[str, tuple[type, tuple[int, ...]]] = {
 }
 
 
+_SAMPLE_COLUMNS = ("t", "q", "qd", "u", "y", "target")  # read off the Sample
+_STEP_COLUMNS = tuple(k for k in RECORD_COLUMNS if k not in (*_SAMPLE_COLUMNS, "tau"))  # its record
+
+
 class _Column:
     """A recorder column as a read-only numpy view of the samples held."""
 
@@ -172,23 +176,12 @@ class RunRecorder:
     def add(self, s: Sample) -> None:
         if self._stop == len(self._columns["t"]):
             self._make_room()
-        i, c, r = self._stop, self._columns, s.record
-        c["t"][i] = s.t
-        c["q"][i] = s.q
-        c["qd"][i] = s.qd
-        c["u"][i] = s.u
-        c["y"][i] = s.y
-        c["target"][i] = s.target
+        i, c = self._stop, self._columns
+        for name in _SAMPLE_COLUMNS:
+            c[name][i] = getattr(s, name)
         c["tau"][i] = s.tau if s.tau is not None else np.nan
-        c["solve_time_s"][i] = r.solve_time_s
-        c["status"][i] = r.status
-        c["ok"][i] = r.ok
-        c["fallback"][i] = r.fallback
-        c["iterations"][i] = r.iterations
-        c["cost"][i] = r.cost
-        c["slack"][i] = r.slack
-        c["mv_at_bound"][i] = r.mv_at_bound
-        c["rate_at_bound"][i] = r.rate_at_bound
+        for name in _STEP_COLUMNS:
+            c[name][i] = getattr(s.record, name)
         self._stop = i + 1
 
     def __len__(self) -> int:
