@@ -23,8 +23,10 @@ Pinocchio reads them (``pin.buildGeomFromUrdf``: box, cylinder, sphere with thei
 batch) and trail, the predicted tool
 path over the horizon, the soft output bounds and the target: a gizmo for a leader, a
 fixed marker for a follower (which has no gizmo to drag). A race (three lanes) draws three
-tinted, half-transparent arms with a legend; one controller, one opaque arm. A change of
-lanes (mode switch) rebuilds that tab's arms.
+tinted, half-transparent arms; one controller, one opaque arm. A change of lanes (mode
+switch) rebuilds that tab's arms. The race's legend is the page's (static/index.html
+``#race-legend``, over a corner of the view, in :data:`LANE_COLOURS`): drawn in the scene,
+it was cut in a narrow view.
 
 **Drawing.** One thread draws every client at :data:`UPDATE_HZ`, slower when frames get
 costly (it rests at least as long as it drew: at most :data:`MAX_DRAW_SHARE` of a core).
@@ -85,10 +87,10 @@ TOOL_AXIS_LENGTH = 0.06  # m: tool0's drawn axes
 TOOL_AXIS_RADIUS = 0.004  # m
 TOOL_AXIS_COLOURS = ((220, 40, 40), (40, 170, 40), (40, 80, 220))  # x, y, z
 RACE_OPACITY = 0.45  # opacity of each arm in a race
-LEGEND_TOP = (0.85, 0.0, 0.75)  # m: the race legend's first entry
 RACE_TINT = 0.75  # how much of the lane's colour goes into a race arm's links
 
-#: The lanes' colours, as the page's plots draw them (static/app.js CTRL_COLORS).
+#: The lanes' colours, as the page draws them (static/lab.js CTRL_COLORS, the race legend's
+#: dots in static/style.css).
 LANE_COLOURS = {"lmpc": (214, 39, 40), "ampc": (31, 119, 180), "nmpc": (44, 160, 44)}
 TRAIL_COLOUR = (30, 110, 220)  # one controller's trail
 PATH_COLOUR = (240, 120, 0)  # one controller's predicted path
@@ -518,7 +520,9 @@ class SceneServer:
         cam.up = CAMERA_UP
         cam.fov = float(np.radians(CAMERA_FOV_DEG))
         s.gui.configure_theme(show_logo=False, show_share_button=False)
-        s.gui.main_panel.minimize()  # the controls live in the page, not in viser's panel
+        # the controls live in the page, not in viser's panel: the embedded client does not
+        # draw it (viser_guard.EMBED_STYLE; minimize() alone does not hold in a narrow view)
+        s.gui.main_panel.minimize()
         sc = s.scene
         sc.set_up_direction("+z")
         sc.configure_default_lights(enabled=True, cast_shadow=False)  # cheaper in software GL
@@ -804,7 +808,7 @@ class SceneServer:
                 f"/lab/{name}", show_axes=False, visible=visibility[name]
             )
         visuals = self.visuals
-        for i, lane in enumerate(frame.lanes):
+        for lane in frame.lanes:
             lf = frame.lane[lane]
             colour = LANE_COLOURS.get(lane, TRAIL_COLOUR)
             batches = {}
@@ -840,22 +844,6 @@ class SceneServer:
             )
             view.sent_path[lane] = lf.path
             view.trail_nodes[lane] = {}
-            if race:  # right of the arm, clear of viser's panel and notifications
-                z = LEGEND_TOP[2] - 0.07 * i
-                nodes[f"/lab/legend/{lane}"] = sc.add_label(
-                    f"/lab/legend/{lane}",
-                    lane.upper(),
-                    position=(LEGEND_TOP[0] + 0.03, LEGEND_TOP[1], z),
-                    anchor="center-left",
-                )
-                nodes[f"/lab/legend/{lane}_dot"] = sc.add_icosphere(
-                    f"/lab/legend/{lane}_dot",
-                    radius=0.015,
-                    color=colour,
-                    position=(LEGEND_TOP[0], LEGEND_TOP[1], z),
-                    cast_shadow=False,
-                    receive_shadow=False,
-                )
         lo, hi = (np.asarray(v) for v in frame.bounds)
         nodes["/lab/bounds"] = sc.add_box(
             "/lab/bounds",

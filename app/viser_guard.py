@@ -46,12 +46,28 @@ What is refused, in this order:
 Every HTTP response (viser's files and the refusals) carries
 ``Content-Security-Policy: frame-ancestors <page origins>`` so that only the dashboard's
 page may embed the 3D client.
+
+**The embedded client draws only its canvas.** The dashboard's page has its own controls
+and indicators, so viser's own control panel (expanded in a narrow iframe whatever
+``main_panel.minimize()`` said) and its notifications ("Software WebGL rendering
+detected") must not cover the 3D view. Viser offers no switch for either, so the guard
+adds :data:`EMBED_STYLE` to viser's ``index.html`` (a 200 ``text/html`` answer to ``/`` or
+``/index.html``, gzip or identity): one ``<style>`` element right after ``<head>``, the body
+re-encoded as it came and ``Content-Length`` set to the new length; every other response
+passes byte for byte. The rules are ``!important``, so they hold over viser's own styles
+(which its script appends to the head later) and over Mantine's inline styles. The
+selectors were checked on viser 1.1.1 in Chromium (tests/test_layout_browser.py); an
+index without a ``<head>`` passes unchanged and is counted in
+:attr:`ViserGuardStats.index_unstyled`.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import gzip
 import http
 import logging
+import re
 import threading
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass
@@ -75,6 +91,30 @@ PageOrigins = Iterable[str] | Callable[[], Iterable[str]]
 
 _PATCH_LOCK = threading.Lock()
 
+#: What the guard adds to viser's index.html, so that the embedded client draws only its
+#: 3D canvas (and the labels of its scene). Checked on viser 1.1.1 in Chromium:
+#:
+#: * ``.mantine-Notifications-notification``: viser's notifications (Mantine's own class;
+#:   viser renders them in its page, top left, not in a portal), but for the two that say
+#:   the view cannot work at all (``#webgl-unavailable``, ``#version-mismatch``): then there
+#:   is no canvas to cover and nothing else would say why the view is empty;
+#: * ``[data-floating-window]`` inside the dock surface ``[data-dock-root]``: the control
+#:   panel floating over the canvas (a wide iframe), expanded or minimised to its strip;
+#:   viser floats no other panel unless the server adds one (this app adds none);
+#: * ``[data-dock-collapsed]`` inside the dock surface: a panel minimised to an edge;
+#: * ``.mantine-Paper-root`` in ``#root`` outside the dock surface: the bottom sheet that
+#:   holds the control panel in a narrow iframe (below 36em), fixed over the canvas.
+EMBED_STYLE = (
+    "#root .mantine-Notifications-notification:not(#webgl-unavailable, #version-mismatch),"
+    "#root [data-dock-root] [data-floating-window],"
+    "#root [data-dock-root] [data-dock-collapsed],"
+    "#root .mantine-Paper-root:not([data-dock-root] *)"
+    "{display:none!important}"
+)
+EMBED_STYLE_ID = "mpclab-embed"  # the id of the <style> element the guard adds
+EMBED_PATHS = ("/", "/index.html")  # the paths viser answers with its index.html
+_HEAD = re.compile(rb"<head(?:\s[^>]*)?>", re.IGNORECASE)
+
 
 @dataclass
 class ViserGuardSettings:
@@ -96,6 +136,8 @@ class ViserGuardStats:
     refused_origin: int = 0  # 403: foreign Origin on a handshake
     refused_full: int = 0  # 503: no slot left
     closed_too_large: int = 0  # connections closed for a frame over the cap (1009)
+    index_styled: int = 0  # viser index.html answers given EMBED_STYLE
+    index_unstyled: int = 0  # viser index.html answers it could not be added to (no <head>)
 
 
 def loopback_page_origins(port: int) -> frozenset[str]:
@@ -140,6 +182,7 @@ class ViserGuard:
         self._lock = threading.Lock()
         self._holders: set[int] = set()  # id() of the connections holding a slot
         self.installed = 0  # times viser's serve() went through the wrapper
+        self._styled: dict[tuple[bytes, str], bytes | None] = {}  # viser's body -> ours
 
     # ------------------------------------------------------------------ pieces
     def page_origins(self) -> frozenset[str]:
@@ -230,6 +273,52 @@ class ViserGuard:
         )
         return self._decorate(Response(status, http.HTTPStatus(status).phrase, headers, body))
 
+    def _embedded(self, body: bytes, encoding: str) -> bytes | None:
+        """viser's index.html ``body`` (as encoded) with EMBED_STYLE added, encoded the same
+        way; None when it has no ``<head>``. Kept per body: viser answers from its own file
+        cache, so the same bytes come back and are rewritten once."""
+        key = (body, encoding)
+        if key in self._styled:
+            return self._styled[key]
+        html = gzip.decompress(body) if encoding == "gzip" else body
+        head = _HEAD.search(html)
+        out = None
+        if head is not None:
+            tag = f'<style id="{EMBED_STYLE_ID}">{EMBED_STYLE}</style>'.encode()
+            html = html[: head.end()] + tag + html[head.end() :]
+            out = gzip.compress(html, compresslevel=6, mtime=0) if encoding == "gzip" else html
+        if len(self._styled) >= 4:  # (one index, at most two encodings)
+            self._styled.clear()
+        self._styled[key] = out
+        return out
+
+    def _embed_style(self, request: Request, response: Response) -> Response:
+        """``response`` with EMBED_STYLE added if it is viser's index.html; otherwise (any
+        other file, a 404, an encoding other than gzip or identity) the same object."""
+        headers = response.headers
+        if (
+            response.status_code != 200
+            or request.path.partition("?")[0] not in EMBED_PATHS
+            or not headers.get("Content-Type", "").startswith("text/html")
+            or len(headers.get_all("Content-Encoding")) > 1
+        ):
+            return response
+        encoding = headers.get("Content-Encoding", "identity").strip().lower()
+        if encoding not in ("gzip", "identity"):
+            return response
+        body = self._embedded(bytes(response.body), encoding)
+        if body is None:
+            if self.stats.index_unstyled == 0:
+                log.warning("viser's index.html has no <head>: its panel is not hidden")
+            self.stats.index_unstyled += 1
+            return response
+        self.stats.index_styled += 1
+        out = Headers(headers.raw_items())
+        if "Content-Length" in out:
+            del out["Content-Length"]
+        out["Content-Length"] = str(len(body))
+        return dataclasses.replace(response, headers=out, body=body)
+
     def _decorate(self, response: Response) -> Response:
         response.headers["Content-Security-Policy"] = self.frame_ancestors()
         response.headers["X-Content-Type-Options"] = "nosniff"
@@ -263,7 +352,7 @@ class ViserGuard:
                 if not upgrade:  # websockets would try a handshake the checks above skipped
                     return self._refuse(400, "not a WebSocket handshake")
                 return None
-            return self._decorate(response)
+            return self._decorate(self._embed_style(request, response))
 
         return guarded
 

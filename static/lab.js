@@ -17,7 +17,8 @@ export const CONTROLLERS = ["lmpc", "ampc", "nmpc"];
 export const DEG = 180 / Math.PI;
 
 // ------------------------------------------------------------------ colours
-/** One colour per controller: the race's three arms in 3D, the plots, Table 3, reports. */
+/** One colour per controller: the race's three arms in 3D (app/scene.py LANE_COLOURS), the
+ * race legend over the 3D view (style.css #race-legend), the plots, Table 3, reports. */
 export const CTRL_COLORS = { lmpc: "#d62728", ampc: "#1f77b4", nmpc: "#2ca02c" };
 /** Okabe-Ito: tells apart for colour-blind readers too. x y z roll pitch yaw. */
 export const CHANNEL_COLORS = ["#0072b2", "#d55e00", "#009e73", "#cc79a7", "#e69f00", "#56b4e9"];

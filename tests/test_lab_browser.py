@@ -21,7 +21,6 @@ from browser_kit import (
     gizmo_x_arrow,
     image,
     open_lab,
-    px_per_m,
     save,
     view_box,
     view_png,
@@ -35,7 +34,7 @@ from mpclab.app.scene import (
     CAMERA_LOOK_AT,
     CAMERA_POSITION,
     CAMERA_UP,
-    LEGEND_TOP,
+    LANE_COLOURS,
 )
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
@@ -424,32 +423,97 @@ def test_a_race_draws_three_translucent_arms_in_that_tab_only(cls):
     png = view_png(b.page)
     save(png, "lab-race-view")
     b.page.screenshot(path=str(DOCS / "screenshot-race.png"))
-    # the picture: the race's legend, a dot in each lane's colour where the scene puts it
+    # the picture of the 3D view: the race's legend in it, a dot in each lane's colour
     box, pixels = view_box(b.page), np.asarray(image(png), int)
-    for i, (lane, channel) in enumerate((("lmpc", 0), ("ampc", 2), ("nmpc", 1))):
-        u, v = project(box, (LEGEND_TOP[0], LEGEND_TOP[1], LEGEND_TOP[2] - 0.07 * i))
-        u, v = min(int(u), pixels.shape[1] - 1), int(v)
-        patch = pixels[max(0, v - 4) : v + 5, max(0, u - 4) : u + 5].reshape(-1, 3)
-        others = [c for c in range(3) if c != channel]
-        tinted = (patch[:, channel] > patch[:, others].max(axis=1) + 40).sum()
-        assert tinted >= 3, (lane, (u, v), patch.tolist())
+    entries = legend_entries(b.page)
+    assert [e["text"] for e in entries] == ["LMPC", "AMPC", "NMPC"], entries
+    for e in entries:
+        d = e["dot"]
+        u, v = int(d["x"] + d["width"] / 2 - box["x"]), int(d["y"] + d["height"] / 2 - box["y"])
+        patch = pixels[v - 1 : v + 2, u - 1 : u + 2].reshape(-1, 3)
+        # the dot's middle is flat colour (anti-aliasing only at its rim): within 12 of 255
+        assert np.abs(patch - LANE_COLOURS[e["lane"]]).max() <= 12, (e["lane"], patch.tolist())
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="open defect (issue 11): in a narrow 3D view the race legend at x = 0.85 m is cut; "
-    "elsewhere viser's own panel and notices cover it",
-)
+#: The race legend's entries as the page draws them: lane, text, boxes of the entry and its
+#: dot (page coordinates), the dot's colour, and whether the entry's text is cut.
+LEGEND_JS = """() => [...document.querySelectorAll('#race-legend li')].map((li) => {
+  const box = (e) => { const r = e.getBoundingClientRect();
+    return {x: r.x, y: r.y, width: r.width, height: r.height}; };
+  const dot = li.querySelector('.dot');
+  return {lane: li.dataset.lane, text: li.textContent.trim(), box: box(li), dot: box(dot),
+          colour: getComputedStyle(dot).backgroundColor, cut: li.scrollWidth > li.clientWidth};
+})"""
+
+
+def legend_entries(page) -> list[dict]:
+    return page.evaluate(LEGEND_JS)
+
+
+def inside(inner: dict, outer: dict, tol: float = 0.5) -> bool:
+    return (
+        inner["x"] >= outer["x"] - tol
+        and inner["y"] >= outer["y"] - tol
+        and inner["x"] + inner["width"] <= outer["x"] + outer["width"] + tol
+        and inner["y"] + inner["height"] <= outer["y"] + outer["height"] + tol
+    )
+
+
+def check_legend_fits(page) -> None:
+    """The legend shown, whole inside the 3D view, clear of its middle (the gizmo), each
+    entry's label whole beside a dot in its lane's colour, and a drag on it reaching the
+    3D view (it takes no pointer events)."""
+    legend = page.locator("#race-legend")
+    assert legend.is_visible()
+    view, box = view_box(page), legend.bounding_box()
+    assert inside(box, view), (box, view)
+    middle = (view["x"] + view["width"] / 2, view["y"] + view["height"] / 2)
+    assert not (box["x"] <= middle[0] <= box["x"] + box["width"]) or not (
+        box["y"] <= middle[1] <= box["y"] + box["height"]
+    ), (box, view)
+    entries = legend_entries(page)
+    assert [e["lane"] for e in entries] == ["lmpc", "ampc", "nmpc"]
+    for e in entries:
+        assert e["text"] == e["lane"].upper() and not e["cut"], e
+        assert inside(e["box"], box) and inside(e["dot"], e["box"]), e
+        assert e["dot"]["width"] >= 6 and e["dot"]["x"] + e["dot"]["width"] <= e["box"]["x"] + 30
+        assert e["colour"] == "rgb({}, {}, {})".format(*LANE_COLOURS[e["lane"]]), e
+    hit = page.evaluate(
+        "([x, y]) => document.elementFromPoint(x, y).id",
+        [box["x"] + box["width"] / 2, box["y"] + box["height"] / 2],
+    )
+    assert hit == "viser", hit
+
+
 def test_the_race_legend_fits_in_the_3d_view(cls):
-    """The legend's labels (LMPC, AMPC, NMPC) right of their dots, inside the view (at
-    1280x800 they were cut to "L", "A", "N")."""
-    b = cls.labs["b"]
-    box = view_box(b.page)
-    scale = px_per_m(box)
-    label_px = 45  # "NMPC" at viser's label size
-    for i in range(3):
-        u, _ = project(box, (LEGEND_TOP[0], LEGEND_TOP[1], LEGEND_TOP[2] - 0.07 * i))
-        assert u + 0.03 * scale + label_px <= box["width"], (i, u, box["width"])
+    """issue 11: the legend drawn in the scene at x = 0.85 m was cut to "L", "A", "N" in a
+    narrow 3D view. The page's legend stays whole in the view at every layout: the tab's
+    1280x800, the one-screen sizes, a tall narrow window and the one column below 1100 px;
+    only in race mode (A's single arm has none; B back to one controller loses it)."""
+    a, b = cls.labs["a"], cls.labs["b"]
+    assert not a.page.locator("#race-legend").is_visible()  # A: one controller
+    page = b.page
+    first = page.viewport_size
+    try:
+        for size in (
+            first,
+            {"width": 1440, "height": 900},
+            {"width": 1920, "height": 1080},
+            {"width": 1100, "height": 1200},
+            {"width": 900, "height": 700},
+        ):
+            page.set_viewport_size(size)
+            page.wait_for_timeout(400)
+            page.locator("#viser").scroll_into_view_if_needed()
+            check_legend_fits(page)
+    finally:
+        page.set_viewport_size(first)
+        page.evaluate("() => window.scrollTo(0, 0)")
+    sb = scope(cls, "b")
+    page.select_option("#mode", "ampc")
+    assert sb.wait_for(lambda s: s["mode"] == "ampc", timeout=30)["mode"] == "ampc"
+    assert wait_until(b, lambda: b.wire.arms() == {"ampc"}, timeout_s=60), b.wire.arms()
+    assert wait_until(b, lambda: not page.locator("#race-legend").is_visible(), timeout_s=5)
 
 
 def test_the_viser_port_refuses_a_foreign_origin_and_host(cls):

@@ -7,12 +7,17 @@ pictures go to docs/ (docs/screenshot-1440x900.png, docs/screenshot-1920x1080.pn
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 from browser_kit import (
     DOCS,
     OVERLAPS_JS,
     box_inside,
+    image,
     open_lab,
+    view_box,
+    view_png,
+    viser_frame,
     viser_overlays,
     wait_until,
     wait_view,
@@ -129,16 +134,85 @@ def test_nothing_on_the_page_covers_the_3d_view(lab, size):
     assert [p for p in probe if p.startswith("div#probe")], probe
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="open defect (issue 11): viser 1.1.1 reopens its panel in a narrow iframe and keeps "
-    "its software-WebGL notice over the view; main_panel.minimize() does not hold",
-)
+#: viser's own UI in its page: the control panel (the floating window of a wide iframe, the
+#: bottom sheet of a narrow one, both Mantine Papers in #root), the notifications, the canvas
+VISER_OWN_UI_JS = """() => {
+  const shown = (e) => e.getClientRects().length > 0 && getComputedStyle(e).visibility !== 'hidden';
+  const panel = [...document.querySelectorAll('#root .mantine-Paper-root')];
+  const notices = [...document.querySelectorAll('.mantine-Notifications-notification')];
+  const c = document.querySelector('canvas[data-engine]').getBoundingClientRect();
+  return {panel: panel.length, panelShown: panel.filter(shown).length,
+          floating: document.querySelectorAll('[data-floating-window]').length,
+          notices: notices.map((n) => n.textContent.slice(0, 40)),
+          noticesShown: notices.filter(shown).length,
+          canvas: [c.x, c.y, c.width, c.height], frame: [innerWidth, innerHeight]};
+}"""
+
+
 def test_viser_s_own_panel_and_notices_do_not_cover_the_3d_view(lab, size):
-    """issue 11: "Viser's own panel (Dev Settings, Scene tree) sits over the 3D view"."""
+    """issue 11: "Viser's own panel (Dev Settings, Scene tree) sits over the 3D view", and
+    its "Software WebGL rendering detected" notice. The guard's stylesheet in viser's page
+    (mpclab.app.viser_guard.EMBED_STYLE) leaves only the canvas: viser's panel and notice
+    are still there (so this sees them) but not drawn."""
     at_size(lab, *size)
     over = viser_overlays(lab.page)
     assert over == [], [(o["text"], round(o["w"]), round(o["h"])) for o in over]
+    ui = viser_frame(lab.page).evaluate(VISER_OWN_UI_JS)
+    # 1440x900: a narrow iframe, the bottom sheet; 1920x1080: the floating panel
+    assert ui["panel"] >= 1 and ui["panelShown"] == 0, ui
+    assert (ui["floating"] >= 1) == (ui["frame"][0] > 576), ui  # viser's breakpoint: 36em
+    assert any("Software WebGL" in n for n in ui["notices"]), ui  # (the tests' software GL)
+    assert ui["noticesShown"] == 0, ui
+    assert ui["canvas"] == [0, 0, *ui["frame"]], ui  # the canvas fills the frame
+
+
+def test_a_notice_that_the_3d_view_cannot_work_is_still_shown(lab):
+    """The two notices that say viser's view cannot work at all (no WebGL, a client of
+    another version) stay: then there is no canvas to cover and nothing else says why the
+    view is empty. (Probes with Mantine's notification class in viser's real page.)"""
+    shown = viser_frame(lab.page).evaluate(
+        """() => {
+          const root = document.querySelector('.mantine-Notifications-root');
+          const out = {};
+          for (const id of ['webgl-unavailable', 'version-mismatch', 'mpclab-probe']) {
+            const n = document.createElement('div');
+            n.id = id;
+            n.className = 'mantine-Notifications-notification';
+            n.textContent = id;
+            root.appendChild(n);
+            out[id] = n.getClientRects().length > 0;
+            n.remove();
+          }
+          return out;
+        }"""
+    )
+    assert shown == {"webgl-unavailable": True, "version-mismatch": True, "mpclab-probe": False}
+
+
+def test_a_drag_where_viser_s_panel_was_turns_the_camera(lab):
+    """With viser's panel not drawn, a drag on the view's lower right (where its bottom
+    sheet sat in a narrow iframe) reaches the canvas and turns the camera: the client sends
+    camera updates and the picture changes. A fresh 3D client restores the camera."""
+    at_size(lab, 1440, 900)
+    page = lab.page
+    box = view_box(page)
+    before_png = view_png(page)
+    sent = lab.wire.sent.get("ViewerCameraMessage", 0)
+    x, y = box["x"] + 0.75 * box["width"], box["y"] + 0.8 * box["height"]
+    page.mouse.move(x, y)
+    page.mouse.down()
+    for i in range(10):
+        page.mouse.move(x - 12 * (i + 1), y - 3 * (i + 1))
+        page.wait_for_timeout(50)
+    page.mouse.up()
+    assert wait_until(lab, lambda: lab.wire.sent.get("ViewerCameraMessage", 0) > sent, 10)
+    page.wait_for_timeout(800)  # a few frames in software GL
+    a, b = (np.asarray(image(png), int) for png in (before_png, view_png(page)))
+    changed = float((np.abs(a - b).max(axis=-1) > 40).mean())
+    assert changed > 0.02, changed  # the arm and the grid seen from elsewhere
+    lab.wire.nodes.clear()  # (wait for the fresh client's scene)
+    page.evaluate("() => { const v = document.getElementById('viser'); v.src = v.src; }")
+    wait_view(lab)
 
 
 def test_the_header_is_one_row(lab, size):

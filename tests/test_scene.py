@@ -484,9 +484,8 @@ def test_a_race_draws_three_arms_and_a_mode_switch_rebuilds(scene, manager, conn
     np.testing.assert_array_equal(
         handle(scene, ids, "/lab/arms/ampc/box").batched_colors, visuals.colours["box"]
     )
-    assert {n for n in scene.client_nodes(idr) if n.startswith("/lab/legend/")} >= {
-        f"/lab/legend/{lane}" for lane in arms
-    }
+    # the race's legend is the page's (over the 3D view), not scene nodes
+    assert not [n for n in scene.client_nodes(idr) if n.startswith("/lab/legend")]
     # the lanes move apart: each lane's arm is drawn at its own joints
     race.step_now(15)
     scene.draw_once()

@@ -6,11 +6,13 @@ from __future__ import annotations
 
 import asyncio
 import base64
+import gzip
 import http.client
 import os
 import socket
 import threading
 import time
+from pathlib import Path
 
 import psutil
 import pytest
@@ -20,9 +22,17 @@ import websockets.asyncio.server as ws_server
 from mpclab.app import viser_guard
 from mpclab.app.scene import SceneServer
 from mpclab.app.sessions import SessionManager
-from mpclab.app.viser_guard import MAX_CONNECTIONS, MAX_FRAME_BYTES, loopback_page_origins
+from mpclab.app.viser_guard import (
+    EMBED_STYLE,
+    EMBED_STYLE_ID,
+    MAX_CONNECTIONS,
+    MAX_FRAME_BYTES,
+    loopback_page_origins,
+)
 from websockets.asyncio.client import connect as async_connect
+from websockets.datastructures import Headers
 from websockets.exceptions import InvalidStatus
+from websockets.http11 import Request, Response
 from websockets.sync.client import connect
 
 PAGE_PORT = 8123  # the API page's port the guard is told about (nothing listens there)
@@ -328,3 +338,109 @@ def test_the_patch_is_scoped_and_fails_closed(manager, monkeypatch):
     with pytest.raises(RuntimeError, match="unguarded"):
         SceneServer(manager, "127.0.0.1", 0, allowed_page_origins=set(), autostart=False)
     assert ws_server.serve is original
+
+
+# --------------------------------------------------------------------------- the embed style
+STYLE_TAG = f'<style id="{EMBED_STYLE_ID}">{EMBED_STYLE}</style>'.encode()
+VISER_INDEX = Path(viser.__file__).parent / "client" / "build" / "index.html"
+
+
+def http_get_raw(port: int, path: str, gzip_ok: bool) -> http.client.HTTPResponse:
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+    headers = {"Host": f"127.0.0.1:{port}", "Accept-Encoding": "gzip" if gzip_ok else "identity"}
+    conn.request("GET", path, headers=headers)
+    response = conn.getresponse()
+    response.body = response.read()
+    conn.close()
+    return response
+
+
+@pytest.mark.parametrize("gzip_ok", [True, False], ids=["gzip", "identity"])
+@pytest.mark.parametrize("path", ["/", "/index.html", "/?websocket=ws%3A%2F%2F127.0.0.1%3A1%2F"])
+def test_viser_s_index_carries_the_embed_style_and_nothing_else_changes(scene, path, gzip_ok):
+    before = scene.guard.stats.index_styled
+    response = http_get_raw(scene.port, path, gzip_ok)
+    assert response.status == 200
+    assert response.getheader("Content-Encoding") == ("gzip" if gzip_ok else "identity")
+    assert int(response.getheader("Content-Length")) == len(response.body)
+    html = gzip.decompress(response.body) if gzip_ok else response.body
+    # the style right after <head>; without it, viser's file byte for byte
+    original = VISER_INDEX.read_bytes()
+    head = original.index(b"<head>") + len(b"<head>")
+    assert html == original[:head] + STYLE_TAG + original[head:]
+    assert html.count(STYLE_TAG) == 1
+    assert response.getheader("Content-Security-Policy").startswith("frame-ancestors ")
+    assert response.getheader("X-Content-Type-Options") == "nosniff"
+    assert scene.guard.stats.index_styled == before + 1
+
+
+def test_other_answers_of_the_viser_port_are_not_styled(scene):
+    for path in ("/missing.js", "/../index.html", "/assets/none.css"):
+        response = http_get_raw(scene.port, path, True)
+        assert response.status == 404, path
+        assert STYLE_TAG not in response.body and b"mpclab" not in response.body, path
+    refused = http_get(scene.port, "evil.example")
+    assert refused.status == 400 and STYLE_TAG not in refused.body
+
+
+class _Inner:
+    """viser's process_request stand-in: answers every request with one given response."""
+
+    def __init__(self, status: int, content_type: str, body: bytes, encoding="identity"):
+        self.response = Response(
+            status,
+            "OK",
+            Headers(
+                [
+                    ("Content-Type", content_type),
+                    ("Content-Length", str(len(body))),
+                    ("Content-Encoding", encoding),
+                ]
+            ),
+            body,
+        )
+
+    def __call__(self, connection, request):
+        return self.response
+
+
+def _ask(inner: _Inner, path: str = "/"):
+    guard = viser_guard.ViserGuard("127.0.0.1", set())
+    request = Request(path, Headers([("Host", "127.0.0.1:8081")]))
+    return guard, guard.process_request(inner)(object(), request)
+
+
+@pytest.mark.parametrize(
+    "inner, path",
+    [
+        (_Inner(200, "application/javascript", b"const x = '<head>';"), "/app.js"),
+        (_Inner(200, "text/html; charset=utf-8", b"<html><head></head></html>"), "/other.html"),
+        (_Inner(404, "text/html; charset=utf-8", b"<html><head></head></html>"), "/"),
+        (_Inner(200, "text/html", b"<html><head></head></html>", encoding="br"), "/"),
+        (_Inner(200, "text/html", b"<html><body>no head</body></html>"), "/"),
+    ],
+    ids=["script", "another-page", "404", "brotli", "no-head"],
+)
+def test_only_viser_s_index_is_rewritten(inner, path):
+    body = inner.response.body
+    guard, response = _ask(inner, path)
+    assert response.body is body  # byte for byte: the very object viser answered
+    assert response.headers.get_all("Content-Length") == [str(len(body))]
+    assert guard.stats.index_styled == 0
+    assert guard.stats.index_unstyled == (1 if b"no head" in body else 0)
+
+
+def test_the_rewritten_index_is_made_once_per_body_of_viser_s():
+    html = b'<!doctype html><html lang="en"><HEAD data-x="1"><title>t</title></head></html>'
+    inner = _Inner(200, "text/html; charset=utf-8", gzip.compress(html), encoding="gzip")
+    guard = viser_guard.ViserGuard("127.0.0.1", set())
+    wrapped = guard.process_request(inner)
+    request = Request("/?websocket=x", Headers([("Host", "127.0.0.1:8081")]))
+    first, second = wrapped(object(), request), wrapped(object(), request)
+    assert first.body is second.body  # the cache: viser answers with the same bytes
+    assert gzip.decompress(first.body) == html.replace(
+        b'<HEAD data-x="1">', b'<HEAD data-x="1">' + STYLE_TAG
+    )
+    assert first.headers.get_all("Content-Length") == [str(len(first.body))]
+    assert inner.response.headers.get_all("Content-Length") == [str(len(inner.response.body))]
+    assert guard.stats.index_styled == 2
