@@ -317,10 +317,7 @@ def test_bad_preset_files_exit_2_naming_the_field_and_touch_nothing(tmp_path, co
 
 def test_preset_names_and_run_records():
     assert load_preset("paper", "nmpc") == MPCConfig()
-    with pytest.raises(ConfigError) as e:
-        read_preset("tuned", "nmpc")  # none shipped yet (see _NO_NMPC)
-    assert e.value.field == "preset" and "no tuned preset" in e.value.message
-    for name in ("lmpc", "ampc"):
+    for name in ("lmpc", "ampc", "nmpc"):
         p = read_preset("tuned", name)
         assert p.controller == name and p.mpc != MPCConfig()
         assert tuned_preset_path(name).is_file()
@@ -333,15 +330,9 @@ def test_preset_names_and_run_records():
 
 
 # ------------------------------------------------------------------ the shipped claim
-_NO_NMPC = (
-    "no tuned NMPC preset is shipped yet: 160 trials (horizons <= 5) found no configuration "
-    "beating every step figure of the paper's Table 3"
-)
-
-
 @pytest.mark.parametrize(
     "controller",
-    ["lmpc", "ampc", pytest.param("nmpc", marks=pytest.mark.xfail(strict=True, reason=_NO_NMPC))],
+    ["lmpc", "ampc", "nmpc"],
 )
 def test_tuned_presets_beat_the_papers_table3_on_the_standard_scenario(controller):
     ev = tune.Evaluator(controller, [tune.standard_move()])
@@ -380,7 +371,7 @@ _OVERFIT = (
                 ),
             ),
         ),
-        pytest.param("nmpc", marks=pytest.mark.xfail(strict=True, reason=_NO_NMPC)),
+        "nmpc",
     ],
 )
 def test_tuned_presets_overshoot_less_on_held_out_moves(controller):
