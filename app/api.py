@@ -21,6 +21,7 @@ import datetime as dt
 import io
 import json
 import math
+import pathlib
 import zipfile
 from dataclasses import dataclass
 from typing import Annotated, Any, Literal
@@ -716,6 +717,8 @@ def session_routes(ctx, resolve) -> APIRouter:
             raise ApiError(
                 422, "body", f"the file could not be read within {UPLOAD_DEADLINE_S:g} s"
             ) from None
+        except MemoryError as exc:  # the worker ended (out of memory): nothing was kept
+            raise ApiError(503, "body", f"{exc}; nothing was kept, try again") from None
         names = ", ".join(lanes)
         run = session.add_run(f"uploaded ({names})", lanes)
         ctx.sessions.bound_runs()
@@ -895,10 +898,10 @@ def replay_of(run: dict, start: int = 0, frames: int = REPLAY_FRAMES) -> dict:
 
 
 def report_body(
-    who: tuple[str, str], records: dict, format: str, source: str
+    who: tuple[str, str], records: dict, format: str, source: str, plotly_js: bool | str = True
 ) -> tuple[Any, str, str]:
     """(body, media type, file name without extension) of a session's report; ``who``: the
-    session's (label, id)."""
+    session's (label, id); ``plotly_js``: as :func:`core.report.html_report` takes it."""
     session_label, session_id = who
     stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
     label = session_label or session_id[:6]
@@ -907,7 +910,7 @@ def report_body(
     title = f"MPC Lab {'comparison' if source == 'compare' or len(records) > 1 else 'run'}: {label}"
     if format == "html":
         by = session_label or f"session {session_id[:6]}"
-        return html_report(records, title=title, who=by), "text/html", name
+        return html_report(records, title=title, who=by, plotly_js=plotly_js), "text/html", name
     if format == "json":
         body = to_json(records if len(records) > 1 else next(iter(records.values())))
         return body, "application/json", name
@@ -924,30 +927,42 @@ async def in_worker(ctx, fn, *args):
     """``fn(*args)`` in the server's worker process: reports (a class's zip, made here, held
     the GIL for seconds and resynced every session, measured in the class soak)."""
     try:
-        return await ctx.workers.run(REPORT_DEADLINE_S, fn, *args)
+        return await ctx.report_workers.run(REPORT_DEADLINE_S, fn, *args)
     except TimeoutError:
         raise ApiError(
             503, "report", f"the report could not be made within {REPORT_DEADLINE_S:g} s"
         ) from None
+    except MemoryError as exc:  # its worker ended (out of memory): the next try gets a new one
+        raise ApiError(503, "report", f"{exc}; try again") from None
 
 
 def render_report(
-    who: tuple[str, str], views: dict | None, records: dict | None, format: str, source: str
+    who: tuple[str, str],
+    views: dict | None,
+    records: dict | None,
+    format: str,
+    source: str,
+    plotly_js: bool | str = True,
 ) -> tuple[Any, str, str]:
     """report_body of a session's record views (or of finished records), in a worker
     process: the records and the report are made there, off the loop's GIL."""
     if records is None:
         records = {name: make_run_record(view) for name, view in (views or {}).items()}
-    return report_body(who, records, format, source)
+    return report_body(who, records, format, source, plotly_js)
 
 
 def render_reports_zip(jobs: list[tuple[tuple[str, str], dict]]) -> bytes:
     """One zip of every session's HTML report (``jobs``: (label, id), record views), in a
-    worker process."""
+    worker process; the reports read Plotly.js from the one ``plotly.min.js`` in the zip
+    (inlined in each, a class's zip held 40 copies of its 3.6 MB)."""
+    import plotly
+
+    js = pathlib.Path(plotly.__file__).resolve().parent / "package_data" / "plotly.min.js"
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
+        zf.write(js, "plotly.min.js")
         for who, views in jobs:
-            body, _, name = render_report(who, views, None, "html", "run")
+            body, _, name = render_report(who, views, None, "html", "run", "directory")
             zf.writestr(f"{name}.html", body)
     return buf.getvalue()
 

@@ -81,6 +81,9 @@ class ServerContext:
         self.rate_limits = RateLimits(self.guard_stats)
         self.builds = Builds(Settings(), self.guard_stats)
         self.workers = Workers()  # uploads parsed in a worker process
+        # reports made in one of their own: a job past its deadline ends its pool, and must
+        # not end an upload's (measured in the class soak: a zip's timeout gave an upload 500)
+        self.report_workers = Workers()
         self._comparisons: dict[str, Comparison] = {}
         self._comparisons_lock = threading.Lock()
 
@@ -104,6 +107,7 @@ class ServerContext:
     def stop(self) -> None:
         self.sessions.stop()
         self.workers.stop()
+        self.report_workers.stop()
         with self._comparisons_lock:
             comparisons = list(self._comparisons.values())
         for c in comparisons:

@@ -329,6 +329,7 @@ def html_report(
     title: str = "MPC Lab report",
     who: str | None = None,
     when: str | None = None,
+    plotly_js: bool | str = True,
 ) -> str:
     """A self-contained HTML report (Plotly.js inlined: opens offline) of one or more runs
     (name -> run record), in the page's units: who and when, the move (start joints in
@@ -336,7 +337,8 @@ def html_report(
     configuration folded), the metrics (RMSE in mm and deg), Table 3 beside the paper's as
     an HTML table, and interactive plots (pose, joint speeds, cost terms, controller time
     against the 10 ms deadline). The page, ``mpclab run --html`` and the teacher's zip all
-    write it."""
+    write it. ``plotly_js="directory"``: Plotly.js read from ``plotly.min.js`` beside the
+    file instead (the teacher's zip holds one copy for every report)."""
     import datetime as dt
     import html
 
@@ -527,7 +529,7 @@ def html_report(
     )
     parts = []
     for i, (fig, caption) in enumerate(figs):
-        parts.append(fig.to_html(full_html=False, include_plotlyjs=(i == 0)))
+        parts.append(fig.to_html(full_html=False, include_plotlyjs=plotly_js if i == 0 else False))
         if caption:
             parts.append(f"<p class='note'>{esc(caption)}</p>")
     style = (

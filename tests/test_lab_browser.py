@@ -386,8 +386,14 @@ def test_the_teacher_view_lists_both_sessions_and_needs_its_token(cls):
         info.value.save_as(str(path))
         with zipfile.ZipFile(path) as zf:
             names = zf.namelist()
-            pages = [zf.read(n).decode() for n in names]
-        assert len(names) >= 2 and all(n.endswith(".html") for n in names), names
+            pages = [zf.read(n).decode() for n in names if n.endswith(".html")]
+            js = zf.read("plotly.min.js")
+        # one Plotly.js for every report, each reading it from beside itself (offline)
+        assert names.count("plotly.min.js") == 1 and len(js) > 1_000_000
+        assert len(pages) >= 2 and len(pages) == len(names) - 1, names
+        assert all('src="plotly.min.js"' in p and "Plotly.newPlot" in p for p in pages)
+        head = js[:200].decode(errors="ignore")  # Plotly.js's own banner: not inlined
+        assert head.strip() and not any(head in p for p in pages)
         assert any("Ada L." in p for p in pages), names  # who: A's report names A
     finally:
         t.close()
