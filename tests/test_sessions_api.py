@@ -351,7 +351,8 @@ def test_the_reports_zip_holds_one_html_report_per_session(srv, sessions):
     assert r.headers["content-type"] == "application/zip"
     assert "attachment" in r.headers["content-disposition"]
     with zipfile.ZipFile(io.BytesIO(r.content)) as zf:
-        names = zf.namelist()
+        names = [name for name in zf.namelist() if name != "plotly.min.js"]
+        assert zf.namelist().count("plotly.min.js") == 1  # the reports' one Plotly.js
         assert len(names) == n and len(set(names)) == n, names
         assert all(name.endswith(".html") for name in names)
         assert any("Zip-one" in name for name in names)
