@@ -362,15 +362,7 @@ _OVERFIT = (
                 reason=_OVERFIT.format("mean overshoot 15.3 % against the paper's 7.7 %"),
             ),
         ),
-        pytest.param(
-            "ampc",
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason=_OVERFIT.format(
-                    "overshoot 4.3 % against 8.4 %, but mean final error 0.106 mm against 0.023"
-                ),
-            ),
-        ),
+        "ampc",
         "nmpc",
     ],
 )
