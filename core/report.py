@@ -18,11 +18,11 @@ import math
 from typing import Any
 
 import numpy as np
+from mpclab.core.controllers.base import COST_TERMS
 from mpclab.core.metrics import PAPER_TABLE3, run_metrics
 from mpclab.core.robot import CHANNELS
 
 SCHEMA = "mpclab.run/1"
-COST_TERMS = ("J_y", "J_u", "J_du", "J_eps")
 
 
 def _clean(x):
@@ -130,7 +130,7 @@ def make_run_record(sim, start: int | None = None, extra: dict | None = None) ->
         "status": rec.status.tolist(),
         "fallback": rec.fallback.tolist(),
         "iterations": rec.iterations.tolist(),
-        "cost": {k: [c.get(k, 0.0) for c in rec.cost] for k in COST_TERMS},
+        "cost": {k: rec.cost[:, j].tolist() for j, k in enumerate(COST_TERMS)},
         "slack": rec.slack.tolist(),
         "metrics": metrics,
         "summary": summary,

@@ -13,7 +13,7 @@ from types import SimpleNamespace
 
 import numpy as np
 from mpclab.core.controllers import CONTROLLER_NAMES, MPCConfig, make_controller
-from mpclab.core.controllers.base import StepRecord
+from mpclab.core.controllers.base import COST_TERMS, StepRecord
 from mpclab.core.errors import ConfigError
 from mpclab.core.plant import PLANT_KINDS, PIDGains, make_plant
 from mpclab.core.robot import Robot, wrap_angle
@@ -90,8 +90,8 @@ class Sample:
     tau: np.ndarray | None = None  # the plant's joint torques over the period [N m]
 
 
-#: The recorder's columns: (dtype, shape of one sample). Strings, None and dicts go in
-#: object arrays.
+#: The recorder's columns: (dtype, shape of one sample). Strings and None go in object
+#: arrays; the cost terms as numbers (a dict a sample made a class's reports slow to pickle).
 RECORD_COLUMNS: dict[str, tuple[type, tuple[int, ...]]] = {
     "t": (float, ()),
     "q": (float, (6,)),
@@ -105,7 +105,7 @@ RECORD_COLUMNS: dict[str, tuple[type, tuple[int, ...]]] = {
     "ok": (bool, ()),
     "fallback": (object, ()),
     "iterations": (np.int64, ()),
-    "cost": (object, ()),
+    "cost": (float, (len(COST_TERMS),)),  # the cost terms, in COST_TERMS order
     "slack": (float, ()),
     "mv_at_bound": (np.int64, ()),
     "rate_at_bound": (np.int64, ()),
@@ -113,7 +113,7 @@ RECORD_COLUMNS: dict[str, tuple[type, tuple[int, ...]]] = {
 
 
 _SAMPLE_COLUMNS = ("t", "q", "qd", "u", "y", "target")  # read off the Sample
-_STEP_COLUMNS = tuple(k for k in RECORD_COLUMNS if k not in (*_SAMPLE_COLUMNS, "tau"))  # its record
+_STEP_COLUMNS = tuple(k for k in RECORD_COLUMNS if k not in (*_SAMPLE_COLUMNS, "tau", "cost"))
 
 
 class _Column:
@@ -182,6 +182,8 @@ class RunRecorder:
         c["tau"][i] = s.tau if s.tau is not None else np.nan
         for name in _STEP_COLUMNS:
             c[name][i] = getattr(s.record, name)
+        cost = s.record.cost
+        c["cost"][i] = [cost.get(k, 0.0) for k in COST_TERMS]  # numbers: no dict to pickle
         self._stop = i + 1
 
     def __len__(self) -> int:

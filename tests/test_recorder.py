@@ -3,6 +3,7 @@ that the web layer never edits core's lists. Oracles: an untrimmed twin simulati
 
 import numpy as np
 import pytest
+from mpclab.core.controllers.base import COST_TERMS
 from mpclab.core.report import make_run_record
 from mpclab.core.simulation import RunRecorder, Simulation, SimulationConfig
 
@@ -137,7 +138,10 @@ def test_recorder_columns_match_a_list_reference_under_adds_and_trims():
         np.testing.assert_array_equal(rec.q.reshape(-1, 6), np.reshape([s.q for s in ref], (-1, 6)))
         assert list(rec.status) == [s.record.status for s in ref]
         assert list(rec.fallback) == [s.record.fallback for s in ref]
-        assert list(rec.cost) == [s.record.cost for s in ref]
+        np.testing.assert_array_equal(
+            rec.cost.reshape(-1, len(COST_TERMS)),
+            np.reshape([[s.record.cost.get(k, 0.0) for k in COST_TERMS] for s in ref], (-1, 4)),
+        )
         lo = int(rng.integers(0, len(ref) + 1))
         w = rec.window(lo)
         assert len(w) == len(ref) - lo
