@@ -94,10 +94,11 @@ def _env_number(name: str, default: float) -> float:
         return default
 
 
-#: Seats by default: below what scripts/capacity.py held on the project's 2-core machine
-#: with the following clients on the same machine (20 AMPC sessions: 1.3 % late steps, no
-#: resync; 30: 11 %); raise it with MPCLAB_MAX_SESSIONS where the browsers run elsewhere.
-DEFAULT_MAX_SESSIONS = 16
+#: Seats by default: what scripts/capacity.py held on the project's 2-core machine with the
+#: following clients on the same machine (35 AMPC sessions: 0.12 % late steps, 35 NMPC:
+#: 0.43 %, no resync; 40: 0.06-2.6 % from run to run, not held every time); raise it with
+#: MPCLAB_MAX_SESSIONS where the browsers run elsewhere.
+DEFAULT_MAX_SESSIONS = 35
 
 
 _JSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS

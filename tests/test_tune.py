@@ -348,7 +348,7 @@ def test_tuned_presets_beat_the_papers_table3_on_the_standard_scenario(controlle
 
 _OVERFIT = (
     "the shipped preset was tuned on the standard move alone and does not carry over: on "
-    "these 20 moves (seed 2024) {} (measured); a study over standard,random:N is left to do"
+    "these 20 moves (seed 2024) {} (measured)"
 )
 
 
@@ -359,7 +359,11 @@ _OVERFIT = (
             "lmpc",
             marks=pytest.mark.xfail(
                 strict=True,
-                reason=_OVERFIT.format("mean overshoot 15.3 % against the paper's 7.7 %"),
+                reason=_OVERFIT.format(
+                    "mean overshoot 15.3 % against the paper's 7.7 %; a study over "
+                    "standard,random:8 (300 trials, seed 1) found none better: its knee 12.0 %, "
+                    "and 6 of 9 Table 3 figures on the standard move"
+                ),
             ),
         ),
         "ampc",
