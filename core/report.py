@@ -140,6 +140,39 @@ def make_run_record(sim, start: int | None = None, extra: dict | None = None) ->
     return _clean(record)
 
 
+_TILED = ("q", "qd", "u", "y", "solve_time_s", "iterations", "slack")  # numbers per sample
+_TILED_TEXT = ("status", "fallback")
+
+
+def tile_record(rec: dict, n: int, decimals: int = 6) -> dict:
+    """A run record's samples repeated to ``n`` samples, at increasing times (k T), numbers
+    rounded to ``decimals`` places: a large record for load tests and soaks."""
+    n0 = len(rec["t"])
+    idx = np.arange(n) % n0
+    T = float(rec["config"]["mpc"]["sample_time_s"])
+    out = dict(rec)
+    out["t"] = np.round(np.arange(n) * T, decimals).tolist()
+    for key in _TILED:
+        out[key] = np.round(np.asarray(rec[key], float)[idx], decimals).tolist()
+    for key in _TILED_TEXT:
+        out[key] = [rec[key][i] for i in idx]
+    out["cost"] = {
+        k: np.round(np.asarray(v, float)[idx], decimals).tolist() for k, v in rec["cost"].items()
+    }
+    out["target_history"] = rec["target_history"][:1]
+    return out
+
+
+def sized_record_json(rec: dict, size_bytes: float, decimals: int = 6) -> tuple[bytes, int]:
+    """(JSON, samples) of ``rec`` tiled to about ``size_bytes`` of JSON, at most
+    MAX_REPLAY_SAMPLES samples."""
+    n = len(rec["t"])
+    for _ in range(3):  # the fixed part (config, metrics) matters for small n only
+        size = len(json.dumps(tile_record(rec, n, decimals)))
+        n = min(MAX_REPLAY_SAMPLES, max(1, int(n * size_bytes / size)))
+    return json.dumps(tile_record(rec, n, decimals)).encode(), n
+
+
 def to_json(record: dict, indent: int | None = None) -> str:
     return json.dumps(_clean(record), indent=indent, allow_nan=False)
 

@@ -81,45 +81,17 @@ KEEPALIVE_S = 3.0
 
 
 # --------------------------------------------------------------------------- records
-_PER_SAMPLE = ("q", "qd", "u", "y", "solve_time_s", "iterations", "slack")
-_PER_SAMPLE_TEXT = ("status", "fallback")
-
-
-def _tiled(rec: dict, n: int, T: float, decimals: int) -> dict:
-    n0 = len(rec["t"])
-    idx = np.arange(n) % n0
-    out = dict(rec)
-    out["t"] = np.round(np.arange(n) * T, decimals).tolist()
-    for key in _PER_SAMPLE:
-        out[key] = np.round(np.asarray(rec[key], float)[idx], decimals).tolist()
-    for key in _PER_SAMPLE_TEXT:
-        out[key] = [rec[key][i] for i in idx]
-    out["cost"] = {
-        k: np.round(np.asarray(v, float)[idx], decimals).tolist() for k, v in rec["cost"].items()
-    }
-    out["target_history"] = rec["target_history"][:1]
-    return out
-
-
 def run_records(sizes_mb: list[float], decimals: int = 6) -> list[tuple[bytes, int]]:
     """Run records of about these sizes, as JSON (what ``mpclab run --out`` writes): a 2 s
     AMPC run of core's Simulation, its samples repeated with increasing times, numbers to
     ``decimals`` places. (JSON, samples) each, at most core's MAX_REPLAY_SAMPLES."""
-    from mpclab.core.report import MAX_REPLAY_SAMPLES, make_run_record
+    from mpclab.core.report import make_run_record, sized_record_json
     from mpclab.core.simulation import Simulation, SimulationConfig
 
     sim = Simulation(SimulationConfig(controller="ampc"))
     sim.run(2.0)
     rec = make_run_record(sim)
-    T = sim.config.mpc.sample_time_s
-    out = []
-    for mb in sizes_mb:
-        n = len(rec["t"])
-        for _ in range(3):
-            size = len(json.dumps(_tiled(rec, n, T, decimals)))
-            n = min(MAX_REPLAY_SAMPLES, max(1, int(n * mb * 1e6 / size)))
-        out.append((json.dumps(_tiled(rec, n, T, decimals)).encode(), n))
-    return out
+    return [sized_record_json(rec, mb * 1e6, decimals) for mb in sizes_mb]
 
 
 def fast_horizons() -> dict[str, list[tuple[int, int]]]:

@@ -29,7 +29,6 @@ import time
 from pathlib import Path
 
 import httpx
-import numpy as np
 import psutil
 import pytest
 from helpers import ROOT, client_from, envelope, running_server
@@ -37,7 +36,7 @@ from mpclab.app import security
 from mpclab.app.http_guard import HEAD_TIMEOUT_S
 from mpclab.app.launcher import ServerProcess
 from mpclab.core.native import cache_dir
-from mpclab.core.report import MAX_REPLAY_SAMPLES, make_run_record
+from mpclab.core.report import make_run_record, sized_record_json
 from mpclab.core.simulation import Simulation, SimulationConfig
 
 MAX_SESSIONS, PER_CLIENT = 6, 2  # the module server's seat caps
@@ -100,27 +99,6 @@ def own_session(srv, **body):
 
 
 # --------------------------------------------------------------------------- a large record
-_PER_SAMPLE = ("q", "qd", "u", "y", "solve_time_s", "iterations", "slack")
-_PER_SAMPLE_TEXT = ("status", "fallback")
-
-
-def _tiled(rec: dict, n: int, T: float, decimals: int) -> dict:
-    """rec's samples repeated to n samples, times k T (increasing), numbers rounded."""
-    n0 = len(rec["t"])
-    idx = np.arange(n) % n0
-    out = dict(rec)
-    out["t"] = np.round(np.arange(n) * T, decimals).tolist()
-    for key in _PER_SAMPLE:
-        out[key] = np.round(np.asarray(rec[key], float)[idx], decimals).tolist()
-    for key in _PER_SAMPLE_TEXT:
-        out[key] = [rec[key][i] for i in idx]
-    out["cost"] = {
-        k: np.round(np.asarray(v, float)[idx], decimals).tolist() for k, v in rec["cost"].items()
-    }
-    out["target_history"] = rec["target_history"][:1]
-    return out
-
-
 def large_run_record(size_bytes: int, decimals: int = 6) -> tuple[bytes, int]:
     """A run record of about size_bytes as JSON (what ``mpclab run --out`` writes): a 2 s
     AMPC run of core's Simulation, its samples repeated with increasing times, numbers to
@@ -128,13 +106,7 @@ def large_run_record(size_bytes: int, decimals: int = 6) -> tuple[bytes, int]:
     MAX_REPLAY_SAMPLES samples."""
     sim = Simulation(SimulationConfig(controller="ampc"))
     sim.run(2.0)
-    rec = make_run_record(sim)
-    T = sim.config.mpc.sample_time_s
-    n = len(rec["t"])
-    for _ in range(3):  # the fixed part (config, metrics) matters for small n only
-        size = len(json.dumps(_tiled(rec, n, T, decimals)))
-        n = min(MAX_REPLAY_SAMPLES, max(1, int(n * size_bytes / size)))
-    return json.dumps(_tiled(rec, n, T, decimals)).encode(), n
+    return sized_record_json(make_run_record(sim), size_bytes, decimals)
 
 
 @pytest.fixture(scope="module")

@@ -5,7 +5,15 @@ import re
 
 import numpy as np
 import pytest
-from mpclab.core.report import _deg_near, html_report, make_run_record, settings_rows
+from mpclab.core.report import (
+    _deg_near,
+    html_report,
+    load_replay,
+    make_run_record,
+    settings_rows,
+    sized_record_json,
+    tile_record,
+)
 from mpclab.core.simulation import STANDARD_TARGET, Simulation, SimulationConfig
 
 
@@ -69,3 +77,19 @@ def test_a_run_with_no_samples_still_has_a_report():
     page = html_report({"ampc": make_run_record(sim)}, who="Bo")
     assert "No samples yet" in page
     assert "<b>Bo</b>" in page
+
+
+def test_a_tiled_record_repeats_the_samples_at_increasing_times_and_loads_back():
+    """tile_record / sized_record_json (the soak's and the upload tests' large records): n
+    samples of the run's own, times k T, of about the size asked, readable as a replay."""
+    sim = Simulation(SimulationConfig(controller="ampc", plant="ideal"))
+    sim.run(0.5)
+    rec = make_run_record(sim)
+    tiled = tile_record(rec, 120, decimals=6)
+    assert len(tiled["t"]) == 120 and tiled["t"][-1] == pytest.approx(1.19)
+    assert tiled["q"][50] == pytest.approx(rec["q"][0], abs=1e-6)  # sample 50 = sample 0
+    assert tiled["status"][51] == rec["status"][1]
+    body, n = sized_record_json(rec, 200_000)
+    assert abs(len(body) - 200_000) < 20_000 and n > len(rec["t"])
+    lanes = load_replay(body, max_samples=10**6)
+    assert len(next(iter(lanes.values()))["t"]) == n
