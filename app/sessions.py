@@ -95,9 +95,9 @@ def _env_number(name: str, default: float) -> float:
 
 
 #: Seats by default: what scripts/capacity.py held on the project's 2-core machine with the
-#: following clients on the same machine (35 AMPC sessions: 0.12 % late steps, 35 NMPC:
-#: 0.43 %, no resync; 40: 0.06-2.6 % from run to run, not held every time); raise it with
-#: MPCLAB_MAX_SESSIONS where the browsers run elsewhere.
+#: following clients on the same machine (35 AMPC sessions: 0.12-0.72 % late steps, 35
+#: NMPC: 0.43-0.98 %, no resync; 40: 0.06-5 % from run to run, not held every time); raise
+#: it with MPCLAB_MAX_SESSIONS where the browsers run elsewhere.
 DEFAULT_MAX_SESSIONS = 35
 
 
