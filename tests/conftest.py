@@ -18,6 +18,7 @@ from helpers import (
     browser_missing,
     chromium_executable,
     running_server,
+    screenshot_on_failure,
 )
 
 
@@ -101,7 +102,5 @@ def dashboard(browser, live_server):
 @pytest.fixture
 def shot_on_failure(request, dashboard):
     """Keep a screenshot of the page in test-output/ when the test fails."""
-    failed_before = request.session.testsfailed
-    yield dashboard
-    if request.session.testsfailed > failed_before:
-        dashboard.screenshot(f"failed-{request.node.name}")
+    with screenshot_on_failure(request, dashboard.screenshot):
+        yield dashboard

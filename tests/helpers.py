@@ -232,6 +232,16 @@ class LiveServer:
 
 
 @contextlib.contextmanager
+def screenshot_on_failure(request, shoot) -> Iterator[None]:
+    """Around a test: ``shoot("failed-<test name>")`` when the test failed (the browser
+    tests' pictures of what went wrong, in test-output/)."""
+    failed = request.session.testsfailed
+    yield
+    if request.session.testsfailed > failed:
+        shoot(f"failed-{request.node.name}")
+
+
+@contextlib.contextmanager
 def running_server(
     tmp_dir: Path, env: Mapping[str, str] | None = None, *, viser: bool = True
 ) -> Iterator[LiveServer]:

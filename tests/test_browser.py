@@ -12,7 +12,7 @@ import re
 
 import pytest
 from browser_kit import READY_JS, wait_until
-from helpers import GIZMO_HOME, OUTPUT, PageWatch, Scope, running_server
+from helpers import GIZMO_HOME, OUTPUT, PageWatch, Scope, running_server, screenshot_on_failure
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(300)]
 
@@ -135,10 +135,8 @@ def lab_page(browser, live_server):
 
 @pytest.fixture
 def lab(request, lab_page):
-    failed = request.session.testsfailed
-    yield lab_page
-    if request.session.testsfailed > failed:
-        lab_page.watch.screenshot(f"failed-{request.node.name}")
+    with screenshot_on_failure(request, lab_page.watch.screenshot):
+        yield lab_page
 
 
 def fill_target(lab: Lab, pose: dict) -> None:

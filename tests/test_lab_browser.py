@@ -28,7 +28,7 @@ from browser_kit import (
     wait_until,
     wait_view,
 )
-from helpers import GIZMO_HOME, OUTPUT, close
+from helpers import GIZMO_HOME, OUTPUT, close, screenshot_on_failure
 from mpclab.app.scene import (
     CAMERA_FOV_DEG,
     CAMERA_LOOK_AT,
@@ -92,10 +92,8 @@ def room(browser, live_server):
 
 @pytest.fixture
 def cls(request, room):
-    failed = request.session.testsfailed
-    yield room
-    if request.session.testsfailed > failed:
-        room.screenshots(f"failed-{request.node.name}")
+    with screenshot_on_failure(request, room.screenshots):
+        yield room
 
 
 def scope(cls, name):

@@ -22,6 +22,7 @@ from browser_kit import (
     wait_until,
     wait_view,
 )
+from helpers import screenshot_on_failure
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(300)]
 
@@ -43,10 +44,8 @@ def page_lab(browser, live_server):
 
 @pytest.fixture
 def lab(request, page_lab):
-    failed = request.session.testsfailed
-    yield page_lab
-    if request.session.testsfailed > failed:
-        page_lab.watch.screenshot(f"failed-{request.node.name}")
+    with screenshot_on_failure(request, page_lab.watch.screenshot):
+        yield page_lab
 
 
 @pytest.fixture(scope="module", params=ONE_SCREEN, ids=lambda s: f"{s[0]}x{s[1]}")
