@@ -191,9 +191,9 @@ def run_move(controller: str, move: str, gains) -> dict:
     return a
 
 
-def classify(run: dict, ideal: tuple[float, float] = (0.0, 0.0)) -> tuple[str, dict]:
-    """The class of a run (CLASSES) and the stability verdict of its last 2 s."""
-    v = stability(
+def verdict(run: dict) -> dict:
+    """core's stability verdict of a run (run_move's dict) over its last WINDOW_S."""
+    return stability(
         run["t"],
         run["q"],
         run["qd"],
@@ -204,6 +204,11 @@ def classify(run: dict, ideal: tuple[float, float] = (0.0, 0.0)) -> tuple[str, d
         limits=ROBOT.limits,
         window_s=WINDOW_S,
     )
+
+
+def classify(run: dict, ideal: tuple[float, float] = (0.0, 0.0)) -> tuple[str, dict]:
+    """The class of a run (CLASSES) and the stability verdict of its last 2 s."""
+    v = verdict(run)
     effort = ROBOT.limits.effort
     saturated = float(np.mean(np.abs(run["tau"]) >= effort * (1 - 1e-6), axis=0).max())
     if (

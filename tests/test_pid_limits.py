@@ -209,17 +209,7 @@ def test_the_zero_probes_inside_the_box_are_stable(move_sims):
 def _run(sweep, changes: dict, move: str = "standard", controller: str = "ampc"):
     v = sweep.with_gains(changes)
     run = sweep.run_move(controller, move, sweep.gains_table(v["kp"], v["ki"], v["kd"]))
-    verdict = stability(
-        run["t"],
-        run["q"],
-        run["qd"],
-        run["u"],
-        run["target"],
-        run["y"],
-        tau=run["tau"],
-        limits=LIMITS,
-    )
-    return run, verdict
+    return run, sweep.verdict(run)
 
 
 @pytest.mark.parametrize("controller", ["ampc", "nmpc"])
