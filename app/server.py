@@ -38,6 +38,7 @@ from .security import (
 )
 from .security import install as install_guards
 from .sessions import SessionManager
+from .tuning import make_router as make_tuning_router
 from .workers import BuildCancelled, BuildFailed, Workers
 
 log = logging.getLogger("mpclab.server")
@@ -229,6 +230,7 @@ def create_app(
     app.add_exception_handler(BuildCancelled, build_cancelled)
     app.add_exception_handler(BuildFailed, build_failed)
     app.include_router(make_router(ctx))
+    app.include_router(make_tuning_router(ctx))  # the Tune panel's studies: app/tuning.py
 
     @app.get("/", include_in_schema=False)
     def index():

@@ -18,9 +18,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from mpclab.core.controllers import MPCConfig
+from mpclab.core.presets import read_preset
 from mpclab.core.report import make_run_record
 from mpclab.core.robot import Robot
-from mpclab.core.simulation import STANDARD_START_DEG, Simulation, SimulationConfig
+from mpclab.core.simulation import (
+    STANDARD_START_DEG,
+    STANDARD_TARGET,
+    Simulation,
+    SimulationConfig,
+)
 
 DEG = math.pi / 180.0
 
@@ -148,6 +154,19 @@ def _pose_at(q_deg):
     return tuple(round(v, 4) for v in p[:3]) + tuple(round(math.degrees(v), 3) for v in p[3:])
 
 
+def _standard_target_m_deg():
+    return tuple(STANDARD_TARGET[:3]) + tuple(
+        round(math.degrees(v), 6) for v in STANDARD_TARGET[3:]
+    )
+
+
+def _tuned_changes(controller: str) -> dict:
+    """The MPCConfig fields where the shipped tuned preset of ``controller`` (a study's pick,
+    core/tuned_presets) differs from the paper's Tables 1-2."""
+    tuned, paper = read_preset("tuned", controller).mpc, MPCConfig()
+    return {name: value for name, value in tuned.to_dict().items() if value != getattr(paper, name)}
+
+
 # ---------------------------------------------------------------------------- lessons
 def _check_horizon(r):
     short, long_ = _overshoot(r["p = 5"], "y"), _overshoot(r["p = 30"], "y")
@@ -217,6 +236,29 @@ def _check_nonlinearity(r):
     return ok, (
         f"position RMSE AMPC {rmse(ampc) * 1000:.1f} mm, NMPC {rmse(nmpc) * 1000:.1f} mm;"
         f" median step AMPC {st_a:.0f} us, NMPC {st_n:.0f} us"
+    )
+
+
+def _check_tuned(r):
+    paper, tuned = r["paper's preset"], r["a study's pick"]
+
+    def worst_overshoot(rec):
+        return max(_overshoot(rec, c) for c in ("x", "y", "z"))
+
+    def slowest_rise(rec):
+        ch = rec["metrics"]["channels"]
+        return max(ch[c]["rise_time_s"] or math.inf for c in ("x", "y", "z"))
+
+    ok = (
+        worst_overshoot(tuned) < 0.5 * worst_overshoot(paper)
+        and slowest_rise(tuned) < slowest_rise(paper)
+        and max(_final_mm(tuned), _final_mm(paper)) < 1.0
+    )
+    return ok, (
+        f"largest overshoot in x, y, z: paper {worst_overshoot(paper):.2f} %, tuned "
+        f"{worst_overshoot(tuned):.2f} %; slowest rise: paper {slowest_rise(paper):.2f} s, "
+        f"tuned {slowest_rise(tuned):.2f} s; final error paper {_final_mm(paper):.4f} mm, "
+        f"tuned {_final_mm(tuned):.4f} mm"
     )
 
 
@@ -367,5 +409,41 @@ def lessons() -> tuple[Lesson, ...]:
                 "the AMPC's time; a real-time iteration pays much less."
             ),
             _check=_check_nonlinearity,
+        ),
+        Lesson(
+            id="tuning",
+            title="Tuning by optimisation",
+            text=(
+                "Instead of changing one weight at a time, let an optimiser try many settings on "
+                "this move. Open the Tune tab and start a study on the current move: each trial "
+                "runs the move with other weights and horizons, and the plot shows its overshoot "
+                "against its rise time. The points nearest the lower left corner form the Pareto "
+                "front. Click one of them to apply it to the arm and press Reset to run the move "
+                'again with it; then press "Preset: paper" under Controls and Reset, and compare.'
+            ),
+            question=(
+                "What does one point of the front give up against its neighbours, and what does "
+                "the picked point gain over the paper's preset?"
+            ),
+            controller="ampc",
+            plant="dynamic",
+            mpc={},
+            start_deg=STANDARD_START_DEG,
+            targets=((0.0, _standard_target_m_deg()),),
+            duration_s=6.0,
+            variants=(
+                Variant("paper's preset"),
+                Variant("a study's pick", mpc=_tuned_changes("ampc")),
+            ),
+            answer=(
+                "No point of the front is better in every objective: moving along it, less "
+                "overshoot costs rise time and the other way round, so picking a point is a "
+                "choice, not a result. The shipped tuned AMPC preset, the pick of a 300-trial "
+                "study (mpclab tune), overshoots far less than the paper's weights on the standard "
+                "move and still rises sooner in x and z; y rises a little later. The optimiser "
+                "only knows the moves it was scored on: a study on one move may tune for that "
+                "move alone."
+            ),
+            _check=_check_tuned,
         ),
     )

@@ -243,6 +243,8 @@ function specOf(input) {
     return { name: `target ${name}`, unit: "deg", ...r };
   }
   if (input.id === "compare-duration") return { name: "simulated time", unit: "s", ...(schemaProp("CompareIn", "duration_s") || { min: 0.5, max: 60 }) };
+  if (input.id === "tune-trials") return { name: "trials", unit: "trials", ...(schemaProp("StudyIn", "trials") || { min: 1, max: 200, int: true }) };
+  if (input.id === "tune-duration") return { name: "simulated time per move", unit: "s", ...(schemaProp("StudyIn", "duration_s") || { min: 1, max: 30 }) };
   const path = input.dataset.path || input.dataset.vpath;
   const [group, prop] = path.split(".");
   const model = group === "pid" ? "PIDIn" : "MPCConfigIn";
@@ -306,7 +308,7 @@ function validate(input) {
     return { ok: false, spec, msg: `${spec.name}: ${what}; allowed: ${allowed}` };
   }
   let v = p.value;
-  if (spec.int && !Number.isInteger(v)) return { ok: false, spec, msg: `${spec.name}: ${text} is not a whole number of samples; allowed: ${allowed}` };
+  if (spec.int && !Number.isInteger(v)) return { ok: false, spec, msg: `${spec.name}: ${text} is not a whole number${spec.unit === "trials" ? "" : " of samples"}; allowed: ${allowed}` };
   if (spec.max !== undefined && v > spec.max && fmtInput(v) === fmtInput(spec.max)) v = spec.max; // typed the shown maximum
   const below = (spec.min !== undefined && v < spec.min) || (spec.exMin !== undefined && v <= spec.exMin);
   const above = (spec.max !== undefined && v > spec.max) || (spec.exMax !== undefined && v >= spec.exMax);
@@ -317,6 +319,7 @@ function validate(input) {
 function fieldMsgBox(input) {
   if (input.dataset.target !== undefined) return null;
   if (input.id === "compare-duration") return el("compare-duration-msg");
+  if (input.id === "tune-trials" || input.id === "tune-duration") return el("tune-msg");
   const path = input.dataset.path || input.dataset.vpath;
   return document.querySelector(`.fieldmsg[data-msg-for="${path}"]`);
 }
@@ -1552,6 +1555,7 @@ function showLesson() {
   const targets = l.targets.map((t) => `${poseText(t.pose_m_deg)} at t = ${fmt(t.t_s, 1)} s`).join("; ");
   el("lesson-facts").textContent = `${ctrlLabel(l.controller)} on the ${l.plant} plant for ${fmt(l.duration_s, 1)} s, from joints [${(l.start_deg || []).map((v) => fmt(v, 0)).join(", ")}] deg; target ${targets}. Runs to compare: ${l.variants.map((v) => v.label).join(" · ")}.`;
   el("lesson-answer-box").hidden = true;
+  el("lesson-tune").hidden = l.id !== "tuning";
   const r = lessonResult[l.id];
   renderLessonResult(l, r);
 }
@@ -1875,6 +1879,187 @@ function wireCompare() {
   });
 }
 
+// ------------------------------------------------------------------ tune
+/* A study (app/tuning.py) runs in a worker process on the server; the page polls its
+ * progress and trials once a second while it runs and draws them with Plotly: overshoot [%]
+ * against rise time [s], infeasible trials grey, the feasible front outlined, the picked
+ * (knee) trial a star. A click on a point applies that trial's settings to the live arm. */
+const TUNE_POLL_MS = 1000;
+let tuneData = null; // the last GET .../study
+let tuneTimer = null;
+let tuneDrawn = null; // the data drawn, so that a redraw happens only for new trials
+let tuneApplied = null; // the trial applied last (its number)
+let tuneClickWired = false;
+const TUNE_SHORT = { overshoot_pct: "overshoot", rise_time_s: "rise time", rmse_rel: "RMSE / move", solve_time_p99_s: "p99 step time" };
+
+function tuneTrialText(t) {
+  const v = t.values;
+  return `trial ${t.number}: overshoot ${fmt(v[0], 2)} %, rise ${fmt(v[1], 3)} s, RMSE/move ${fmtSig(v[2], 3)}, p99 step ${fmt(v[3] * 1e6, 0)} µs${t.feasible ? "" : " (infeasible)"}`;
+}
+function tuneParamsText(p) {
+  return Object.entries(p || {}).map(([k, v]) => `${k} = ${typeof v === "number" ? fmtSig(v, 3) : v}`).join(", ");
+}
+function renderTuneStatus(d) {
+  const p = d.progress;
+  el("tune-progress").max = Math.max(1, p.target);
+  el("tune-progress").value = p.ran;
+  const running = p.status === "running" || p.status === "starting";
+  el("btn-tune").disabled = running || S.role === "follower";
+  el("btn-tune-stop").disabled = !running || S.role === "follower";
+  const where = d.moves === "current" ? "the current move" : `moves ${d.moves}`;
+  const head = `${ctrlLabel(d.controller)} on ${where}, ${fmt(d.duration_s, 1)} s each: ${p.ran} of ${p.target} trials, ${p.feasible} feasible`;
+  const tail = { starting: "starting…", running: "running…", done: "done.", stopped: "stopped.", error: `failed: ${p.error || "?"}` }[p.status] || p.status;
+  el("tune-status").textContent = `${head}; ${tail}`;
+}
+function renderTuneTrials(d) {
+  const sel = el("tune-trial");
+  const complete = (d.trials || []).filter((t) => t.values);
+  const front = new Set(d.front || []);
+  const keep = sel.value;
+  const shown = complete.filter((t) => front.has(t.number)).sort((a, b) => a.values[0] - b.values[0]);
+  const rest = complete.filter((t) => !front.has(t.number)).sort((a, b) => a.number - b.number);
+  if (!complete.length) {
+    sel.innerHTML = '<option value="">no trials yet</option>';
+  } else {
+    const opt = (t) => `<option value="${t.number}" title="${escapeHtml(tuneTrialText(t))}">trial ${t.number}: ${fmt(t.values[0], 2)} %, ${fmt(t.values[1], 3)} s${t.feasible ? "" : ", infeasible"}${t.number === d.picked ? " · picked (knee)" : ""}</option>`;
+    sel.innerHTML = (shown.length ? `<optgroup label="the feasible front">${shown.map(opt).join("")}</optgroup>` : "")
+      + (rest.length ? `<optgroup label="the other trials">${rest.map(opt).join("")}</optgroup>` : "");
+    const want = keep && complete.some((t) => String(t.number) === keep) ? keep : String(d.picked ?? (shown[0] || complete[0]).number);
+    sel.value = want;
+  }
+  el("btn-tune-apply").disabled = !complete.length || S.role === "follower";
+}
+async function drawTune(d) {
+  if (!tabShown("tune") || tuneDrawn === d) return;
+  await loadPlotly();
+  const complete = (d.trials || []).filter((t) => t.values);
+  const front = new Set(d.front || []);
+  const hover = (t) => `${tuneTrialText(t)}<br>${tuneParamsText(t.params).replace(/, /g, "<br>")}`;
+  const group = (pred) => complete.filter(pred);
+  const trace = (ts, name, marker) => ({
+    x: ts.map((t) => t.values[1]), y: ts.map((t) => t.values[0]), customdata: ts.map((t) => t.number),
+    text: ts.map(hover), hoverinfo: "text", mode: "markers", type: "scatter", name, marker,
+  });
+  const traces = [
+    trace(group((t) => !t.feasible), "infeasible", { color: "#b9bec8", symbol: "x", size: 8 }),
+    trace(group((t) => t.feasible && !front.has(t.number)), "feasible", { color: "#4c78a8", size: 8 }),
+    trace(group((t) => front.has(t.number)), "feasible front", { color: "#4c78a8", size: 12, line: { color: "#111", width: 2 } }),
+  ];
+  const picked = complete.find((t) => t.number === d.picked);
+  if (picked) traces.push(trace([picked], `picked (trial ${picked.number})`, { color: "#d62728", symbol: "star", size: 15 }));
+  const applied = complete.find((t) => t.number === tuneApplied);
+  if (applied) traces.push(trace([applied], `applied (trial ${applied.number})`, { color: "rgba(0,0,0,0)", size: 20, line: { color: "#2ca02c", width: 3 } }));
+  const layout = {
+    height: 320, autosize: true, margin: { l: 56, r: 8, t: 8, b: 44 }, hovermode: "closest",
+    xaxis: { title: { text: "mean rise time along the move [s]" }, zeroline: false },
+    yaxis: { title: { text: "max overshoot [% of the move]" }, zeroline: false, rangemode: "tozero" },
+    legend: { orientation: "h", y: 1.02, yanchor: "bottom", x: 0, font: { size: 11 } },
+  };
+  const box = el("tune-plot");
+  await Plotly.react(box, traces, layout, { displaylogo: false, responsive: true, displayModeBar: false });
+  if (!tuneClickWired) {
+    tuneClickWired = true;
+    box.on("plotly_click", (ev) => {
+      const pt = ev && ev.points && ev.points[0];
+      if (pt && pt.customdata !== undefined) applyTrial(pt.customdata);
+    });
+  }
+  const imp = d.importances || {};
+  const objectives = Object.keys(imp);
+  const ibox = el("tune-importance");
+  if (!objectives.length) {
+    if (ibox.data) Plotly.purge(ibox);
+    ibox.innerHTML = `<p class="note">${complete.length < 4 ? "after 4 trials" : "not yet: too few distinct trials"}</p>`;
+  } else {
+    const params = [...new Set(objectives.flatMap((o) => Object.keys(imp[o])))].sort();
+    const bars = objectives.map((o) => ({ type: "bar", orientation: "h", name: TUNE_SHORT[o] || o, y: params, x: params.map((p) => imp[o][p] || 0) }));
+    if (!ibox.data) ibox.innerHTML = "";
+    await Plotly.react(ibox, bars, {
+      height: Math.max(200, 40 + params.length * 16 * Math.min(objectives.length, 2)), autosize: true, barmode: "group",
+      margin: { l: 150, r: 8, t: 8, b: 36 }, xaxis: { title: { text: "importance [-] (sums to 1 per objective)" } },
+      yaxis: { automargin: true, tickfont: { size: 10 } }, legend: { orientation: "h", y: 1.02, yanchor: "bottom", x: 0, font: { size: 11 } },
+    }, { displaylogo: false, responsive: true, displayModeBar: false });
+  }
+  tuneDrawn = d;
+}
+function renderTune(d) {
+  tuneData = d;
+  stats.tune = { status: d.progress.status, ran: d.progress.ran, trials: (d.trials || []).length, applied: tuneApplied };
+  renderTuneStatus(d);
+  renderTuneTrials(d);
+  drawTune(d).catch((e) => say("tune", e.message));
+}
+async function pollTune() {
+  clearTimeout(tuneTimer);
+  tuneTimer = null;
+  let d;
+  try {
+    d = await api("GET", `${S.base}/study`);
+  } catch (e) {
+    if (e.status === 404) return;
+    say("tune", `the study: ${e.message}`);
+    const s = tuneData && tuneData.progress.status;
+    if (s === "running" || s === "starting") tuneTimer = setTimeout(pollTune, 2 * TUNE_POLL_MS);
+    return;
+  }
+  renderTune(d);
+  const s = d.progress.status;
+  if (s === "running" || s === "starting") tuneTimer = setTimeout(pollTune, TUNE_POLL_MS);
+}
+async function startTune() {
+  const inputs = [el("tune-trials"), el("tune-duration")];
+  const results = inputs.map((i) => validate(i));
+  const bad = results.map((r, k) => [r, inputs[k]]).filter(([r]) => !r.ok);
+  inputs.forEach((i) => clearInvalid(i));
+  if (bad.length) { bad.forEach(([r, i]) => markInvalid(i, r.msg)); return; }
+  el("tune-msg").textContent = "";
+  el("btn-tune").disabled = true;
+  el("tune-status").textContent = "starting…";
+  try {
+    const d = await api("POST", `${S.base}/study`, { moves: el("tune-moves").value, trials: results[0].value, duration_s: results[1].value });
+    tuneApplied = null;
+    tuneDrawn = null;
+    renderTune({ ...d, trials: [], front: [], picked: null, importances: {} });
+    tuneTimer = setTimeout(pollTune, 300);
+  } catch (e) {
+    const f = (e.fields || [])[0];
+    const input = f && { trials: el("tune-trials"), duration_s: el("tune-duration") }[f.field];
+    if (input) markInvalid(input, e.message);
+    else el("tune-msg").textContent = e.message;
+    el("tune-status").textContent = `not started: ${e.message}`;
+    el("btn-tune").disabled = S.role === "follower";
+  }
+}
+async function applyTrial(number) {
+  if (S.role === "follower") { el("tune-applied").textContent = "read-only: a follower cannot change the arm"; return; }
+  el("tune-applied").textContent = `applying trial ${number}…`;
+  try {
+    const r = await api("POST", `${S.base}/study/apply`, { trial: Number(number) });
+    tuneApplied = r.trial;
+    renderConfig(r.config);
+    const t = tuneData && (tuneData.trials || []).find((x) => x.number === r.trial);
+    el("tune-applied").textContent = `trial ${r.trial} applied to the arm${t ? `: ${tuneParamsText(t.params)}` : ""}. Reset runs the move again from its start with them; Preset: paper brings the paper's settings back to compare.`;
+    if (tuneData) { tuneDrawn = null; renderTune(tuneData); }
+  } catch (e) {
+    el("tune-applied").textContent = `not applied: ${e.message}`;
+  }
+}
+function wireTune() {
+  el("btn-tune").addEventListener("click", startTune);
+  el("btn-tune-stop").addEventListener("click", async () => {
+    el("btn-tune-stop").disabled = true;
+    try { renderTune({ ...tuneData, ...(await api("DELETE", `${S.base}/study`)) }); } catch (e) { say("tune", e.message); }
+    pollTune();
+  });
+  el("btn-tune-apply").addEventListener("click", () => { const v = el("tune-trial").value; if (v !== "") applyTrial(v); });
+  for (const input of [el("tune-trials"), el("tune-duration")]) {
+    input.addEventListener("input", () => {
+      const r = validate(input);
+      if (r.ok) clearInvalid(input); else markInvalid(input, r.msg);
+    });
+  }
+}
+
 // ------------------------------------------------------------------ export
 function updateExportLinks() {
   const source = el("export-compare").checked ? "compare" : "run";
@@ -1891,6 +2076,14 @@ document.getElementById("lesson-horizons")?.addEventListener("click", () => {
   p?.focus();
 });
 
+// the tuning lesson leads to the Tune panel
+document.getElementById("lesson-tune")?.addEventListener("click", () => {
+  selectTab("tune");
+  const b = document.getElementById("btn-tune");
+  b?.scrollIntoView({ block: "center" });
+  b?.focus();
+});
+
 function selectTab(name, focus = false) {
   document.querySelectorAll("#tabs [role=tab]").forEach((t) => {
     const on = t.dataset.tab === name;
@@ -1905,6 +2098,10 @@ function selectTab(name, focus = false) {
     if (window.Plotly && el("compare-plot").data) Plotly.Plots.resize("compare-plot");
   }
   if (name === "replay" && window.Plotly && el("replay-plot").data) Plotly.Plots.resize("replay-plot");
+  if (name === "tune") {
+    if (tuneData) { tuneDrawn = null; drawTune(tuneData).catch((e) => say("tune", e.message)); }
+    else pollTune();
+  }
 }
 function wireTabs() {
   const list = Array.from(document.querySelectorAll("#tabs [role=tab]"));
@@ -1956,6 +2153,7 @@ async function main() {
   wireControls();
   wireReplay();
   wireCompare();
+  wireTune();
   el("export-compare").addEventListener("change", updateExportLinks);
   let sinfo;
   try {
@@ -1996,6 +2194,7 @@ async function main() {
   setLanes(Object.keys(state.lanes || {}));
   renderState(state);
   loadLessons();
+  pollTune(); // a study this session started before a reload
   connect();
   requestAnimationFrame(frame);
 }

@@ -172,7 +172,7 @@ def test_the_page_loads_with_its_controls_and_no_errors(lab):
     for name in ids:
         assert page.locator(f"#{name}").count() == 1, name
     tabs = page.eval_on_selector_all("#tabs [data-tab]", "ts => ts.map(t => t.dataset.tab)")
-    assert tabs == ["controls", "equations", "lessons", "replay", "compare", "export"]
+    assert tabs == ["controls", "equations", "lessons", "replay", "compare", "tune", "export"]
     text = page.inner_text("#panel")
     for label in ("x [m]", "roll [deg]", "Prediction horizon p [samples]", "ECR"):
         assert label in text, label

@@ -40,7 +40,8 @@ def _is_int(v) -> bool:
 
 
 def tame(case) -> None:
-    """Valid horizons -> (5, 3); a valid comparison -> 0.5 s. Invalid values stay."""
+    """Valid horizons -> (5, 3); a valid comparison -> 0.5 s; a valid study -> 2 trials of
+    1 s on the standard move. Invalid values stay."""
     body = case.body
     if not isinstance(body, dict):
         return
@@ -55,6 +56,15 @@ def tame(case) -> None:
         v = body.get("duration_s")
         if isinstance(v, (int, float)) and not isinstance(v, bool) and 0.5 <= v <= 60:
             body["duration_s"] = 0.5
+    if case.method == "POST" and case.path.endswith("/study"):  # a valid study: 2 short trials
+        v = body.get("trials")
+        if _is_int(v) and 1 <= v <= 200:
+            body["trials"] = min(v, 2)
+        v = body.get("duration_s")
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and 1 <= v <= 30:
+            body["duration_s"] = 1.0
+        if isinstance(body.get("moves"), str) and "random" in body["moves"]:
+            body["moves"] = "standard"
 
 
 def _strict(text: str):

@@ -398,7 +398,7 @@ def _retry_429(call):
 def test_lessons_list_start_live_finish_and_run_their_variants(srv, sessions):
     a = sessions()
     lessons = srv.get("/api/lessons").json()
-    assert len(lessons) == 6
+    assert len(lessons) == 7 and lessons[-1]["id"] == "tuning"
     for lesson in lessons:
         assert lesson["text"] and lesson["question"] and len(lesson["variants"]) >= 2
         r = a.post(f"/lessons/{lesson['id']}/start")
