@@ -23,6 +23,7 @@ import json
 import math
 import pathlib
 import zipfile
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
@@ -505,10 +506,35 @@ def state_of(ctx, session: Session, role: str = "leader") -> dict:
     return s
 
 
-def session_routes(ctx, resolve) -> APIRouter:
-    """Every route that acts on one session, over a dependency ``resolve`` that gives the
-    :class:`SessionRef` (scoped by path, or the default session)."""
-    router = APIRouter()
+def session_refs(manager) -> tuple[Callable[..., SessionRef], Callable[[], SessionRef]]:
+    """The two resolutions of a request's session, as dependencies: ``scoped_ref`` (the
+    session id or follow token in the path: leader or follower) and ``default_ref`` (the
+    shared default session of the unscoped routes, always the leader)."""
+
+    def default_ref() -> SessionRef:
+        session = manager.default_session()
+        session.touch()  # a script on the unscoped routes keeps the shared arm awake
+        return SessionRef(session, "leader")
+
+    def scoped_ref(
+        key: str = Path(min_length=1, max_length=64, description="session id or follow token"),
+    ) -> SessionRef:
+        try:
+            session, role = manager.lookup(key)
+        except KeyError:
+            raise ApiError(
+                404,
+                "session",
+                "no such session (it may have been closed after being idle): reload the page "
+                "for a new one",
+            ) from None
+        return SessionRef(session, role)
+
+    return scoped_ref, default_ref
+
+
+def leader_of(resolve) -> Callable[..., Session]:
+    """A dependency over ``resolve`` that gives the session to a leader, 403 to a follower."""
 
     def writer(ref: SessionRef = Depends(resolve)) -> Session:
         if ref.role != "leader":
@@ -516,6 +542,16 @@ def session_routes(ctx, resolve) -> APIRouter:
                 403, "session", "this link follows a session read-only: it cannot change it"
             )
         return ref.session
+
+    return writer
+
+
+def session_routes(ctx, resolve) -> APIRouter:
+    """Every route that acts on one session, over a dependency ``resolve`` that gives the
+    :class:`SessionRef` (scoped by path, or the default session)."""
+    router = APIRouter()
+
+    writer = leader_of(resolve)
 
     Reader = Annotated[SessionRef, Depends(resolve)]
     Writer = Annotated[Session, Depends(writer)]
@@ -973,24 +1009,7 @@ def make_router(ctx) -> APIRouter:
     manager = ctx.sessions
     router = APIRouter(prefix="/api")
 
-    def default_ref() -> SessionRef:
-        session = manager.default_session()
-        session.touch()  # a script on the unscoped routes keeps the shared arm awake
-        return SessionRef(session, "leader")
-
-    def scoped_ref(
-        key: str = Path(min_length=1, max_length=64, description="session id or follow token"),
-    ) -> SessionRef:
-        try:
-            session, role = manager.lookup(key)
-        except KeyError:
-            raise ApiError(
-                404,
-                "session",
-                "no such session (it may have been closed after being idle): reload the page "
-                "for a new one",
-            ) from None
-        return SessionRef(session, role)
+    scoped_ref, default_ref = session_refs(manager)
 
     def is_teacher(request: Request) -> bool:
         token = request.headers.get("x-teacher-token") or request.query_params.get("token")
