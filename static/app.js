@@ -756,6 +756,15 @@ function renderTargetState(s) {
     if (stalled) lines.push(["bad", `Not reached: the arm has stopped ${mm} mm and ${dg} deg from the target${who} (its joint speeds are below 0.5 deg/s). Look for an active bound under Equations, or a pose the arm cannot hold.`]);
     else lines.push([far && judged && reach && reach.reachable === false ? "bad" : "", `tool0 is ${mm} mm and ${dg} deg from the target${who}.`]);
   }
+  // core.metrics.stability over the last seconds of each lane: a loop that oscillates,
+  // saturates or diverges is said in words, with the joint and the cause
+  for (const [name, lane] of Object.entries(s.lanes || {})) {
+    const v = lane.stability;
+    if (!v || !v.verdict || v.verdict === "stable") continue;
+    const who = s.mode === "race" ? `${ctrlLabel(name)}: ` : "";
+    const span = isNum(v.window_s) ? ` over the last ${fmt(v.window_s, 1)} s` : "";
+    lines.push(["bad", `${who}The closed loop looks ${v.verdict}${span}: ${v.reason}.`]);
+  }
   if (d.near_singular) lines.push(["warn", `The arm is near a singularity (Jacobian condition number ${d.condition_number >= 1e4 ? fmtSci(d.condition_number, 1) : fmtSig(d.condition_number, 3)}): some directions need very fast joints.`]);
   targetStatus(lines);
 }
@@ -2176,7 +2185,10 @@ async function main() {
   T = info.sample_time_s || T;
   if (info.viser_port) {
     el("viser").src = viserUrl(info.viser_port, S.key);
+    // a fresh 3D client starts at the server's initial camera (its scene is the session's)
+    el("btn-view-reset").addEventListener("click", () => { el("viser").src = viserUrl(info.viser_port, S.key); });
   } else {
+    el("btn-view-reset").hidden = true;
     el("viser").srcdoc = '<body style="margin:0;display:flex;align-items:center;justify-content:center;height:100vh;font:15px system-ui;color:#596070;background:#e7e9ee;text-align:center">The 3D view is off: this server runs without its Viser port.</body>';
     el("view-hint").textContent = "No 3D view on this server: set the target with the fields.";
   }

@@ -31,6 +31,10 @@ function stateText(s) {
 
 function renderRows(list) {
   rows = list;
+  // the race's legend over the followed 3D view (the lab page, shown without a 3D port,
+  // has its own)
+  const f = list.find((s) => s.follow_token === followed);
+  el("follow-wrap").classList.toggle("race", !!(f && f.mode === "race" && info && info.viser_port));
   const body = el("sessions").tBodies[0];
   if (!list.length) {
     body.innerHTML = '<tr><td colspan="9" class="note">No session yet: each student who opens the lab gets one.</td></tr>';

@@ -372,6 +372,33 @@ def test_an_unreachable_target_is_said_in_words_at_the_target_fields(lab):
     )
 
 
+def test_a_loop_that_is_not_stable_is_said_in_words_at_the_target_fields(lab):
+    """issue 12: "an unstable-looking run is said in words on the page". A target behind the
+    arm drives joint 5 onto its hard stop (120 deg): the server's verdict (core.metrics
+    .stability over the last 2 s) is "saturated", and the page says so, with the joint."""
+    fill_target(lab, {"x": -0.40, "y": 0.02, "z": 0.45, "roll": 180.0, "pitch": 0.0, "yaw": 180.0})
+    lab.page.click("#btn-target")
+    s = lab.scope.wait_for(
+        lambda s: (s.get("stability") or {}).get("verdict") not in (None, "stable"), timeout=20
+    )
+    verdict = s["stability"]
+    assert verdict["verdict"] == "saturated" and verdict["joint"] == 5, verdict
+    assert wait_until(
+        lab, lambda: "looks saturated" in lab.page.inner_text("#target-status"), timeout_s=5
+    ), lab.page.inner_text("#target-status")
+    text = lab.page.inner_text("#target-status")
+    assert "joint 5" in text and "hard stop" in text, text
+    assert "bad" in lab.page.locator("#target-status").get_attribute("class")
+    # (from both stops the arm cannot come back to a target in front by itself: the page
+    # says "Not reached"; Reset starts the move again, and its verdict with it)
+    lab.page.click("#btn-reset")
+    assert wait_until(
+        lab, lambda: "looks saturated" not in lab.page.inner_text("#target-status"), timeout_s=20
+    ), lab.page.inner_text("#target-status")
+    fill_target(lab, GIZMO_HOME)
+    lab.page.click("#btn-target")
+
+
 def test_reset_restarts_the_loop_counters(lab):
     """issue 11, defect 11: the chip counted from server start and Reset kept it."""
 

@@ -513,11 +513,35 @@ def test_the_race_legend_fits_in_the_3d_view(cls):
     finally:
         page.set_viewport_size(first)
         page.evaluate("() => window.scrollTo(0, 0)")
-    sb = scope(cls, "b")
-    page.select_option("#mode", "ampc")
-    assert sb.wait_for(lambda s: s["mode"] == "ampc", timeout=30)["mode"] == "ampc"
-    assert wait_until(b, lambda: b.wire.arms() == {"ampc"}, timeout_s=60), b.wire.arms()
-    assert wait_until(b, lambda: not page.locator("#race-legend").is_visible(), timeout_s=5)
+    # the teacher following B's race sees the same legend over the followed 3D view
+    srv = cls.server
+    t = cls.browser.new_context(viewport={"width": 1440, "height": 900})
+    try:
+        teacher = t.new_page()
+        teacher.goto(srv.base + f"/teacher?token={srv.teacher_token}", wait_until="load")
+        sid = b.stats()["sessionId"]
+        teacher.click(f'#sessions tr[data-session-id="{sid}"]', timeout=15000)
+        legend = teacher.locator("#follow-legend")
+        legend.wait_for(state="visible", timeout=10000)
+        box, view = legend.bounding_box(), teacher.locator("#follow-view").bounding_box()
+        assert inside(box, view), (box, view)
+        texts = teacher.eval_on_selector_all(
+            "#follow-legend li", "ls => ls.map(l => l.textContent)"
+        )
+        assert [x.strip() for x in texts] == ["LMPC", "AMPC", "NMPC"], texts
+        hit = teacher.evaluate(
+            "([x, y]) => document.elementFromPoint(x, y).id",
+            [box["x"] + box["width"] / 2, box["y"] + box["height"] / 2],
+        )
+        assert hit == "follow-view", hit  # it takes no pointer events
+        sb = scope(cls, "b")
+        page.select_option("#mode", "ampc")
+        assert sb.wait_for(lambda s: s["mode"] == "ampc", timeout=30)["mode"] == "ampc"
+        assert wait_until(b, lambda: b.wire.arms() == {"ampc"}, timeout_s=60), b.wire.arms()
+        assert wait_until(b, lambda: not page.locator("#race-legend").is_visible(), timeout_s=5)
+        legend.wait_for(state="hidden", timeout=10000)  # the teacher's list says: no race
+    finally:
+        t.close()
 
 
 def test_the_viser_port_refuses_a_foreign_origin_and_host(cls):

@@ -209,9 +209,14 @@ def test_a_drag_where_viser_s_panel_was_turns_the_camera(lab):
     a, b = (np.asarray(image(png), int) for png in (before_png, view_png(page)))
     changed = float((np.abs(a - b).max(axis=-1) > 40).mean())
     assert changed > 0.02, changed  # the arm and the grid seen from elsewhere
+    # "Reset view": a fresh 3D client, at the initial camera: the first picture again
     lab.wire.nodes.clear()  # (wait for the fresh client's scene)
-    page.evaluate("() => { const v = document.getElementById('viser'); v.src = v.src; }")
+    page.click("#btn-view-reset")
     wait_view(lab)
+    page.wait_for_timeout(800)
+    c = np.asarray(image(view_png(page)), int)
+    back = float((np.abs(a - c).max(axis=-1) > 40).mean())
+    assert back < 0.5 * changed, (back, changed)
 
 
 def test_the_header_is_one_row(lab, size):
