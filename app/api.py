@@ -822,22 +822,31 @@ def session_routes(ctx, resolve) -> APIRouter:
         next_tick = loop.time()
         try:
             while True:
-                ep, seq, items = session.stream_since(seq)
-                if ep != epoch:
+                # the tick's reading and encoding wait for the end of the loop's turn
+                # (its gate), so that a turn is not cut by the GIL passing to this thread
+                with session.gate:
+                    ep, seq, items = session.stream_since(seq)
+                    reset = ep != epoch
+                    items = [it for it in items if it[0] % decimate == 0]
+                    # in chunks: a catch-up (or a slow client's backlog) encoded in one
+                    # piece holds the GIL for >10 ms and makes the live loop late
+                    first = samples_message(ep, items[:STREAM_CHUNK]) if items else None
+                    first_text = json_bytes(first).decode() if first else None
+                if reset:
                     epoch = ep
                     await send({"type": "reset", "epoch": ep})
-                items = [it for it in items if it[0] % decimate == 0]
-                # in chunks: a catch-up (or a slow client's backlog) encoded in one piece
-                # holds the GIL for >10 ms and makes the live loop late
-                for k in range(0, len(items), STREAM_CHUNK):
-                    await send(samples_message(ep, items[k : k + STREAM_CHUNK]))
+                if first_text is not None:
+                    await ws.send_text(first_text)
+                for k in range(STREAM_CHUNK, len(items), STREAM_CHUNK):
                     await asyncio.sleep(0)
+                    await send(samples_message(ep, items[k : k + STREAM_CHUNK]))
                 now = loop.time()
                 period, state_period = stream_periods(ctx.guard_stats.stream_clients)
                 if now - last_state >= state_period:
                     last_state = now
                     session.touch()
-                    st = state_of(ctx, session, ref.role)
+                    with session.gate:
+                        st = state_of(ctx, session, ref.role)
                     await send({"type": "state", **st})
                     if st["config_version"] != config_version:
                         config_version = st["config_version"]

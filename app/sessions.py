@@ -1065,6 +1065,16 @@ class Scheduler:
         #: end of one job, instead of the GIL changing hands every few steps (measured at 40
         #: sessions: 4.5 % of the steps late with the metrics thread free, and without it)
         self.gate = threading.Lock()
+        #: Every session's schedule is on one grid of periods from here, so that one turn
+        #: steps every session due and the thread wakes once a period, not once a session:
+        #: each wake-up waits for the GIL (up to the switch interval, 5 ms, beside a busy
+        #: event loop), and 40 sessions each on a phase of its own made 40 such waits a
+        #: period
+        self._epoch = time.perf_counter()
+
+    def _on_grid(self, now: float) -> float:
+        """The latest tick of the common grid at or before ``now``."""
+        return self._epoch + math.floor((now - self._epoch) / self.period_s) * self.period_s
 
     def add(self, session: Session) -> None:
         with self._lock:
@@ -1124,7 +1134,7 @@ class Scheduler:
         due = []
         for s in realtime:
             if s.resync:
-                s.t0, s.k, s.resync = now, 0, False
+                s.t0, s.k, s.resync = self._on_grid(now), 0, False
             due.append((s.t0 + s.k * T, s))
         due.sort(key=lambda d: d[0])
         next_due = math.inf
@@ -1137,7 +1147,8 @@ class Scheduler:
             if lag > RESYNC_S:
                 s.loop.resyncs += 1
                 self.stats.resyncs += 1
-                s.t0, s.k, lag = start, 0, 0.0
+                s.t0, s.k = self._on_grid(start), 0
+                lag = start - s.t0
             if not s.lock.acquire(blocking=False):
                 # a handler holds this session (a change being applied): the others go on;
                 # this one is stepped at the next turn, late if it must be
