@@ -968,17 +968,30 @@ def report_body(
     return "\n".join(parts) + "\n", "text/csv", name
 
 
+async def worker_call(workers, deadline_s: float, status: int, field: str, what: str, fn, *args):
+    """``fn(*args)`` in a pool of worker processes (:class:`app.workers.Workers`); past its
+    deadline, or its worker gone (out of memory: the next call gets a new one), an
+    :class:`ApiError` of ``status`` naming ``field``, ``what`` saying what could not be done."""
+    try:
+        return await workers.run(deadline_s, fn, *args)
+    except TimeoutError:
+        raise ApiError(status, field, f"{what} within {deadline_s:g} s") from None
+    except MemoryError as exc:
+        raise ApiError(status, field, f"{exc}; try again") from None
+
+
 async def in_worker(ctx, fn, *args):
     """``fn(*args)`` in the server's worker process: reports (a class's zip, made here, held
     the GIL for seconds and resynced every session, measured in the class soak)."""
-    try:
-        return await ctx.report_workers.run(REPORT_DEADLINE_S, fn, *args)
-    except TimeoutError:
-        raise ApiError(
-            503, "report", f"the report could not be made within {REPORT_DEADLINE_S:g} s"
-        ) from None
-    except MemoryError as exc:  # its worker ended (out of memory): the next try gets a new one
-        raise ApiError(503, "report", f"{exc}; try again") from None
+    return await worker_call(
+        ctx.report_workers,
+        REPORT_DEADLINE_S,
+        503,
+        "report",
+        "the report could not be made",
+        fn,
+        *args,
+    )
 
 
 def render_report(

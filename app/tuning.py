@@ -40,7 +40,7 @@ from mpclab.core.errors import ConfigError
 from mpclab.core.simulation import STANDARD_DURATION_S
 from pydantic import BaseModel, ConfigDict, Field
 
-from .api import SessionRef, config_out, core_error, leader_of, session_refs
+from .api import SessionRef, config_out, core_error, leader_of, session_refs, worker_call
 from .errors import ApiError, FieldError
 from .sessions import Session, clean_json
 from .workers import Workers
@@ -266,14 +266,16 @@ class Studies:
 
     async def read(self, fn, *args):
         try:
-            return await self.readers.run(READ_DEADLINE_S, fn, *args)
-        except TimeoutError:
-            raise ApiError(
-                409, "study", f"the study's storage could not be read in {READ_DEADLINE_S:g} s"
-            ) from None
-        except MemoryError as exc:  # its worker ended: the next try gets a new one
-            raise ApiError(409, "study", f"{exc}; try again") from None
-        except ConfigError:
+            return await worker_call(
+                self.readers,
+                READ_DEADLINE_S,
+                409,
+                "study",
+                "the study's storage could not be read",
+                fn,
+                *args,
+            )
+        except (ApiError, ConfigError):
             raise
         except Exception as exc:  # a storage a stopped process left half-written, ...
             log.warning("reading a study failed: %s: %s", type(exc).__name__, exc)

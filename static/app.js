@@ -13,7 +13,7 @@
 import {
   api, CHANNELS, COST_TERMS, CHANNEL_COLORS, JOINT_COLORS, DEG, ctrlColor, ctrlLabel,
   fmt, fmtSig, fmtSci, fmtPct, fmtInput, fmtTicks, pow10, wrapDeg, escapeHtml, isNum,
-  describeField, table3Html, openStream, viserUrl, loadPlotly, fmtDuration,
+  describeField, table3Html, openStream, viserUrl, loadPlotly, fmtDuration, fillRaceLegends,
 } from "./lab.js";
 
 const WINDOW_S = 10; // live plots show the last 10 s of simulated time
@@ -2157,6 +2157,7 @@ function connect() {
 
 // ------------------------------------------------------------------ start
 async function main() {
+  fillRaceLegends();
   buildVectorInputs();
   wireTabs();
   wireControls();

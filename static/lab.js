@@ -192,6 +192,14 @@ function fmtCell(parameter, v) {
   return fmtSig(v, 4);
 }
 
+/** Fill every race legend of the page (``ul.race-legend``, over a 3D view of a race): one
+ * entry per controller, its dot in the controller's colour (the arms' and the plots'). */
+export function fillRaceLegends() {
+  for (const ul of document.querySelectorAll("ul.race-legend")) {
+    ul.innerHTML = CONTROLLERS.map((c) => `<li data-lane="${c}"><span class="dot" style="background:${CTRL_COLORS[c]}"></span>${CTRL_LABELS[c]}</li>`).join("");
+  }
+}
+
 /** Table 3 (rows as the server gives them: {parameter, lmpc, ampc, nmpc, paper_lmpc, ...})
  * as an HTML table: per controller our value, then the paper's beside it. */
 export function table3Html(rows, lanes = CONTROLLERS, opts = {}) {

@@ -3,7 +3,7 @@
  * server has no 3D view); pause, resume or reset every session; every report in one zip.
  * The token comes in the page's address (?token=...) and goes with each request in the
  * X-Teacher-Token header. */
-import { api, fmt, fmtDuration, fmtSig, escapeHtml, ctrlLabel, ctrlColor, viserUrl, DEG, isNum } from "./lab.js";
+import { api, fmt, fmtDuration, fmtSig, escapeHtml, ctrlLabel, ctrlColor, viserUrl, DEG, isNum, fillRaceLegends } from "./lab.js";
 
 const el = (id) => document.getElementById(id);
 const token = new URLSearchParams(location.search).get("token") || "";
@@ -111,6 +111,7 @@ async function all(what, question) {
 }
 
 async function main() {
+  fillRaceLegends();
   el("btn-zip").href = `/api/teacher/reports.zip?token=${encodeURIComponent(token)}`;
   el("btn-pause-all").addEventListener("click", () => all("pause-all"));
   el("btn-resume-all").addEventListener("click", () => all("resume-all"));
