@@ -77,13 +77,13 @@ def measure(
             args = CHROMIUM_ARGS + (["--disable-gpu-compositing"] if software_compositing else [])
             chrome = pw.chromium.launch(executable_path=chromium, args=args)
             width, height = viewport
+            viser_port = None if view else _get(base, "/api/info")["viser_port"]
             for _ in range(browsers):
                 context = chrome.new_context(
                     viewport={"width": width, "height": max(height, 2600) if tall else height}
                 )
-                if not view:  # the page without its 3D view (the Viser port unreachable)
-                    port = _get(base, "/api/info")["viser_port"]
-                    context.route(f"http://127.0.0.1:{port}/**", lambda route: route.abort())
+                if viser_port is not None:  # the page without its 3D view (port unreachable)
+                    context.route(f"http://127.0.0.1:{viser_port}/**", lambda r: r.abort())
                 page = context.new_page()
                 page.goto(base + "/")
                 pages.append(page)

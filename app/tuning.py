@@ -470,7 +470,7 @@ def study_routes(ctx, studies: Studies, resolve) -> APIRouter:
                     except ApiError:
                         if study.view is None:
                             raise  # (else the last view read stands)
-        view = study.view or {"trials": [], "front": [], "picked": None, "importances": {}}
+        view = study.view or NO_STUDY  # (no trial read yet: NO_STUDY's empty lists)
         out.update(
             {
                 "trials": view["trials"],
