@@ -94,11 +94,20 @@ def _env_number(name: str, default: float) -> float:
         return default
 
 
-#: Seats by default: what scripts/capacity.py held on the project's 2-core machine with the
-#: following clients on the same machine (35 AMPC sessions: 0.12-0.72 % late steps, 35
-#: NMPC: 0.43-0.98 %, no resync; 40: 0.06-5 % from run to run, not held every time); raise
-#: it with MPCLAB_MAX_SESSIONS where the browsers run elsewhere.
-DEFAULT_MAX_SESSIONS = 35
+#: Seats at most (MPCLAB_MAX_SESSIONS). How many of them a machine holds in real time is
+#: the loop's budget's to say (LoopBudget): the sessions' measured step costs, not a count.
+DEFAULT_MAX_SESSIONS = 60
+#: The share of each sample period that the seated sessions' steps may take, each counted
+#: at its configuration's step cost measured alone (LoopBudget; MPCLAB_LOOP_BUDGET, a
+#: fraction; 0 for none). In the server a step takes longer than alone (the others' data
+#: out of cache, the event loop's turns on the GIL, the metrics between turns), and the
+#: event loop and the 3D scene need the rest of the core. Measured with scripts/capacity.py
+#: (its clients on the same 2 cores): AMPC held at 30 % reserved (20 sessions, 0.96 % late)
+#: and not at 37 % (25: 2.7 %); NMPC held at 37 % (25: 0.92 %), not at 44 % (5.0 %); races
+#: cost more than their steps (their Table 3 between turns): 5 at 31 %, 1.5 % late.
+LOOP_BUDGET_FRACTION = 0.28
+COST_WARMUP_STEPS = 10  # steps of a probe session before its steps are timed
+COST_STEPS = 40  # steps timed; a configuration's cost is their lower quartile
 
 
 _JSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS
@@ -385,6 +394,8 @@ class Session:
         self._build_robot = Robot(self.model)  # a workspace of its own for prebuilds
         self._build_lock = threading.Lock()
         self.builder = None  # ControllerBuilds of the manager: new compiles in a worker
+        self.budget: LoopBudget | None = None  # the manager's: what the loop can take
+        self.cost_s = 0.0  # its configuration's step cost, reserved in the loop's budget
         self.build_state: dict | None = None  # {status, what, since_s} while one runs
         self.runs: collections.deque = collections.deque(maxlen=RUNS_KEEP)
         self._run_ids = itertools.count(1)
@@ -566,6 +577,7 @@ class Session:
             self.mode_check(config.controller)
         if not prebuilt:
             self.prebuild(config)
+        self._admit(self.mode if self.mode == "race" else config.controller, config)
         with self.lock:
             configs = {
                 name: (config if self.mode != "race" else replace(config, controller=name))
@@ -582,6 +594,22 @@ class Session:
             if self.mode != "race":
                 self.mode = config.controller
             self.config_version += 1
+
+    def _admit(self, mode: str, config: SimulationConfig, field: str | None = None) -> None:
+        """Reserve the loop's time for ``config`` in ``mode`` (LoopBudget.admit), or raise
+        ConfigError naming what changed (controller, horizons, method) when it does not fit."""
+        if self.budget is None:
+            return
+        if field is None:  # the first of what changed, in this order
+            old, new = self.config, config
+            changed = [n for n in ("controller", "plant") if getattr(old, n) != getattr(new, n)]
+            changed += [
+                n
+                for n in ("prediction_horizon", "control_horizon", "nmpc_method", "qp_solver")
+                if getattr(old.mpc, n) != getattr(new.mpc, n)
+            ]
+            field = (changed or ["controller"])[0]
+        self.budget.admit(self, self.budget.cost_of(mode, config), field)
 
     @staticmethod
     def mode_check(name: str) -> None:
@@ -610,6 +638,7 @@ class Session:
             q, target = first.plant.q.copy(), first.target.copy()
         if mode == "race" or mode == "nmpc":
             self.live_check(replace(cfg, controller="nmpc"))
+        self._admit(mode, cfg, field="mode")
         lanes = self._new_lanes(mode, cfg, q, target)  # built unlocked: the loop goes on
         with self.lock:
             self.lanes, self.mode = lanes, mode
@@ -1043,6 +1072,94 @@ def run_samples(run: dict) -> int:
     return int(sum(len(lane["t"]) for lane in run["lanes"].values()))
 
 
+def cost_key(mode: str, config: SimulationConfig) -> tuple:
+    """What a session's step cost depends on (weights and bounds change it little)."""
+    m = config.mpc
+    return (
+        mode,
+        config.controller if mode != "race" else "race",
+        config.plant,
+        m.prediction_horizon,
+        m.control_horizon,
+        m.nmpc_method,
+        m.qp_solver,
+        m.nmpc_max_iterations,
+        m.orientation_error,
+    )
+
+
+def measure_step_cost(model, mode: str, config: SimulationConfig) -> tuple[float, bool]:
+    """(s, exact): one session step of ``config`` in ``mode`` (every lane, the stream's
+    row), timed alone on a probe session running the standard move: the lower quartile of
+    COST_STEPS steps, so that a turn of the GIL to another thread in a few of them does
+    not count. ``exact`` is False while a compiled function is still missing (the virtual
+    machine's then stand in, many times slower)."""
+    names = CONTROLLER_NAMES if mode == "race" else (config.controller,)
+    exact = all(functions_ready(model, n, config.mpc) for n in names)
+    probe = Session("cost", "cost", mode=mode, config=config, model=model)
+    for _ in range(COST_WARMUP_STEPS):
+        probe.step()
+    times = np.empty(COST_STEPS)
+    for i in range(COST_STEPS):
+        t0 = time.perf_counter()
+        probe.step()
+        times[i] = time.perf_counter() - t0
+    return float(np.percentile(times, 25)), exact
+
+
+class LoopBudget:
+    """What the loop can take: every seated session reserves its configuration's step cost
+    (measured alone, :func:`measure_step_cost`, cached per :func:`cost_key`), paused or
+    not, since it may resume at any time. A new session, or a change that costs more, is
+    refused when the sum would pass ``budget_s`` a period: the students already seated
+    keep real time, and the one refused is told why. ``budget_s`` None: no limit."""
+
+    def __init__(self, model, sessions, budget_s: float | None):
+        self.model = model
+        self._sessions = sessions  # callable: the seated sessions
+        self.budget_s = budget_s
+        self._costs: dict[tuple, float] = {}
+        self._lock = threading.Lock()
+
+    def cost_of(self, mode: str, config: SimulationConfig) -> float:
+        key = cost_key(mode, config)
+        cost = self._costs.get(key)
+        if cost is None:
+            cost, exact = measure_step_cost(self.model, mode, config)
+            if exact:
+                self._costs[key] = cost
+        return cost
+
+    def reserved_s(self, but=None) -> float:
+        return float(sum(s.cost_s for s in self._sessions() if s is not but))
+
+    def free_s(self) -> float:
+        return math.inf if self.budget_s is None else self.budget_s - self.reserved_s()
+
+    def message(self, cost_s: float, others_s: float) -> str:
+        assert self.budget_s is not None
+        free = max(self.budget_s - others_s, 0.0)
+        return (
+            f"the server's loop is full: this takes about {cost_s * 1e6:.0f} us a step and "
+            f"{free * 1e6:.0f} of its {self.budget_s * 1e6:.0f} us a period are free (the "
+            f"other sessions hold the rest). Shorter horizons or a cheaper controller fit; "
+            "larger ones run offline: Compare, `mpclab run`, `mpclab tune`"
+        )
+
+    def admit(self, session, cost_s: float, field: str) -> None:
+        """Reserve ``cost_s`` for ``session`` (seated or about to be), or raise ConfigError
+        on ``field``. A change that costs no more than what the session holds passes."""
+        with self._lock:
+            others = self.reserved_s(but=session)
+            if (
+                self.budget_s is not None
+                and cost_s > session.cost_s
+                and others + cost_s > self.budget_s
+            ):
+                raise ConfigError(field, self.message(cost_s, others))
+            session.cost_s = cost_s
+
+
 class Scheduler:
     """One thread that steps every live session on its own 100 Hz schedule.
 
@@ -1205,6 +1322,7 @@ class SessionManager:
         idle_reap_s: float | None = None,
         left_reap_s: float | None = None,
         model=None,
+        loop_budget: float | None = None,
     ):
         self.max_sessions = int(
             max_sessions
@@ -1227,6 +1345,16 @@ class SessionManager:
         )
         self.model = model if model is not None else default_model()
         self.scheduler = Scheduler()
+        fraction = (
+            loop_budget
+            if loop_budget is not None
+            else _env_number("MPCLAB_LOOP_BUDGET", LOOP_BUDGET_FRACTION)
+        )
+        self.budget = LoopBudget(
+            self.model,
+            self.sessions,
+            fraction * self.scheduler.period_s if fraction > 0 else None,
+        )
         self.builder = ControllerBuilds()
         self._sessions: dict[str, Session] = {}
         self._followers: dict[str, str] = {}
@@ -1276,13 +1404,17 @@ class SessionManager:
                 self._followers[self.default.follow_token] = self.default.id
                 self._sessions[self.default.id] = self.default
                 self.scheduler.add(self.default)
-            return self.default
+            default = self.default
+        if not default.cost_s:  # it has no seat but steps like one: it holds its cost
+            default.cost_s = self.budget.cost_of(default.mode, default.config)
+        return default
 
     def _new(self, **kwargs) -> Session:
         session = Session(
             secrets.token_urlsafe(12), secrets.token_urlsafe(12), model=self.model, **kwargs
         )
         session.builder = self.builder
+        session.budget = self.budget
         session.gate = self.scheduler.gate
         return session
 
@@ -1294,13 +1426,25 @@ class SessionManager:
         """A new session with a seat of its own. Raises SeatsFull past the server's cap or
         the owner's (``exempt``: the teacher's requests, which have no per-client cap)."""
         session = self._new(owner=owner, **kwargs)  # built outside the lock (~ms)
+        cost = self.budget.cost_of(session.mode, session.config)  # ~ms, cached
+        later = (
+            f"Try again when a session ends (idle ones are closed after {self.idle_reap_s:g} "
+            "s), or follow a share link."
+        )
         with self._lock:
             seats = [s for s in self._sessions.values() if not s.shared]
             if len(seats) >= self.max_sessions:
                 raise SeatsFull(
                     f"The classroom is full: {len(seats)} of {self.max_sessions} seats are in "
-                    f"use. Try again when a session ends (idle ones are closed after "
-                    f"{self.idle_reap_s:g} s), or follow a share link."
+                    f"use. {later}"
+                )
+            budget = self.budget.budget_s
+            reserved = sum(s.cost_s for s in self._sessions.values())
+            if budget is not None and reserved + cost > budget:
+                raise SeatsFull(
+                    f"The classroom is full: {len(seats)} sessions take the loop's time on this "
+                    f"machine ({reserved * 1e6:.0f} of {budget * 1e6:.0f} us a period; a new "
+                    f"{session.mode.upper()} session needs {cost * 1e6:.0f}). {later}"
                 )
             mine = sum(1 for s in seats if s.owner == owner)
             if not exempt and owner and mine >= self.max_per_client:
@@ -1309,6 +1453,7 @@ class SessionManager:
                     "open: close a tab, or follow a share link.",
                     per_client=True,
                 )
+            session.cost_s = cost
             self._sessions[session.id] = session
             self._followers[session.follow_token] = session.id
         self.scheduler.add(session)
@@ -1379,9 +1524,13 @@ class SessionManager:
     def server_state(self) -> dict:
         """Seats used and allowed, and the scheduler's counters."""
         stats = self.scheduler.stats.to_dict()
+        budget = self.budget.budget_s
         return {
             "seats_used": self.seats_used(),
             "seats_allowed": self.max_sessions,
+            # the loop's budget a period and what the seated sessions reserve of it [s]
+            "loop_budget_s": budget,
+            "loop_reserved_s": self.budget.reserved_s(),
             "seats_per_client": self.max_per_client,
             "sessions_live": sum(1 for s in self.sessions() if s.live),
             "reaped": self.reaped,

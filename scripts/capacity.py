@@ -12,7 +12,11 @@ at 20 Hz, the state at 4 Hz, a race's Table 3 at 1 Hz), gives each a new target 
 ``--move-every`` s (the standard target and a second pose, alternating, so the controllers
 work rather than idle at rest), and after ``--warmup`` s counts over ``--window`` s the
 scheduler's steps, late steps (a step whose start slipped by more than one 10 ms period)
-and resyncs (``GET /api/server``), and the server's RSS (``GET /api/health``). A count is
+and resyncs (``GET /api/server``), the server's RSS (``GET /api/health``), and the loop
+time the sessions reserve (``loop_reserved_s``: each session's step cost measured alone,
+summed; what the loop's budget, ``MPCLAB_LOOP_BUDGET``, is set from). The server runs
+without that budget unless ``--loop-budget`` gives one, so that a count past it is
+measured rather than refused. A count is
 held in real time when the late steps stay under ``--max-late-fraction`` of the steps and
 nothing resynced. The sessions are closed before the next count. Prints a table, or JSON
 with ``--json``; exit status 0.
@@ -42,13 +46,16 @@ TEACHER_TOKEN = secrets.token_urlsafe(16)
 PERIOD_S = 0.01
 
 
-async def _session(client: httpx.AsyncClient, mode: str) -> str:
+async def _session(client: httpx.AsyncClient, mode: str) -> str | None:
+    """A new session's id, or None when the loop's budget refuses it (503)."""
     # as the teacher (exempt from the per-client rate and seat caps): one client opens all
     r = await client.post(
         "/api/sessions",
         json={"mode": mode, "label": "capacity"},
         headers={"X-Teacher-Token": TEACHER_TOKEN},
     )
+    if r.status_code == 503 and "loop" in r.text:
+        return None
     r.raise_for_status()
     return r.json()["id"]
 
@@ -91,7 +98,13 @@ async def measure(
     async with httpx.AsyncClient(
         base_url=base, timeout=30.0, limits=limits, trust_env=False
     ) as client:
-        sids = [await _session(client, mode) for _ in range(n)]
+        sids = []
+        for _ in range(n):
+            sid = await _session(client, mode)
+            if sid is None:  # the loop's budget is full: measure the seats it gave
+                break
+            sids.append(sid)
+        n = len(sids)
         stop = asyncio.Event()
         counts: dict = {}
         tasks = [asyncio.create_task(_follow(ws_base, sid, stop, counts)) for sid in sids]
@@ -118,7 +131,7 @@ async def measure(
     late = b["late_steps"] - a["late_steps"]
     return {
         "mode": mode,
-        "sessions": n,
+        "sessions": n,  # seated (fewer than asked when the loop's budget refused the rest)
         "window_s": wall,
         "steps": steps,
         "steps_expected": round((n + 1) * wall / PERIOD_S),  # + the shared arm, if live
@@ -127,6 +140,7 @@ async def measure(
         "resyncs": b["resyncs"] - a["resyncs"],
         "max_lag_s": b["max_lag_s"],
         "rss_mb": health.get("rss_kb", 0) / 1024,
+        "reserved_s": b.get("loop_reserved_s"),
         "stream_messages_per_s": (m1 - m0) / wall,
     }
 
@@ -140,6 +154,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--move-every", type=float, default=5.0, help="s between target changes")
     p.add_argument("--max-late-fraction", type=float, default=0.01)
     p.add_argument("--switch-interval", help="the server's GIL switch interval [s] (a trial)")
+    p.add_argument(
+        "--loop-budget",
+        default="0",
+        help="the server's MPCLAB_LOOP_BUDGET (a fraction of the period; 0, the default: none)",
+    )
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     if not all(1 <= n <= MAX_SESSIONS for n in a.sessions):
@@ -150,23 +169,27 @@ def main(argv: list[str] | None = None) -> int:
     env = {
         "MPCLAB_MAX_SESSIONS": str(max(a.sessions)),
         "MPCLAB_TEACHER_TOKEN": TEACHER_TOKEN,
+        "MPCLAB_LOOP_BUDGET": a.loop_budget,
         **({"MPCLAB_SWITCH_INTERVAL_S": a.switch_interval} if a.switch_interval else {}),
     }
     with ServerProcess(env=env) as server:
         for n in a.sessions:
             r = asyncio.run(measure(server.base, a.mode, n, a.warmup, a.window, a.move_every))
             r["real_time"] = bool(
-                r["resyncs"] == 0
+                r["sessions"] > 0
+                and r["resyncs"] == 0
                 and r["late_fraction"] is not None
                 and r["late_fraction"] <= a.max_late_fraction
             )
             results.append(r)
             if not a.json:
+                seated = "" if r["sessions"] == n else f" (of {n} asked: the loop's budget)"
                 print(
-                    f"{a.mode:5s} {n:3d} sessions: {r['steps']:7d} steps "
+                    f"{a.mode:5s} {r['sessions']:3d} sessions{seated}: {r['steps']:7d} steps "
                     f"({r['steps_expected']} expected), late {r['late_steps']:6d} "
                     f"({100 * (r['late_fraction'] or 0):5.2f} %), resyncs {r['resyncs']}, "
                     f"max lag {1000 * r['max_lag_s']:.0f} ms, RSS {r['rss_mb']:.0f} MB, "
+                    f"reserved {100 * (r['reserved_s'] or 0) / PERIOD_S:.0f} % of the period, "
                     f"{r['stream_messages_per_s']:.0f} stream messages/s: "
                     f"{'real time' if r['real_time'] else 'NOT real time'}",
                     flush=True,

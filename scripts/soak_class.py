@@ -121,6 +121,9 @@ class Counts:
     upload_s: list = field(default_factory=list)
     replays: int = 0
     config_changes: Counter = field(default_factory=Counter)
+    #: changes the server refused because the loop's budget was full (422 "loop is full"):
+    #: the server doing its job, not an error
+    budget_refusals: Counter = field(default_factory=Counter)
     zips: int = 0
     teacher_polls: int = 0
 
@@ -141,6 +144,7 @@ class Counts:
             "uploads": self.uploads,
             "replays": self.replays,
             "config_changes": dict(self.config_changes),
+            "budget_refusals": dict(self.budget_refusals),
             "zips": self.zips,
             "teacher_polls": self.teacher_polls,
         }
@@ -193,6 +197,7 @@ class ClassSoak:
         self.t0 = self.loop.time()
         self.end = self.t0 + args.minutes * 60.0
         self.samples: list[dict] = []
+        self.seated_by_budget: int | None = None  # students seated when the budget was full
 
     # ------------------------------------------------------------------ requests
     async def request(self, client: httpx.AsyncClient, route: str, method: str, url: str, **kw):
@@ -203,7 +208,9 @@ class ClassSoak:
             self.counts.error(f"{route} {type(exc).__name__}", str(exc))
             return None
         self.counts.requests[route] += 1
-        if r.status_code >= 400:
+        if r.status_code == 422 and "loop is full" in r.text:
+            self.counts.budget_refusals[route] += 1
+        elif r.status_code >= 400:
             self.counts.error(f"{route} {r.status_code}", r.text)
         return r
 
@@ -233,6 +240,16 @@ class ClassSoak:
             r = await self.request(
                 client, "new session", "POST", "/api/sessions", json={"label": f"student {i + 1}"}
             )
+            if r is not None and r.status_code == 503 and "loop" in r.text and self.students:
+                # the loop's budget is full: the class is as large as this machine holds
+                await client.aclose()
+                self.seated_by_budget = len(self.students)
+                print(
+                    f"the loop's budget seated {len(self.students)} of {self.a.sessions} "
+                    f"students: {r.json().get('detail', r.text)}",
+                    flush=True,
+                )
+                return
             if r is None or r.status_code != 201:
                 raise RuntimeError(f"session {i + 1} refused: {r.text if r else 'no answer'}")
             s.sid = r.json()["id"]
@@ -469,7 +486,9 @@ class ClassSoak:
                 with contextlib.suppress(httpx.HTTPError):
                     await s.client.delete(f"/api/sessions/{s.sid}")
                 await s.client.aclose()
-        return summarise(self.samples, self.a, self.counts)
+        summary = summarise(self.samples, self.a, self.counts)
+        summary["sessions_seated"] = len(self.students)
+        return summary
 
 
 # --------------------------------------------------------------------------- summary
@@ -498,7 +517,7 @@ def summarise(samples: list[dict], a, counts: Counts) -> dict:
     return {
         "type": "summary",
         "verdict": "PASS" if ok else "FAIL",
-        "sessions": a.sessions,
+        "sessions": a.sessions,  # asked for; sessions_seated: what the loop's budget took
         "minutes": a.minutes,
         "samples": len(rows),
         "rss_mb_start": first.get("rss_mb"),
@@ -530,7 +549,11 @@ def print_summary(s: dict) -> None:
     def mb(v):
         return "?" if v is None else f"{v:.0f} MB"
 
-    print(f"class soak: {s['sessions']} sessions for {s['minutes']:g} min, {s['samples']} samples")
+    seated = s.get("sessions_seated", s["sessions"])
+    print(
+        f"class soak: {seated} sessions ({s['sessions']} asked; the loop's budget seats what "
+        f"it holds) for {s['minutes']:g} min, {s['samples']} samples"
+    )
     print(
         f"  RSS {mb(s['rss_mb_start'])} at start, {mb(s['rss_mb_at_2min'])} at "
         f"{s['rss_mb_at_2min_t_s']} s, {mb(s['rss_mb_end'])} at the end "
@@ -556,7 +579,8 @@ def print_summary(s: dict) -> None:
         f"  clients: {c['requests']} requests, {c['errors']} errors {c['errors_by_kind']}, "
         f"{c['stream_messages']} stream messages, {c['stream_reconnects']} reconnects, "
         f"{c['uploads']} uploads (s: {s['upload_s']}), {c['replays']} replays, changes "
-        f"{c['config_changes']}, {c['zips']} zips, {c['teacher_polls']} teacher polls"
+        f"{c['config_changes']} ({c['budget_refusals']} refused: the loop's budget full), "
+        f"{c['zips']} zips, {c['teacher_polls']} teacher polls"
     )
     for example in s["error_examples"][:5]:
         print(f"    {example}")

@@ -81,6 +81,11 @@ async function refresh() {
     const data = await api("GET", "/api/sessions", undefined, { headers });
     const srv = data.server;
     el("t-seats").textContent = `seats ${srv.seats_used} of ${srv.seats_allowed}`;
+    if (srv.loop_budget_s) {
+      const pct = (100 * srv.loop_reserved_s) / srv.loop_budget_s;
+      el("t-seats").textContent += `, loop ${fmt(pct, 0)} % taken`;
+      el("t-seats").title = `the seated sessions' steps take ${fmt(srv.loop_reserved_s * 1e6, 0)} of the ${fmt(srv.loop_budget_s * 1e6, 0)} us a period the loop has for them: a new session or a costlier setting is refused past it`;
+    }
     el("t-loop").textContent = `loop: ${srv.late_steps} late of ${srv.steps}${srv.resyncs ? `, ${srv.resyncs} resyncs` : ""}`;
     el("t-loop").className = `chip num ${srv.late_fraction > 0.01 || srv.resyncs ? "bad" : ""}`;
     el("t-loop").title = `the scheduler since the server started: ${fmt(srv.late_fraction * 100, 2)} % late steps, max lag ${fmt(srv.max_lag_s * 1e3, 1)} ms; ${srv.sessions_live} sessions running; ${srv.reaped} closed for being idle`;

@@ -250,8 +250,11 @@ def running_server(
     sets it), stopped on exit. ``viser=False``: without the 3D view."""
     env = dict(env or {})
     env.setdefault("MPCLAB_TEACHER_TOKEN", secrets.token_urlsafe(16))
-    # a whole test run shares these servers: more seats than the machine's class default
+    # a whole test run shares these servers: more seats than the machine's class default,
+    # and no loop budget (a busy test machine measures every step cost high); the budget's
+    # own tests set MPCLAB_LOOP_BUDGET
     env.setdefault("MPCLAB_MAX_SESSIONS", "40")
+    env.setdefault("MPCLAB_LOOP_BUDGET", "0")
     kind = ServerProcess if viser else ApiServerProcess
     process = kind(env=env, log_path=tmp_dir / "server.log", cwd=ROOT).start()
     server = LiveServer(process, env["MPCLAB_TEACHER_TOKEN"])

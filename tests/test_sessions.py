@@ -352,6 +352,74 @@ def test_seats_capped_per_server_and_per_client_the_teacher_exempt(model):
     assert teacher.owner == "10.0.0.1"
 
 
+def test_the_loop_budget_seats_what_it_holds_and_refuses_the_next_in_words(model):
+    """Budget = 2.5 AMPC sessions' measured cost (cached per configuration: the arithmetic
+    is exact): two AMPC seats fit, the third is refused with the figures, and nothing of it
+    is left; a session that goes frees its share."""
+    mgr = SessionManager(max_sessions=10, max_per_client=10, model=model)
+    cost = mgr.budget.cost_of("ampc", SimulationConfig())
+    assert 1e-6 < cost < 5e-3  # a step of one AMPC session, alone [s]
+    assert mgr.budget.cost_of("ampc", SimulationConfig()) == cost  # measured once
+    mgr.budget.budget_s = 2.5 * cost
+    a, b = mgr.create(), mgr.create()
+    assert a.cost_s == b.cost_s == cost
+    assert mgr.server_state()["loop_reserved_s"] == pytest.approx(2 * cost)
+    with pytest.raises(SeatsFull) as err:
+        mgr.create()
+    text = str(err.value)
+    assert "loop" in text and f"{2 * cost * 1e6:.0f} of {2.5 * cost * 1e6:.0f} us" in text, text
+    assert not err.value.per_client
+    assert len(mgr.sessions()) == 2 and len(mgr.scheduler.sessions()) == 2
+    mgr.remove(a.id)
+    assert mgr.create().cost_s == cost  # its share came back
+
+
+def test_a_costlier_change_past_the_loop_budget_is_refused_naming_the_field_and_changes_nothing(
+    model,
+):
+    """NMPC at p = 10 costs a few AMPC steps (measured here: 3x); with the budget one AMPC
+    session short of that, the change is refused on the horizon and on the race, the session
+    as it was; a change that costs no more (a weight) still passes when the loop is full."""
+    mgr = SessionManager(max_sessions=10, max_per_client=10, model=model)
+    base = SimulationConfig()
+    cost = mgr.budget.cost_of("ampc", base)
+    long = replace(base, controller="nmpc", mpc=base.mpc.replace(prediction_horizon=10))
+    costly = mgr.budget.cost_of("nmpc", long)
+    race = mgr.budget.cost_of("race", base)
+    assert costly > 1.5 * cost and race > 1.5 * cost, (costly, race, cost)
+    mgr.budget.budget_s = 2.5 * cost
+    s, _ = mgr.create(), mgr.create()
+    s.set_target(MOVE)
+    s.step_now(3)
+    before = fingerprint(s)
+    with pytest.raises(ConfigError) as err:
+        s.configure(long)
+    assert err.value.field == "controller" and "loop is full" in str(err.value)
+    with pytest.raises(ConfigError) as err:
+        s.set_mode("race")
+    assert err.value.field == "mode"
+    assert fingerprint(s) == before and s.cost_s == cost
+    nmpc = replace(base, controller="nmpc")
+    if mgr.budget.cost_of("nmpc", nmpc) <= 1.5 * cost:  # NMPC at p = 5 fits the room left
+        s.configure(nmpc)
+        before = fingerprint(s)
+        with pytest.raises(ConfigError) as err:
+            s.configure(long)  # only the horizon changes now
+        assert err.value.field == "prediction_horizon", str(err.value)
+        assert fingerprint(s) == before
+    s.configure(replace(s.config, mpc=s.config.mpc.replace(ecr=42.0)))  # no costlier: passes
+    assert s.config.mpc.ecr == 42.0
+    mgr.budget.budget_s = None  # no budget: everything fits, and is reserved
+    s.configure(long)
+    assert s.cost_s == costly
+    assert mgr.server_state()["loop_reserved_s"] == pytest.approx(costly + cost)
+    mgr.budget.budget_s = 2.5 * cost  # over budget now: no change may add to it ...
+    with pytest.raises(ConfigError):
+        mgr.sessions()[1].set_mode("race")
+    s.configure(replace(long, mpc=long.mpc.replace(prediction_horizon=5)))  # ... one may shed
+    assert s.cost_s < costly
+
+
 def test_lookup_by_id_leads_and_by_follow_token_follows(model):
     mgr = SessionManager(max_sessions=2, model=model)
     s = mgr.create(owner="a")

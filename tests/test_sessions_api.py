@@ -249,6 +249,26 @@ def test_get_server_reports_seats_and_the_schedulers_counters(srv, sessions):
     envelope(a.get("/state"), 404)  # closed
 
 
+def test_a_full_loop_refuses_a_new_seat_and_a_costlier_change_in_words(tmp_path):
+    """A loop budget of 10 ns a period holds nothing but the shared arm: a new session gets
+    503 saying the loop is full, a change to NMPC at p = 10 gets 422 on its field and leaves
+    the configuration as it was, a change that costs no more (a weight) is applied."""
+    with running_server(tmp_path, {"MPCLAB_LOOP_BUDGET": "1e-6"}, viser=False) as server:
+        before = server.get("/api/config").json()
+        (refused,) = envelope(server.post("/api/sessions", json={"label": "late"}), 503)
+        assert "loop" in refused["msg"] and "us a period" in refused["msg"], refused
+        change = {"controller": "nmpc", "mpc": {"prediction_horizon": 10}}
+        (err,) = envelope(server.client.put("/api/config", json=change), 422)
+        assert err["field"] == "controller" and "loop is full" in err["msg"], err
+        assert server.get("/api/config").json() == before
+        r = server.client.put("/api/config", json={"mpc": {"ecr": 1234.0}})
+        assert r.status_code == 200 and r.json()["mpc"]["ecr"] == 1234.0, r.text
+        info = server.get("/api/server").json()
+        assert info["loop_budget_s"] == pytest.approx(1e-8)
+        assert info["loop_reserved_s"] > 0  # the shared arm's step, measured
+        assert info["seats_used"] == 0
+
+
 def test_an_unknown_session_is_404_in_the_envelope(srv):
     for method, path in (
         ("GET", "/api/sessions/nope"),
