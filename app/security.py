@@ -32,11 +32,13 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import ctypes
 import ipaddress
 import json
 import math
 import os
 import re
+import sys
 import threading
 import time
 from dataclasses import asdict, dataclass, field
@@ -486,6 +488,33 @@ def process_status(pid: int | str = "self") -> dict:
     return out
 
 
+class _MallInfo2(ctypes.Structure):
+    _fields_ = [
+        (name, ctypes.c_size_t)
+        for name in (
+            "arena", "ordblks", "smblks", "hblks", "hblkhd",
+            "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost",
+        )
+    ]  # fmt: skip
+
+
+def heap_status() -> dict:
+    """Where the process's memory is, to tell a leak from memory the allocator keeps:
+    Python's allocated blocks (objects that live), and glibc's heap (``mallinfo2``: in use,
+    mapped for large blocks, and free but kept in its arenas); {} where not glibc."""
+    out: dict[str, int] = {"python_blocks": sys.getallocatedblocks()}
+    try:
+        fn = ctypes.CDLL(None).mallinfo2
+    except (OSError, AttributeError):
+        return out
+    fn.restype = _MallInfo2
+    m = fn()
+    out["malloc_in_use_kb"] = (m.uordblks + m.hblkhd) // 1024
+    out["malloc_mapped_kb"] = m.hblkhd // 1024
+    out["malloc_free_kb"] = m.fordblks // 1024  # freed, kept by the arenas (fragments)
+    return out
+
+
 def health_router(ctx, guard_stats: GuardStats, settings: Settings) -> APIRouter:
     router = APIRouter(prefix="/api")
 
@@ -494,6 +523,7 @@ def health_router(ctx, guard_stats: GuardStats, settings: Settings) -> APIRouter
         return {
             "pid": os.getpid(),
             **process_status(),
+            "heap": heap_status(),
             "python_threads": threading.active_count(),
             "asyncio_tasks": len(asyncio.all_tasks()),
             "viewers": ctx.viewers(),

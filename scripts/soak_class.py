@@ -417,6 +417,13 @@ class ClassSoak:
             "wall": time.strftime("%Y-%m-%dT%H:%M:%S"),
             "rss_mb": round(h["rss_kb"] / 1024, 1) if "rss_kb" in h else None,
             "stored_runs_mb": round(self.stored.mb(), 1),
+            # a leak or the allocator's keeping: Python's live blocks, glibc's heap [MB]
+            "python_blocks": h.get("heap", {}).get("python_blocks"),
+            **{
+                f"{k[:-3]}_mb": round(v / 1024, 1)
+                for k, v in h.get("heap", {}).items()
+                if k.endswith("_kb")
+            },
             "threads": h.get("threads"),
             "python_threads": h.get("python_threads"),
             "open_fds": h.get("open_fds"),
@@ -537,6 +544,11 @@ def summarise(samples: list[dict], a, counts: Counts) -> dict:
         "late_fraction_window_max": max(windows) if windows else None,
         "resyncs": resyncs,
         "threads": [first.get("threads"), last.get("threads")],
+        # after the settling minutes and at the end: what the RSS is made of
+        **{
+            key: [late[0].get(key) if late else None, last.get(key)]
+            for key in ("python_blocks", "malloc_in_use_mb", "malloc_free_mb", "malloc_mapped_mb")
+        },
         "open_fds": [first.get("open_fds"), last.get("open_fds")],
         "asyncio_tasks": [first.get("asyncio_tasks"), last.get("asyncio_tasks")],
         "upload_s": counts.upload_s,
@@ -571,6 +583,10 @@ def print_summary(s: dict) -> None:
         f"({'?' if lf is None else f'{100 * lf:.2f}'} %), per window [%]: {windows}"
     )
     c = s["clients"]
+    print(
+        f"  heap after settling -> at the end: Python blocks {s['python_blocks']}, malloc in use "
+        f"{s['malloc_in_use_mb']} MB, free in its arenas {s['malloc_free_mb']} MB"
+    )
     print(
         f"  resyncs {s['resyncs']}; threads {s['threads']}, open fds {s['open_fds']}, "
         f"asyncio tasks {s['asyncio_tasks']}"

@@ -40,6 +40,7 @@ from mpclab.app.security import (
     GuardStats,
     RateLimits,
     Settings,
+    heap_status,
     same_origin,
 )
 from mpclab.core.report import make_run_record, to_json
@@ -1210,3 +1211,17 @@ def test_a_departed_client_ends_its_route_at_once_in_process():
     assert took < security.DISCONNECT_GRACE_S + 0.5
     assert ended == {"cancelled": True} and stats.stream_clients == 0
     assert math.isfinite(took)
+
+
+def test_the_heap_status_sees_python_objects_come_and_go():
+    """/api/health's heap: Python's live blocks rise by the objects made and fall when they
+    go (what tells a leak from memory the allocator keeps); glibc's figures are there."""
+    before = heap_status()
+    junk = [object() for _ in range(100_000)]
+    during = heap_status()
+    assert during["python_blocks"] - before["python_blocks"] >= 100_000
+    del junk
+    after = heap_status()
+    assert after["python_blocks"] <= during["python_blocks"] - 99_000  # a few made since
+    for key in ("malloc_in_use_kb", "malloc_mapped_kb", "malloc_free_kb"):
+        assert isinstance(after.get(key), int) and after[key] >= 0, (key, after)
