@@ -581,7 +581,7 @@ def cmd_tune(args) -> int:
     import json
 
     command = "mpclab " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    preset = tune.trial_preset(picked, spec, command=command)
+    preset = tune.trial_preset(picked, spec, command=command, pick=args.pick)
     _write(out, json.dumps(preset, indent=1) + "\n")
     obj = preset["provenance"]["objectives"]
     print(

@@ -1023,8 +1023,18 @@ def importances(study: Any) -> dict[str, dict[str, float]]:
 
 
 # ----------------------------------------------------------------------------- outputs
-def trial_preset(trial: Any, spec: TuneSpec, command: str = "") -> dict[str, Any]:
-    """A preset file's object from a trial (its MPCConfig fields and provenance)."""
+def pick_description(rule: str = "knee") -> str:
+    """How :func:`pick_trial` chose, in words (a preset's provenance)."""
+    if rule == "knee":
+        return "knee: the feasible front's point nearest the ideal, objectives scaled to [0, 1]"
+    return f"{rule}: the feasible front's point lowest in {rule} (ties: the knee)"
+
+
+def trial_preset(
+    trial: Any, spec: TuneSpec, command: str = "", pick: str = "knee"
+) -> dict[str, Any]:
+    """A preset file's object from a trial (its MPCConfig fields and provenance; ``pick``:
+    the rule that chose it, :func:`pick_trial`'s)."""
     import optuna
     from mpclab.core.presets import mpc_from_dict, preset_dict
 
@@ -1040,7 +1050,7 @@ def trial_preset(trial: Any, spec: TuneSpec, command: str = "") -> dict[str, Any
         "seed": spec.seed,
         "duration_s": spec.duration_s,
         "plant": spec.plant,
-        "pick": "knee: the feasible front's point nearest the ideal, objectives scaled to [0, 1]",
+        "pick": pick_description(pick),
         "command": command,
         "optuna": optuna.__version__,
     }

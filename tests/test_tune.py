@@ -188,6 +188,17 @@ def test_a_small_study_finishes_resumes_and_writes_a_preset_a_run_reproduces(tmp
     assert figs["overshoot_pct"] == pytest.approx(picked.values[0], rel=1e-6, abs=1e-9)
     assert figs["rise_time_s"] == pytest.approx(picked.values[1], rel=1e-6, abs=1e-9)
     assert figs["rmse_rel"] == pytest.approx(picked.values[2], rel=1e-6, abs=1e-12)
+    assert prov["pick"].startswith("knee:")
+
+    # another rule on the same study: no new trial, the front's fastest rise, said so
+    out = _tune(tmp_path, "--pick", "rise_time_s", trials=30, workers=2)
+    assert out.returncode == 0 and "(0 run now" in out.stdout, out.stdout + out.stderr
+    prov = json.loads((tmp_path / "preset.json").read_text())["provenance"]
+    fastest = min(front, key=lambda t: t.values[1])
+    assert prov["trial"] == fastest.number or study.trials[prov["trial"]].values[1] == (
+        fastest.values[1]
+    )
+    assert prov["pick"].startswith("rise_time_s: ") and "--pick rise_time_s" in prov["command"]
 
 
 def test_a_resume_with_other_settings_is_refused(tmp_path):
@@ -346,10 +357,7 @@ def test_tuned_presets_beat_the_papers_table3_on_the_standard_scenario(controlle
     assert result.table3["z"]["overshoot_pct"] < paper["z"]["overshoot_pct"]
 
 
-_OVERFIT = (
-    "the shipped preset was tuned on the standard move alone and does not carry over: on "
-    "these 20 moves (seed 2024) {} (measured)"
-)
+_NOT_YET = "on these 20 moves (seed 2024) {} (measured)"
 
 
 @pytest.mark.parametrize(
@@ -359,10 +367,11 @@ _OVERFIT = (
             "lmpc",
             marks=pytest.mark.xfail(
                 strict=True,
-                reason=_OVERFIT.format(
-                    "mean overshoot 15.3 % against the paper's 7.7 %; a study over "
-                    "standard,random:8 (300 trials, seed 1) found none better: its knee 12.0 %, "
-                    "and 6 of 9 Table 3 figures on the standard move"
+                reason=_NOT_YET.format(
+                    "mean overshoot 7.85 % against the paper's 7.68 %, one move (random-2024-14) "
+                    "at 89 % against 37 %; final errors and bounds held. On 40 other held-out "
+                    "moves (seeds 99 and 8) 5.84 % against 11.27 %. Tuned on standard,random:12 "
+                    "(seed 1, 300 trials in the space of core/tuned_presets/space-lmpc.json)"
                 ),
             ),
         ),
