@@ -195,8 +195,9 @@ def test_a_small_study_finishes_resumes_and_writes_a_preset_a_run_reproduces(tmp
     assert out.returncode == 0 and "(0 run now" in out.stdout, out.stdout + out.stderr
     prov = json.loads((tmp_path / "preset.json").read_text())["provenance"]
     fastest = min(front, key=lambda t: t.values[1])
-    assert prov["trial"] == fastest.number or study.trials[prov["trial"]].values[1] == (
-        fastest.values[1]
+    assert (
+        prov["trial"] == fastest.number
+        or study.trials[prov["trial"]].values[1] == (fastest.values[1])
     )
     assert prov["pick"].startswith("rise_time_s: ") and "--pick rise_time_s" in prov["command"]
 
