@@ -343,7 +343,8 @@ def test_sigterm_with_twenty_sessions_live_and_their_streams_open(tmp_path):
     """20 sessions live, each moving to a target and followed by its stream, then SIGTERM."""
     from websockets.asyncio.client import connect
 
-    env = {"MPCLAB_MAX_SESSIONS": str(LIVE_SESSIONS + 4)}
+    # 20 seats whatever the loop's budget makes of this machine: the test is the shutdown
+    env = {"MPCLAB_MAX_SESSIONS": str(LIVE_SESSIONS + 4), "MPCLAB_LOOP_BUDGET": "0"}
     with SigtermCase(tmp_path, env) as case:
         sids = [case.new_session() for _ in range(LIVE_SESSIONS)]
         for sid in sids:

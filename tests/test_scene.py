@@ -136,7 +136,7 @@ class FakeViserClient:
 
 @pytest.fixture(scope="module")
 def manager():
-    m = SessionManager(max_sessions=64, max_per_client=64)
+    m = SessionManager(max_sessions=64, max_per_client=64, loop_budget=0)  # seats, not time
     yield m
     m.stop()
 
