@@ -722,10 +722,12 @@ def test_behind_real_time_is_said_in_the_header_with_its_cause(browser, tmp_path
                 lambda: "behind real time" in page.inner_text("#st-rt"),
                 timeout_s=30,
             ), page.inner_text("#st-rt")
-            s = scope.state()
+            # the pace window fills with IPOPT's steps: until then it may blame the server
+            s = scope.wait_for(lambda s: "deadline" in s["realtime"]["cause"], timeout=30)
             assert scope.config()["mpc"]["nmpc_method"] == "ipopt"
             assert s["realtime"]["behind"] is True and s["realtime"]["factor"] < 0.95, s["realtime"]
             assert "deadline" in s["realtime"]["cause"], s["realtime"]
+            assert wait_until(page, lambda: "deadline" in page.inner_text("#st-rt"), timeout_s=10)
             chip = page.inner_text("#st-rt")
             m = re.search(r"behind real time \([x×](0\.\d\d)\)", chip)
             assert m, chip
