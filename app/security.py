@@ -515,6 +515,37 @@ def heap_status() -> dict:
     return out
 
 
+#: glibc's mmap threshold [B]: larger blocks (an upload's arrays, a run's record, a zip) get
+#: pages of their own, given back when freed. Left to itself glibc raises the threshold to the
+#: largest block freed (up to 32 MB), so later ones come from its arenas, which keep the
+#: pages freed: in the class soak (19 sessions, 12 min) Python's live blocks stayed at
+#: 0.92-0.94 M while the arenas' free memory went 36 -> 155 MB, most of the RSS growth.
+MMAP_THRESHOLD_B = 1 << 20
+HEAP_TRIM_EVERY_S = 30.0  # s between malloc_trim calls: freed pages back to the system
+_M_MMAP_THRESHOLD = -3  # glibc's mallopt parameter
+
+
+def _libc():
+    try:
+        return ctypes.CDLL(None)
+    except OSError:
+        return None
+
+
+def tune_allocator() -> bool:
+    """Fix glibc's mmap threshold (MMAP_THRESHOLD_B) for this process; False where not
+    glibc."""
+    fn = getattr(_libc(), "mallopt", None)
+    return bool(fn and fn(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_B))
+
+
+def trim_heap() -> bool:
+    """Give glibc's free pages back to the system (``malloc_trim``; it releases the GIL,
+    being a plain ctypes call); False where not glibc or nothing went back."""
+    fn = getattr(_libc(), "malloc_trim", None)
+    return bool(fn and fn(0))
+
+
 def health_router(ctx, guard_stats: GuardStats, settings: Settings) -> APIRouter:
     router = APIRouter(prefix="/api")
 

@@ -8,6 +8,7 @@ from the viser package): no CDN, works offline.
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import gc
 import logging
@@ -29,12 +30,15 @@ from .compare import Comparison
 from .errors import ApiError, api_error_handler, install_handlers
 from .http_guard import GuardedH11Protocol
 from .security import (
+    HEAP_TRIM_EVERY_S,
     MAX_WS_MESSAGE_BYTES,
     Builds,
     GuardStats,
     RateLimits,
     Settings,
     is_loopback_name,
+    trim_heap,
+    tune_allocator,
 )
 from .security import install as install_guards
 from .sessions import SessionManager
@@ -177,27 +181,40 @@ def create_app(
     sessions: SessionManager | None = None,
     teacher_token: str | None = None,
     api_port: int | None = None,
-    freeze_heap: bool = False,
+    own_process: bool = False,
 ) -> FastAPI:
     """The FastAPI app. ``viser_port=None``: no 3D view (API-only tests); 0: any free port.
     ``api_port``: the port the page is served on (the origins allowed to embed the 3D
     view). The scheduler, the Viser server and the threads start with the app's lifespan.
-    ``freeze_heap`` (the server process, not tests): once started, the objects already
-    made are moved out of the cyclic collector's reach (``gc.freeze``)."""
+    ``own_process`` (the server process, not tests): once started, the objects already
+    made are moved out of the cyclic collector's reach (``gc.freeze``), glibc's allocator
+    gives large blocks back when they are freed, and its free pages are handed back every
+    HEAP_TRIM_EVERY_S (``app.security.tune_allocator``, ``trim_heap``)."""
     ctx = ServerContext(host, viser_port, sessions, teacher_token, api_port)
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
         ctx.start()
-        if freeze_heap:
+        trimmer = None
+        if own_process:
             # the ~10^5 objects of the imported libraries live as long as the process; left
             # in the oldest generation, every full collection walked them holding the GIL
             # (11 ms for 59k objects, measured), and every session stepped late behind it
             gc.collect()
             gc.freeze()
+            tune_allocator()
+
+            async def trim_every() -> None:
+                while True:
+                    await asyncio.sleep(HEAP_TRIM_EVERY_S)
+                    await asyncio.to_thread(trim_heap)
+
+            trimmer = asyncio.create_task(trim_every())
         try:
             yield
         finally:
+            if trimmer is not None:
+                trimmer.cancel()
             ctx.stop()
 
     app = FastAPI(
@@ -334,7 +351,7 @@ def serve(host: str = "127.0.0.1", port: int = 8000, viser_port: int = 8081) -> 
     from mpclab.core.dynamics_casadi import plant_function
 
     plant_function(default_model(), 10)  # the dynamic plant's 10 ms period
-    app = create_app(host=host, viser_port=viser_port, api_port=port, freeze_heap=True)
+    app = create_app(host=host, viser_port=viser_port, api_port=port, own_process=True)
     shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
     log.info("MPC Lab dashboard: http://%s:%s  (API docs: /docs)", shown, port)
     token = app.state.ctx.teacher_token

@@ -208,7 +208,10 @@ class ClassSoak:
             self.counts.error(f"{route} {type(exc).__name__}", str(exc))
             return None
         self.counts.requests[route] += 1
-        if r.status_code == 422 and "loop is full" in r.text:
+        refused = (r.status_code == 422 and "loop is full" in r.text) or (
+            r.status_code == 503 and "loop's time" in r.text
+        )
+        if refused:  # a change or a seat the loop's budget had no room for
             self.counts.budget_refusals[route] += 1
         elif r.status_code >= 400:
             self.counts.error(f"{route} {r.status_code}", r.text)

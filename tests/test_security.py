@@ -42,6 +42,7 @@ from mpclab.app.security import (
     Settings,
     heap_status,
     same_origin,
+    trim_heap,
 )
 from mpclab.core.report import make_run_record, to_json
 from mpclab.core.simulation import Simulation, SimulationConfig
@@ -1225,3 +1226,38 @@ def test_the_heap_status_sees_python_objects_come_and_go():
     assert after["python_blocks"] <= during["python_blocks"] - 99_000  # a few made since
     for key in ("malloc_in_use_kb", "malloc_mapped_kb", "malloc_free_kb"):
         assert isinstance(after.get(key), int) and after[key] >= 0, (key, after)
+
+
+_KEPT_SCRIPT = """
+import sys
+import numpy as np
+from mpclab.app.security import heap_status, tune_allocator
+if sys.argv[1] == "tuned":
+    assert tune_allocator()
+kept = 0
+for _ in range(3):
+    before = heap_status()
+    block = np.ones(2_000_000)  # 16 MB
+    del block
+    kept = max(kept, heap_status()["malloc_free_kb"] - before["malloc_free_kb"])
+print(kept)
+"""
+
+
+def test_large_blocks_go_back_to_the_system_once_the_allocator_is_tuned():
+    """Three 16 MB arrays made and freed in a fresh process: left to itself glibc raises its
+    mmap threshold after the first and keeps the second's pages in its arena (about 16 MB
+    kept, measured); after tune_allocator (what the server process does at start) none."""
+    import subprocess
+    import sys
+
+    def kept_kb(mode: str) -> int:
+        out = subprocess.run(
+            [sys.executable, "-c", _KEPT_SCRIPT, mode], capture_output=True, text=True, timeout=60
+        )
+        assert out.returncode == 0, out.stderr
+        return int(out.stdout.split()[-1])
+
+    assert kept_kb("default") >= 15_000
+    assert kept_kb("tuned") < 1_000
+    assert isinstance(trim_heap(), bool)
