@@ -920,7 +920,7 @@ def replay_of(run: dict, start: int = 0, frames: int = REPLAY_FRAMES) -> dict:
     for name, lane in run["lanes"].items():
         n = len(lane["t"])
         first = min(max(start, 0), max(n - 1, 0))
-        step = max(1, -(-(n - first) // max(frames, 1)))
+        step = max(1, -(-(n - first) // max(frames - 1, 1)))  # and the last: <= frames
         idx = np.unique(np.r_[np.arange(first, n, step), n - 1]) if n else np.zeros(0, int)
         target = lane["target"]
         lanes[name] = {
