@@ -498,14 +498,20 @@ class _MallInfo2(ctypes.Structure):
     ]  # fmt: skip
 
 
+def _libc():
+    try:
+        return ctypes.CDLL(None)
+    except OSError:
+        return None
+
+
 def heap_status() -> dict:
     """Where the process's memory is, to tell a leak from memory the allocator keeps:
     Python's allocated blocks (objects that live), and glibc's heap (``mallinfo2``: in use,
     mapped for large blocks, and free but kept in its arenas); {} where not glibc."""
     out: dict[str, int] = {"python_blocks": sys.getallocatedblocks()}
-    try:
-        fn = ctypes.CDLL(None).mallinfo2
-    except (OSError, AttributeError):
+    fn = getattr(_libc(), "mallinfo2", None)
+    if fn is None:
         return out
     fn.restype = _MallInfo2
     m = fn()
@@ -523,13 +529,6 @@ def heap_status() -> dict:
 MMAP_THRESHOLD_B = 1 << 20
 HEAP_TRIM_EVERY_S = 30.0  # s between malloc_trim calls: freed pages back to the system
 _M_MMAP_THRESHOLD = -3  # glibc's mallopt parameter
-
-
-def _libc():
-    try:
-        return ctypes.CDLL(None)
-    except OSError:
-        return None
 
 
 def tune_allocator() -> bool:
