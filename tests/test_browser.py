@@ -72,16 +72,25 @@ class Lab:
         self.watch, self.scope, self.context = watch, scope, context
         self.page = watch.page
         self.requests: list[tuple[str, str, str | None]] = []  # method, path, body
+        self.answered: list[tuple[str, str]] = []  # method, path of each answered request
         self.page.on("request", self._request)
+        self.page.on("requestfinished", self._finished)
 
     def _request(self, request) -> None:
         path = request.url.split("/", 3)[-1]
         self.requests.append((request.method, "/" + path, request.post_data))
 
+    def _finished(self, request) -> None:  # its answer read whole
+        path = request.url.split("/", 3)[-1]
+        self.answered.append((request.method, "/" + path))
+
     def sent(self, method: str, suffix: str) -> int:
         return sum(
             1 for m, p, _ in self.requests if m == method and p.split("?")[0].endswith(suffix)
         )
+
+    def answers(self, method: str, suffix: str) -> int:
+        return sum(1 for m, p in self.answered if m == method and p.split("?")[0].endswith(suffix))
 
     def tab(self, name: str) -> None:
         self.page.click(f'#tabs [data-tab="{name}"]')
@@ -296,13 +305,17 @@ def test_a_message_does_not_move_the_control_under_the_pointer(lab):
     """A click that leaves a bad field (its change event) shows that field's message; the
     click itself must still land on what was under the pointer."""
     page = lab.page
-    posts = lab.sent("POST", "/preset")
+    posts, answers = lab.sent("POST", "/preset"), lab.answers("POST", "/preset")
     page.fill("#mpc-mv_weights-0", "x")
     page.click("#preset-paper")  # blurs the field: its message appears, then the click
     landed = wait_until(lab, lambda: lab.sent("POST", "/preset") > posts, timeout_s=5)
     page.focus("#mpc-mv_weights-0")
     page.press("#mpc-mv_weights-0", "Escape")
     assert landed, "the click on Preset: paper was lost: the new message moved the button"
+    # its answer re-renders every field (a preset replaces them all): the next test's typing
+    # must not race it (on a slow machine it came between a fill and its Tab)
+    assert wait_until(lab, lambda: lab.answers("POST", "/preset") > answers, timeout_s=30)
+    lab.wait_message("the paper's settings")
 
 
 def test_two_changes_in_flight_keep_their_own_messages(lab):
