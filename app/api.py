@@ -825,9 +825,8 @@ def session_routes(ctx, resolve) -> APIRouter:
                 # the tick's reading and encoding wait for the end of the loop's turn
                 # (its gate), so that a turn is not cut by the GIL passing to this thread
                 with session.gate:
-                    ep, seq, items = session.stream_since(seq)
+                    ep, seq, items = session.stream_since(seq, every=decimate)
                     reset = ep != epoch
-                    items = [it for it in items if it[0] % decimate == 0]
                     # in chunks: a catch-up (or a slow client's backlog) encoded in one
                     # piece holds the GIL for >10 ms and makes the live loop late
                     first = samples_message(ep, items[:STREAM_CHUNK]) if items else None

@@ -163,34 +163,42 @@ class LoopStats:
         }
 
 
-class MoveBuffer:
-    """Growing numpy arrays of the current move (the samples since the last set-point
-    change), for cheap metrics. Amortised O(1) append; bounded by ``max_len``."""
+#: A stream row of one lane: y (6, m and rad), target (6), u (6, rad/s), the cost terms,
+#: then solve time [s], QP iterations, slack, MV at bound, rate at bound, fallback code.
+STREAM_SCALARS = 18 + len(COST_TERMS)
+STREAM_WIDTH = STREAM_SCALARS + 6
 
-    _FIELDS = (
-        "t",
-        "y",
-        "target",
-        "solve_time_s",
-        "ok",
-        "fallback",
-        "slack",
-        "mv_at_bound",
-        "rate_at_bound",
+
+def fill_row(row: np.ndarray, sample) -> None:
+    """Write a sample's stream row (STREAM_WIDTH floats) into ``row``."""
+    r = sample.record
+    row[0:6], row[6:12], row[12:18] = sample.y, sample.target, sample.u
+    row[18:STREAM_SCALARS] = [r.cost.get(k, 0.0) for k in COST_TERMS]
+    row[STREAM_SCALARS:] = (
+        r.solve_time_s,
+        r.iterations,
+        r.slack,
+        r.mv_at_bound,
+        r.rate_at_bound,
+        FALLBACK_CODES.get(r.fallback, 1),
     )
+
+
+class MoveBuffer:
+    """The current move of a lane (its samples since the last set-point change) for cheap
+    metrics: each sample's stream row, its time and its ok flag, in growing numpy arrays.
+    The row is written once a step and the stream copies it (one write of the sample's
+    fields, not one for the stream and one for the metrics). Amortised O(1) append;
+    bounded by ``max_len`` (when full it keeps the latest half)."""
+
+    _ARRAYS = ("t", "ok", "rows")
 
     def __init__(self, capacity: int = 1024, max_len: int = MOVE_MAX_LEN):
         self.max_len = max_len
         self.n = 0
         self.t = np.zeros(capacity)
-        self.y = np.zeros((capacity, 6))
-        self.target = np.zeros((capacity, 6))
-        self.solve_time_s = np.zeros(capacity)
         self.ok = np.zeros(capacity, bool)
-        self.fallback = np.zeros(capacity, np.int8)
-        self.slack = np.zeros(capacity)
-        self.mv_at_bound = np.zeros(capacity, np.int16)
-        self.rate_at_bound = np.zeros(capacity, np.int16)
+        self.rows = np.zeros((capacity, STREAM_WIDTH))
 
     def clear(self) -> None:
         self.n = 0
@@ -199,40 +207,44 @@ class MoveBuffer:
         cap = len(self.t)
         if cap >= self.max_len:  # keep the most recent half: metrics of the move's tail
             half = cap // 2
-            for name in self._FIELDS:
+            for name in self._ARRAYS:
                 arr = getattr(self, name)
                 arr[: cap - half] = arr[half:]
             self.n = cap - half
             return
-        for name in self._FIELDS:
+        for name in self._ARRAYS:
             arr = getattr(self, name)
             new = np.zeros((min(cap * 2, self.max_len), *arr.shape[1:]), arr.dtype)
             new[:cap] = arr
             setattr(self, name, new)
 
-    def add(self, sample) -> None:
+    def add(self, sample) -> np.ndarray:
+        """Append a sample; return its stream row (a view: copy it to keep it)."""
         if self.n >= len(self.t):
             self._grow()
-        i, r = self.n, sample.record
+        i = self.n
         self.t[i] = sample.t
-        self.y[i] = sample.y
-        self.target[i] = sample.target
-        self.solve_time_s[i] = r.solve_time_s
-        self.ok[i] = r.ok
-        self.fallback[i] = FALLBACK_CODES.get(r.fallback, 1)
-        self.slack[i] = r.slack
-        self.mv_at_bound[i] = r.mv_at_bound
-        self.rate_at_bound[i] = r.rate_at_bound
+        self.ok[i] = sample.record.ok
+        row = self.rows[i]
+        fill_row(row, sample)
         self.n += 1
+        return row
 
     def copy(self) -> dict[str, np.ndarray]:
-        return {name: getattr(self, name)[: self.n].copy() for name in self._FIELDS}
-
-
-#: A stream row of one lane: y (6, m and rad), target (6), u (6, rad/s), the cost terms,
-#: then solve time [s], QP iterations, slack, MV at bound, rate at bound, fallback code.
-STREAM_SCALARS = 18 + len(COST_TERMS)
-STREAM_WIDTH = STREAM_SCALARS + 6
+        """The move's columns, as :func:`move_metrics` reads them."""
+        n, k = self.n, STREAM_SCALARS
+        rows = self.rows[:n]
+        return {
+            "t": self.t[:n].copy(),
+            "y": rows[:, 0:6].copy(),
+            "target": rows[:, 6:12].copy(),
+            "solve_time_s": rows[:, k].copy(),
+            "ok": self.ok[:n].copy(),
+            "fallback": rows[:, k + 5].astype(np.intp),
+            "slack": rows[:, k + 2].copy(),
+            "mv_at_bound": rows[:, k + 3].astype(np.int16),
+            "rate_at_bound": rows[:, k + 4].astype(np.int16),
+        }
 
 
 def _lanes(names: tuple[str, ...], rows: np.ndarray) -> dict[str, tuple]:
@@ -315,11 +327,11 @@ class Lane:
             self.move_changes = len(sim.target_changes)
         sample = sim.step()
         self.latest = sample
-        self.move.add(sample)
+        row = self.move.add(sample)
         if sim.steps % TRIM_EVERY == 0:
             sim.trim_record(RECORD_BEFORE_MOVE_S, RECORD_MAX_S)
             self.move_changes = len(sim.target_changes)
-        return sample
+        return sample, row
 
     def clear(self) -> None:
         self.move.clear()
@@ -444,7 +456,7 @@ class Session:
         """One control period of every lane (the scheduler calls it; so may tests)."""
         with self.lock:
             w0 = time.perf_counter()
-            samples = {name: lane.step() for name, lane in self.lanes.items()}
+            stepped = [lane.step() for lane in self.lanes.values()]
             wall = time.perf_counter() - w0
             self.loop.last_step_wall_s = wall
             if wall > self.sample_time_s:
@@ -454,26 +466,14 @@ class Session:
                 self._pace.append(
                     (time.perf_counter(), self.primary.sim.t, self.loop.deadline_misses)
                 )
-            first = next(iter(samples.values()))
-            # one float row a lane (STREAM_WIDTH), no dict or nested tuple: a dict per
-            # sample stayed tracked by the collector, and 40 sessions' streams made each
-            # full collection ~50-80 ms of held GIL, every session late at once
-            names = tuple(samples)
+            first = stepped[0][0]
+            # one float row a lane (STREAM_WIDTH; the move buffer's, copied), no dict or
+            # nested tuple: a dict per sample stayed tracked by the collector, and 40
+            # sessions' streams made each full collection ~50-80 ms of held GIL
+            names = tuple(self.lanes)
             if names != self._stream_names:
                 self._stream_names = names
-            rows = np.empty((len(samples), STREAM_WIDTH))
-            for row, s in zip(rows, samples.values(), strict=True):
-                r = s.record
-                row[0:6], row[6:12], row[12:18] = s.y, s.target, s.u
-                row[18:STREAM_SCALARS] = [r.cost.get(k, 0.0) for k in COST_TERMS]
-                row[STREAM_SCALARS:] = (
-                    r.solve_time_s,
-                    r.iterations,
-                    r.slack,
-                    r.mv_at_bound,
-                    r.rate_at_bound,
-                    FALLBACK_CODES.get(r.fallback, 1),
-                )
+            rows = np.array([row for _, row in stepped])
             self._stream.append((self.seq, first.t, self._stream_names, rows))
             if self.lesson is not None:
                 self._advance_lesson_locked(first.t)
@@ -829,18 +829,23 @@ class Session:
             return next((r for r in self.runs if r["id"] == run_id), None)
 
     # ------------------------------------------------------------------ reading
-    def stream_since(self, seq: int, limit: int = 1000) -> tuple[int, int, list]:
-        """Stream samples with a sequence number > seq: (epoch, last seq, samples)."""
+    def stream_since(self, seq: int, limit: int = 1000, every: int = 1) -> tuple[int, int, list]:
+        """Stream samples with a sequence number > seq, of those only each ``every``-th
+        (sequence numbers divisible by it): (epoch, last seq, samples); at most ``limit``
+        samples read, the latest."""
         with self.lock:
             epoch = self.epoch
             if not self._stream or self._stream[-1][0] <= seq:
                 return epoch, seq if self._stream else 0, []
             first = self._stream[0][0]
-            start = max(0, seq - first + 1)
+            start = max(0, seq - first + 1, len(self._stream) - limit)
             items = list(itertools.islice(self._stream, start, None))
-        if len(items) > limit:
-            items = items[-limit:]
-        return epoch, items[-1][0], [(q, t, _lanes(names, rows)) for q, t, names, rows in items]
+        last = items[-1][0]
+        return (
+            epoch,
+            last,
+            [(q, t, _lanes(names, rows)) for q, t, names, rows in items if q % every == 0],
+        )
 
     def record(self, lane: str | None = None, extra: dict | None = None) -> dict:
         """The run record of a lane (default: the primary one), as core writes it."""

@@ -14,6 +14,7 @@ The model (:class:`RobotModel`) is immutable and may be shared; each user of it 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cached_property
 from importlib import resources
@@ -142,8 +143,14 @@ class Robot:
     def pose(self, q) -> np.ndarray:
         """tool0 pose (6,): x, y, z [m], roll, pitch, yaw [rad] (URDF rpy, wrapped)."""
         T = self.tool_transform(q)
-        rpy = pin.rpy.matrixToRpy(T.rotation)
-        return np.concatenate([T.translation, wrap_angle(np.asarray(rpy))])
+        out = np.empty(6)
+        out[:3] = T.translation
+        out[3:] = pin.rpy.matrixToRpy(T.rotation)
+        # matrixToRpy's angles come from atan2, in [-pi, pi]: only -pi is outside (-pi, pi]
+        # (the wrap is half of this function's time, and it runs every step, often twice)
+        if not (out[3] > -math.pi and out[4] > -math.pi and out[5] > -math.pi):
+            out[3:] = wrap_angle(out[3:])
+        return out
 
     def geometric_jacobian(self, q) -> np.ndarray:
         """(6, 6) geometric Jacobian of tool0: rows (v [m/s], omega [rad/s]) in the base

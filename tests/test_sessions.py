@@ -521,6 +521,11 @@ def test_the_move_buffer_is_bounded_and_keeps_the_latest_samples():
     assert data["t"][-1] == pytest.approx(samples[-1].t)
     assert np.all(np.diff(data["t"]) > 0)  # in order, no gaps
     assert np.allclose(np.diff(data["t"]), T)
+    # its columns are the recorder's, sample for sample (two stores of one run)
+    rec = sim.recorder
+    kept = slice(len(rec) - buf.n, len(rec))
+    for name in ("t", "y", "target", "solve_time_s", "ok", "slack", "mv_at_bound"):
+        assert np.array_equal(data[name], np.asarray(getattr(rec, name))[kept]), name
 
 
 def test_records_are_built_off_the_sessions_lock(monkeypatch):
@@ -570,6 +575,9 @@ def test_stream_gives_each_sample_once():
     _, seq2, items2 = s.stream_since(seq)
     assert [it[0] for it in items2] == [11, 12, 13] and seq2 == 13
     assert s.stream_since(seq2)[2] == []
+    _, last, third = s.stream_since(0, every=3)  # decimated before it is read
+    assert [it[0] for it in third] == [3, 6, 9, 12] and last == 13
+    assert [it[0] for it in s.stream_since(0, limit=5)[2]] == [9, 10, 11, 12, 13]
     s.reset()
     assert s.stream_since(seq2)[0] == epoch + 1
 
