@@ -1151,16 +1151,17 @@ class LoopBudget:
             "larger ones run offline: Compare, `mpclab run`, `mpclab tune`"
         )
 
+    def exceeded(self, cost_s: float, others_s: float) -> bool:
+        """Would ``cost_s`` beside ``others_s`` reserved pass the budget?"""
+        return self.budget_s is not None and others_s + cost_s > self.budget_s
+
     def admit(self, session, cost_s: float, field: str) -> None:
         """Reserve ``cost_s`` for ``session`` (seated or about to be), or raise ConfigError
-        on ``field``. A change that costs no more than what the session holds passes."""
+        on ``field``. A change that costs no more than what the session holds passes. (A
+        new seat is checked by the manager, under its own lock: :meth:`exceeded`.)"""
         with self._lock:
             others = self.reserved_s(but=session)
-            if (
-                self.budget_s is not None
-                and cost_s > session.cost_s
-                and others + cost_s > self.budget_s
-            ):
+            if cost_s > session.cost_s and self.exceeded(cost_s, others):
                 raise ConfigError(field, self.message(cost_s, others))
             session.cost_s = cost_s
 
@@ -1443,9 +1444,9 @@ class SessionManager:
                     f"The classroom is full: {len(seats)} of {self.max_sessions} seats are in "
                     f"use. {later}"
                 )
-            budget = self.budget.budget_s
             reserved = sum(s.cost_s for s in self._sessions.values())
-            if budget is not None and reserved + cost > budget:
+            if self.budget.exceeded(cost, reserved):
+                budget = self.budget.budget_s or 0.0
                 raise SeatsFull(
                     f"The classroom is full: {len(seats)} sessions take the loop's time on this "
                     f"machine ({reserved * 1e6:.0f} of {budget * 1e6:.0f} us a period; a new "
