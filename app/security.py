@@ -545,6 +545,35 @@ def trim_heap() -> bool:
     return bool(fn and fn(0))
 
 
+def host_cpu() -> dict:
+    """The machine's CPU time since boot [s], summed over its CPUs (psutil): ``busy_s``,
+    ``idle_s`` and ``steal_s``, the time a hypervisor ran other guests while this virtual
+    machine had work (every step then takes longer on the wall clock, whatever the code
+    does); {} where unreadable. Two readings give a window's shares (:func:`cpu_shares`)."""
+    import psutil
+
+    try:
+        t = psutil.cpu_times()
+    except (psutil.Error, OSError):
+        return {}
+    steal = float(getattr(t, "steal", 0.0))
+    idle = float(t.idle) + float(getattr(t, "iowait", 0.0))
+    # guest time is already counted in user time (Linux): left out, not added twice
+    busy = sum(float(getattr(t, k, 0.0)) for k in ("user", "nice", "system", "irq", "softirq"))
+    return {"cpus": psutil.cpu_count() or 1, "busy_s": busy, "idle_s": idle, "steal_s": steal}
+
+
+def cpu_shares(before: dict, after: dict) -> dict:
+    """Shares of the machine's CPU time between two :func:`host_cpu` readings: ``busy``,
+    ``idle`` and ``steal`` (fractions summing to 1); {} without two readings."""
+    keys = ("busy_s", "idle_s", "steal_s")
+    if not all(k in before and k in after for k in keys):
+        return {}
+    d = {k[:-2]: after[k] - before[k] for k in keys}
+    total = sum(d.values())
+    return {k: v / total for k, v in d.items()} if total > 0 else {}
+
+
 def health_router(ctx, guard_stats: GuardStats, settings: Settings) -> APIRouter:
     router = APIRouter(prefix="/api")
 
@@ -554,6 +583,7 @@ def health_router(ctx, guard_stats: GuardStats, settings: Settings) -> APIRouter
             "pid": os.getpid(),
             **process_status(),
             "heap": heap_status(),
+            "host_cpu": host_cpu(),
             "python_threads": threading.active_count(),
             "asyncio_tasks": len(asyncio.all_tasks()),
             "viewers": ctx.viewers(),

@@ -14,7 +14,10 @@ work rather than idle at rest), and after ``--warmup`` s counts over ``--window`
 scheduler's steps, late steps (a step whose start slipped by more than one 10 ms period)
 and resyncs (``GET /api/server``), the server's RSS (``GET /api/health``), and the loop
 time the sessions reserve (``loop_reserved_s``: each session's step cost measured alone,
-summed; what the loop's budget, ``MPCLAB_LOOP_BUDGET``, is set from). The server runs
+summed; what the loop's budget, ``MPCLAB_LOOP_BUDGET``, is set from), and the share of the
+machine's CPU its hypervisor stole in the window (``host_cpu`` of ``/api/health``: on a
+virtual machine that figure varies with its neighbours, and the late steps with it). The
+server runs
 without that budget unless ``--loop-budget`` gives one, so that a count past it is
 measured rather than refused. A count is
 held in real time when the late steps stay under ``--max-late-fraction`` of the steps and
@@ -36,6 +39,7 @@ import time
 import httpx
 import websockets
 from mpclab.app.launcher import ServerProcess
+from mpclab.app.security import cpu_shares
 
 TARGETS = (  # m and deg, as POST .../target takes them
     {"x": 0.40, "y": 0.20, "z": 0.40, "roll": 180.0, "pitch": 0.0, "yaw": 150.0},
@@ -115,6 +119,7 @@ async def measure(
         try:
             await asyncio.sleep(warmup)
             a = await _server(client)
+            cpu0 = (await client.get("/api/health")).json().get("host_cpu", {})
             m0 = counts.get("messages", 0)
             w0 = time.monotonic()
             await asyncio.sleep(window)
@@ -142,6 +147,9 @@ async def measure(
         "rss_mb": health.get("rss_kb", 0) / 1024,
         "reserved_s": b.get("loop_reserved_s"),
         "stream_messages_per_s": (m1 - m0) / wall,
+        # the hypervisor's share of the machine's CPU in the window: a loop that is late on
+        # a host that steals is not told apart from a slow loop by the late steps alone
+        "host_cpu": cpu_shares(cpu0, health.get("host_cpu", {})),
     }
 
 
@@ -190,7 +198,8 @@ def main(argv: list[str] | None = None) -> int:
                     f"({100 * (r['late_fraction'] or 0):5.2f} %), resyncs {r['resyncs']}, "
                     f"max lag {1000 * r['max_lag_s']:.0f} ms, RSS {r['rss_mb']:.0f} MB, "
                     f"reserved {100 * (r['reserved_s'] or 0) / PERIOD_S:.0f} % of the period, "
-                    f"{r['stream_messages_per_s']:.0f} stream messages/s: "
+                    f"{r['stream_messages_per_s']:.0f} stream messages/s, "
+                    f"host CPU stolen {100 * r['host_cpu'].get('steal', 0):.1f} %: "
                     f"{'real time' if r['real_time'] else 'NOT real time'}",
                     flush=True,
                 )

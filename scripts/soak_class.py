@@ -34,9 +34,12 @@ from the uploads under those bounds), so a leak can be told from the runs kept o
 At the end it prints (and appends to ``--out``) a summary: RSS at 2 min and at the end, the
 RSS's least-squares slope after the first ``--settle-min`` minutes (MB/hour; also of the RSS
 less the stored runs), late fraction overall and per window, resyncs, errors seen by the
-clients. PASS (exit 0) when that slope is below ``--max-rss-slope-mb-h`` and nothing
-resynced, else FAIL (exit 1). Loopback only; every loop is bounded in count and time and
-the script stops by itself (``--minutes``, at most a day).
+clients, and the share of the machine's CPU its hypervisor stole (``host_cpu`` of
+``/api/health``; per window too: on a virtual machine the late steps follow it). PASS (exit
+0) when the slope of the RSS less the stored runs (which grow by design until their bounds
+fill) is below ``--max-rss-slope-mb-h`` and nothing resynced, else FAIL (exit 1). Loopback
+only; every loop is bounded in count and time and the script stops by itself
+(``--minutes``, at most a day).
 
 The clients run on the same machine as the server and take some of its CPU.
 """
@@ -57,6 +60,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+from mpclab.app.security import cpu_shares
 from websockets.asyncio.client import connect
 
 MAX_MINUTES = 24 * 60
@@ -427,6 +431,7 @@ class ClassSoak:
                 for k, v in h.get("heap", {}).items()
                 if k.endswith("_kb")
             },
+            "host_cpu": h.get("host_cpu", {}),
             "threads": h.get("threads"),
             "python_threads": h.get("python_threads"),
             "open_fds": h.get("open_fds"),
@@ -448,6 +453,8 @@ class ClassSoak:
             row["window_steps"] = steps
             row["window_late_fraction"] = round(late / steps, 5) if steps else None
             row["window_resyncs"] = row["resyncs"] - prev["resyncs"]
+            steal = cpu_shares(prev["host_cpu"], row["host_cpu"]).get("steal")
+            row["window_steal_fraction"] = None if steal is None else round(steal, 4)
         self.samples.append(row)
         self.out.write(json.dumps(row) + "\n")
         self.out.flush()
@@ -523,7 +530,12 @@ def summarise(samples: list[dict], a, counts: Counts) -> dict:
     slope = slope_mb_h([(r["t_s"], r["rss_mb"]) for r in late])
     slope_less = slope_mb_h([(r["t_s"], r["rss_mb"] - r["stored_runs_mb"]) for r in late])
     resyncs = last.get("resyncs", 0) - first.get("resyncs", 0) if rows else None
-    ok = slope is not None and slope < a.max_rss_slope_mb_h and resyncs == 0
+    # the kept runs grow until their bounds fill, on purpose: the verdict is on the rest
+    ok = slope_less is not None and slope_less < a.max_rss_slope_mb_h and resyncs == 0
+    steals = [
+        r["window_steal_fraction"] for r in rows if r.get("window_steal_fraction") is not None
+    ]
+    steal = cpu_shares(first.get("host_cpu", {}), last.get("host_cpu", {})).get("steal")
     return {
         "type": "summary",
         "verdict": "PASS" if ok else "FAIL",
@@ -546,6 +558,8 @@ def summarise(samples: list[dict], a, counts: Counts) -> dict:
         "late_fraction_windows": windows,
         "late_fraction_window_max": max(windows) if windows else None,
         "resyncs": resyncs,
+        "host_steal_fraction": None if steal is None else round(steal, 4),
+        "host_steal_fraction_windows": steals,
         "threads": [first.get("threads"), last.get("threads")],
         # after the settling minutes and at the end: what the RSS is made of
         **{
@@ -576,14 +590,20 @@ def print_summary(s: dict) -> None:
     )
     print(
         f"  RSS slope after {s['slope_after_s']:.0f} s ({s['slope_points']} points): "
-        f"{s['rss_slope_mb_h']} MB/h (limit {s['max_rss_slope_mb_h']:g}); less the kept runs: "
-        f"{s['rss_less_runs_slope_mb_h']} MB/h"
+        f"{s['rss_slope_mb_h']} MB/h; less the kept runs: {s['rss_less_runs_slope_mb_h']} MB/h "
+        f"(limit {s['max_rss_slope_mb_h']:g})"
     )
     windows = ", ".join(f"{100 * w:.2f}" for w in s["late_fraction_windows"])
     lf = s["late_fraction"]
     print(
         f"  steps {s['steps']}, late {s['late_steps']} "
         f"({'?' if lf is None else f'{100 * lf:.2f}'} %), per window [%]: {windows}"
+    )
+    st = s.get("host_steal_fraction")
+    stolen = ", ".join(f"{100 * w:.1f}" for w in s.get("host_steal_fraction_windows", []))
+    print(
+        f"  host CPU stolen by the hypervisor: {'?' if st is None else f'{100 * st:.1f}'} %, "
+        f"per window [%]: {stolen}"
     )
     c = s["clients"]
     print(

@@ -17,9 +17,11 @@ import asyncio
 import json
 import logging
 import math
+import os
 import re
 import socket
 import time
+from pathlib import Path
 
 import httpx
 import pytest
@@ -40,7 +42,9 @@ from mpclab.app.security import (
     GuardStats,
     RateLimits,
     Settings,
+    cpu_shares,
     heap_status,
+    host_cpu,
     same_origin,
     trim_heap,
 )
@@ -1226,6 +1230,28 @@ def test_the_heap_status_sees_python_objects_come_and_go():
     assert after["python_blocks"] <= during["python_blocks"] - 99_000  # a few made since
     for key in ("malloc_in_use_kb", "malloc_mapped_kb", "malloc_free_kb"):
         assert isinstance(after.get(key), int) and after[key] >= 0, (key, after)
+
+
+def test_the_host_cpu_is_read_as_the_kernel_counts_it():
+    """/api/health's host_cpu against /proc/stat read directly (two readers of one
+    counter), and a window's shares: the steal share is what the hypervisor took."""
+    proc = Path("/proc/stat")
+    if not proc.exists():
+        pytest.skip("no /proc/stat on this system: host_cpu is psutil's reading only")
+    hz = os.sysconf("SC_CLK_TCK")
+    fields = [int(v) for v in proc.read_text().split("\n", 1)[0].split()[1:]]
+    reading = host_cpu()
+    user, nice, system, idle, iowait, irq, softirq, steal = fields[:8]
+    # the counters only grow between the two reads: within a second of each other
+    assert 0 <= reading["steal_s"] - steal / hz < 1.0
+    assert 0 <= reading["idle_s"] - (idle + iowait) / hz < 2.0 * reading["cpus"]
+    assert 0 <= reading["busy_s"] - (user + nice + system + irq + softirq) / hz < 2.0
+    before = {"busy_s": 10.0, "idle_s": 10.0, "steal_s": 0.0}
+    after = {"busy_s": 16.0, "idle_s": 12.0, "steal_s": 2.0}
+    assert cpu_shares(before, after) == pytest.approx({"busy": 0.6, "idle": 0.2, "steal": 0.2})
+    assert cpu_shares({}, after) == {} and cpu_shares(after, after) == {}
+    live = cpu_shares(reading, host_cpu())
+    assert live == {} or (sum(live.values()) == pytest.approx(1.0) and min(live.values()) >= 0)
 
 
 _KEPT_SCRIPT = """
