@@ -13,6 +13,7 @@ import time
 from dataclasses import replace
 
 import numpy as np
+from mpclab.app.workers import end_worker, own_process_group
 from mpclab.core.controllers import CONTROLLER_NAMES
 from mpclab.core.simulation import Simulation, SimulationConfig
 
@@ -24,6 +25,7 @@ DECIMATE = 5  # samples of the overlay plot: every 5th (20 Hz)
 def _worker(config: SimulationConfig, start_q, target, duration_s: float, names, queue) -> None:
     from mpclab.core.report import make_run_record
 
+    own_process_group()  # stopped with the compiler a new horizon may have started
     try:
         records = {}
         for k, name in enumerate(names):
@@ -115,7 +117,7 @@ class Comparison:
 
     def stop(self) -> None:
         if self._process is not None and self._process.is_alive():
-            self._process.terminate()
+            end_worker(self._process)
 
     def brief(self) -> dict:
         with self.lock:

@@ -15,10 +15,13 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures as cf
+import contextlib
 import logging
 import multiprocessing as mp
 import os
+import signal
 import threading
+import time
 
 log = logging.getLogger("mpclab.workers")
 
@@ -120,10 +123,53 @@ class BuildFailed(RuntimeError):
     """A build did not finish: over its deadline or memory limit, or the builder failed."""
 
 
+def _exit_on_sigterm(signum, frame) -> None:
+    raise SystemExit(128 + signum)
+
+
+def own_process_group() -> None:
+    """In a worker: lead a process group of its own, so that :func:`end_worker` stops it
+    together with what it started (a compiler and its passes, which outlived a worker
+    terminated alone and left their temporary files), and end by SystemExit on SIGTERM, so
+    that its ``finally`` blocks run (a compile's temporary sources are removed)."""
+    os.setpgrp()
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
+
+
+def end_worker(proc, sig: int = signal.SIGTERM) -> None:
+    """Send ``sig`` to a worker's process group (it and its compiler), or to the worker
+    alone while it has none yet (it makes one before it starts anything)."""
+    pid = proc.pid
+    if pid is None or proc.exitcode is not None:
+        return
+    try:
+        if os.getpgid(pid) == pid:
+            os.killpg(pid, sig)
+            return
+    except OSError:  # gone meanwhile
+        return
+    with contextlib.suppress(OSError):
+        os.kill(pid, sig)
+
+
+def stop_workers(procs, wait_s: float = 2.0) -> None:
+    """SIGTERM each worker's group, wait up to ``wait_s`` in all, then SIGKILL what is left."""
+    for proc in procs:
+        end_worker(proc)
+    deadline = time.monotonic() + wait_s
+    for proc in procs:
+        proc.join(max(0.0, deadline - time.monotonic()))
+    for proc in procs:
+        if proc.is_alive():
+            end_worker(proc, signal.SIGKILL)
+            proc.join(1.0)
+
+
 def _build_job(conn, names, mpc, memory_limit_bytes) -> None:
     """In a build worker: build (and compile, on disk) the controllers of a configuration,
     so that the server process then loads them without building anything."""
     try:
+        own_process_group()
         _limit_memory(memory_limit_bytes)
         from mpclab.core.controllers import make_controller
         from mpclab.core.controllers.codegen import set_background_compile
@@ -176,7 +222,7 @@ class ControllerBuilds:
             self.builds += 1
         if older is not None and older.is_alive():
             self.cancelled += 1
-            older.terminate()
+            end_worker(older)
         proc.start()
         child.close()
         try:
@@ -190,9 +236,7 @@ class ControllerBuilds:
             if kind != "ok":
                 raise BuildFailed(message)
         finally:
-            if proc.is_alive():
-                proc.terminate()
-            proc.join(2.0)
+            stop_workers([proc])
             parent.close()
             with self._lock:
                 if self._jobs.get(owner) is proc:
@@ -203,8 +247,4 @@ class ControllerBuilds:
             self._stopping = True
             jobs = list(self._jobs.values())
             self._jobs.clear()
-        for proc in jobs:
-            if proc.is_alive():
-                proc.terminate()
-        for proc in jobs:
-            proc.join(2.0)
+        stop_workers(jobs)

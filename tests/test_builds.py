@@ -81,3 +81,50 @@ def test_the_session_keeps_its_controller_while_a_build_runs(fresh_cache):
         assert session.config.mpc.prediction_horizon == 8
     finally:
         manager.stop()
+
+
+def _compiling_worker(ready, scratch: str) -> None:
+    """A stand-in for a build worker at its compile: its own group, a child process that
+    would run long (as gcc and cc1 do), a temporary file removed in ``finally``."""
+    import subprocess
+    from pathlib import Path
+
+    from mpclab.app import workers
+
+    workers.own_process_group()
+    tmp = Path(scratch, "source.c")
+    tmp.write_text("int main(void) { return 0; }\n")
+    try:
+        child = subprocess.Popen(["sleep", "60"])
+        Path(scratch, "child.pid").write_text(str(child.pid))
+        ready.set()
+        subprocess.run(["sleep", "60"], check=False)  # the compile being waited for
+    finally:
+        tmp.unlink()
+
+
+def test_a_stopped_build_worker_takes_its_compiler_and_temporary_files_with_it(tmp_path):
+    """The server's stop (or a newer change) ends a build worker: the compiler it runs goes
+    with it, and its temporary files are removed (a worker terminated alone left gcc and
+    cc1 running and their files behind, seen by the SIGTERM test in CI)."""
+    import multiprocessing as mp
+    import os
+
+    import psutil
+    from mpclab.app import workers
+
+    ctx = mp.get_context("spawn")
+    ready = ctx.Event()
+    proc = ctx.Process(target=_compiling_worker, args=(ready, str(tmp_path)), daemon=True)
+    proc.start()
+    assert ready.wait(30), "the worker did not start its child"
+    child = psutil.Process(int((tmp_path / "child.pid").read_text()))
+    assert os.getpgid(child.pid) == proc.pid  # in the worker's own group
+    t0 = time.monotonic()
+    workers.stop_workers([proc])
+    took = time.monotonic() - t0
+    assert proc.exitcode == 128 + 15  # by its SystemExit: its finally blocks ran
+    gone = psutil.wait_procs([child], timeout=5)[0]
+    assert [p.pid for p in gone] == [child.pid], "the worker's child outlived it"
+    assert not (tmp_path / "source.c").exists()
+    assert took < 2.0
