@@ -741,11 +741,20 @@ def test_behind_real_time_is_said_in_the_header_with_its_cause(browser, tmp_path
             assert s["realtime"]["behind"] is True and s["realtime"]["factor"] < 0.95, s["realtime"]
             assert "deadline" in s["realtime"]["cause"], s["realtime"]
             assert wait_until(page, lambda: "deadline" in page.inner_text("#st-rt"), timeout_s=10)
+            # the factor moves while IPOPT runs (0.83 then 0.64 seconds later on a busy
+            # machine): the chip is compared with the server's readings just before and after
+            before = scope.state()["realtime"]["factor"]
             chip = page.inner_text("#st-rt")
+            after = scope.state()["realtime"]["factor"]
             m = re.search(r"behind real time \([x×](0\.\d\d)\)", chip)
             assert m, chip
             assert "deadline" in chip, chip
-            assert float(m.group(1)) == pytest.approx(s["realtime"]["factor"], abs=0.15)
+            shown = float(m.group(1))
+            assert min(before, after) - 0.15 <= shown <= max(before, after) + 0.15, (
+                shown,
+                before,
+                after,
+            )
             assert s["loop"]["deadline_misses"] > 0
             watch.screenshot("browser-behind-real-time")
             page.select_option("#nmpc_method", "rti")
