@@ -1242,10 +1242,12 @@ def test_the_host_cpu_is_read_as_the_kernel_counts_it():
     fields = [int(v) for v in proc.read_text().split("\n", 1)[0].split()[1:]]
     reading = host_cpu()
     user, nice, system, idle, iowait, irq, softirq, steal = fields[:8]
-    # the counters only grow between the two reads: within a second of each other
-    assert 0 <= reading["steal_s"] - steal / hz < 1.0
-    assert 0 <= reading["idle_s"] - (idle + iowait) / hz < 2.0 * reading["cpus"]
-    assert 0 <= reading["busy_s"] - (user + nice + system + irq + softirq) / hz < 2.0
+    # the counters only grow between the two reads (a sum of floats may come out a hair
+    # under the same ticks): within a second of each other
+    eps = 1e-6
+    assert -eps <= reading["steal_s"] - steal / hz < 1.0
+    assert -eps <= reading["idle_s"] - (idle + iowait) / hz < 2.0 * reading["cpus"]
+    assert -eps <= reading["busy_s"] - (user + nice + system + irq + softirq) / hz < 2.0
     before = {"busy_s": 10.0, "idle_s": 10.0, "steal_s": 0.0}
     after = {"busy_s": 16.0, "idle_s": 12.0, "steal_s": 2.0}
     assert cpu_shares(before, after) == pytest.approx({"busy": 0.6, "idle": 0.2, "steal": 0.2})
