@@ -51,6 +51,7 @@ from mpclab.core.simulation import (
     SimulationConfig,
 )
 
+from .security import cpu_shares, host_cpu
 from .workers import ControllerBuilds
 
 log = logging.getLogger("mpclab.sessions")
@@ -106,6 +107,16 @@ DEFAULT_MAX_SESSIONS = 60
 #: and not at 37 % (25: 2.7 %); NMPC held at 37 % (25: 0.92 %), not at 44 % (5.0 %); races
 #: cost more than their steps (their Table 3 between turns): 5 at 31 %, 1.5 % late.
 LOOP_BUDGET_FRACTION = 0.28
+#: Seats are also given by what the loop does, not only by what its sessions cost alone: a
+#: new seat, or a costlier change, is refused while more than this share of the loop's steps
+#: over the last LOAD_WINDOW_S started late (MPCLAB_ADMIT_LATE_FRACTION; "held" is at most
+#: 1 %). The cost measured alone can be 2-3x off when this virtual machine's host is busy
+#: (a step: 45-136 us within the hour here; 26-32 % of the CPU stolen in a soak's slow
+#: spell), and the budget then seated 31 NMPC sessions at 5-10 % late.
+ADMIT_LATE_FRACTION = 0.01
+LOAD_WINDOW_S = 30.0
+#: Steps in the window below which its late share says nothing yet (5 session-seconds)
+LOAD_MIN_STEPS = 500
 COST_WARMUP_STEPS = 10  # steps of a probe session before its steps are timed
 COST_STEPS = 40  # steps timed; a configuration's cost is their lower quartile
 
@@ -1112,17 +1123,72 @@ def measure_step_cost(model, mode: str, config: SimulationConfig) -> tuple[float
     return float(np.percentile(times, 25)), exact
 
 
+class LoadWindow:
+    """The loop's recent record: a reading of the scheduler's counters and of the host's CPU
+    times (:func:`host_cpu`), taken once a second by the manager's reaper, kept for
+    ``window_s``; :meth:`shares` gives the late share of the steps since the oldest reading
+    and the host's steal share meanwhile. Nothing is added to the loop's own turns."""
+
+    def __init__(self, stats: LoopStats, window_s: float = LOAD_WINDOW_S):
+        self.stats = stats
+        self.window_s = window_s
+        self._readings: collections.deque = collections.deque()
+        self._lock = threading.Lock()
+
+    def sample(self, now: float | None = None) -> None:
+        now = time.monotonic() if now is None else now
+        st = self.stats
+        reading = (now, st.steps, st.late_steps, st.resyncs, host_cpu())
+        with self._lock:
+            self._readings.append(reading)
+            # keep one reading at or before the window's start, so that it spans window_s
+            while len(self._readings) > 2 and self._readings[1][0] <= now - self.window_s:
+                self._readings.popleft()
+
+    def shares(self) -> dict:
+        """Over the window: its length [s], steps, late steps, their share, resyncs and the
+        host's steal share (None where unreadable); zeros before two readings."""
+        with self._lock:
+            first, last = (self._readings[0], self._readings[-1]) if self._readings else (None,) * 2
+        if first is None or first is last:
+            return {"window_s": 0.0, "steps": 0, "late_steps": 0, "late_fraction": 0.0,
+                    "resyncs": 0, "host_steal_fraction": None}  # fmt: skip
+        steps, late = last[1] - first[1], last[2] - first[2]
+        return {
+            "window_s": last[0] - first[0],
+            "steps": steps,
+            "late_steps": late,
+            "late_fraction": late / steps if steps else 0.0,
+            "resyncs": last[3] - first[3],
+            "host_steal_fraction": cpu_shares(first[4], last[4]).get("steal"),
+        }
+
+
 class LoopBudget:
     """What the loop can take: every seated session reserves its configuration's step cost
     (measured alone, :func:`measure_step_cost`, cached per :func:`cost_key`), paused or
     not, since it may resume at any time. A new session, or a change that costs more, is
     refused when the sum would pass ``budget_s`` a period: the students already seated
-    keep real time, and the one refused is told why. ``budget_s`` None: no limit."""
+    keep real time, and the one refused is told why. ``budget_s`` None: no limit.
 
-    def __init__(self, model, sessions, budget_s: float | None):
+    What the loop does counts too (``load``, a :class:`LoadWindow`): while more than
+    ``late_fraction`` of its recent steps started late, nothing more is admitted, whatever
+    the costs measured alone say (the host may be slower now than when they were measured).
+    """
+
+    def __init__(
+        self,
+        model,
+        sessions,
+        budget_s: float | None,
+        load: LoadWindow | None = None,
+        late_fraction: float = ADMIT_LATE_FRACTION,
+    ):
         self.model = model
         self._sessions = sessions  # callable: the seated sessions
         self.budget_s = budget_s
+        self.load = load
+        self.late_fraction = late_fraction
         self._costs: dict[tuple, float] = {}
         self._lock = threading.Lock()
 
@@ -1141,28 +1207,53 @@ class LoopBudget:
     def free_s(self) -> float:
         return math.inf if self.budget_s is None else self.budget_s - self.reserved_s()
 
-    def message(self, cost_s: float, others_s: float) -> str:
-        assert self.budget_s is not None
-        free = max(self.budget_s - others_s, 0.0)
+    def behind(self) -> str | None:
+        """Why the loop takes nothing more now, in words, or None: the late share of its
+        recent steps is past ``late_fraction`` (with the host's steal, when it takes any)."""
+        if self.budget_s is None or self.load is None:
+            return None
+        w = self.load.shares()
+        if w["steps"] < LOAD_MIN_STEPS or w["late_fraction"] <= self.late_fraction:
+            return None
+        steal = w["host_steal_fraction"]
+        host = (
+            f"; the machine's host took {steal * 100:.0f} % of its CPU meanwhile"
+            if steal is not None and steal >= 0.01
+            else ""
+        )
         return (
-            f"the server's loop is full: this takes about {cost_s * 1e6:.0f} us a step and "
-            f"{free * 1e6:.0f} of its {self.budget_s * 1e6:.0f} us a period are free (the "
-            f"other sessions hold the rest). Shorter horizons or a cheaper controller fit; "
-            "larger ones run offline: Compare, `mpclab run`, `mpclab tune`"
+            f"the server's loop is behind real time: {w['late_fraction'] * 100:.1f} % of its "
+            f"steps in the last {w['window_s']:.0f} s started late (real time is at most "
+            f"{self.late_fraction * 100:g} %){host}. The sessions seated keep their seats"
         )
 
-    def exceeded(self, cost_s: float, others_s: float) -> bool:
-        """Would ``cost_s`` beside ``others_s`` reserved pass the budget?"""
-        return self.budget_s is not None and others_s + cost_s > self.budget_s
+    def refusal(self, cost_s: float, others_s: float) -> str | None:
+        """Why ``cost_s`` beside ``others_s`` reserved does not fit, in words, or None: past
+        the budget, or with the loop behind real time (:meth:`behind`)."""
+        if self.budget_s is None:
+            return None
+        if others_s + cost_s > self.budget_s:
+            free = max(self.budget_s - others_s, 0.0)
+            return (
+                f"the server's loop is full: this takes about {cost_s * 1e6:.0f} us a step "
+                f"and {free * 1e6:.0f} of its {self.budget_s * 1e6:.0f} us a period are free "
+                "(the other sessions hold the rest)"
+            )
+        return self.behind()
 
     def admit(self, session, cost_s: float, field: str) -> None:
         """Reserve ``cost_s`` for ``session`` (seated or about to be), or raise ConfigError
         on ``field``. A change that costs no more than what the session holds passes. (A
-        new seat is checked by the manager, under its own lock: :meth:`exceeded`.)"""
+        new seat is checked by the manager, under its own lock: :meth:`refusal`.)"""
         with self._lock:
             others = self.reserved_s(but=session)
-            if cost_s > session.cost_s and self.exceeded(cost_s, others):
-                raise ConfigError(field, self.message(cost_s, others))
+            why = self.refusal(cost_s, others) if cost_s > session.cost_s else None
+            if why:
+                raise ConfigError(
+                    field,
+                    f"{why}. Shorter horizons or a cheaper controller fit; larger ones run "
+                    "offline: Compare, `mpclab run`, `mpclab tune`",
+                )
             session.cost_s = cost_s
 
 
@@ -1356,10 +1447,15 @@ class SessionManager:
             if loop_budget is not None
             else _env_number("MPCLAB_LOOP_BUDGET", LOOP_BUDGET_FRACTION)
         )
+        #: the loop's recent record (read once a second by the reaper): what admission
+        #: and the teacher's view see of how the loop keeps real time now
+        self.load = LoadWindow(self.scheduler.stats)
         self.budget = LoopBudget(
             self.model,
             self.sessions,
             fraction * self.scheduler.period_s if fraction > 0 else None,
+            load=self.load,
+            late_fraction=_env_number("MPCLAB_ADMIT_LATE_FRACTION", ADMIT_LATE_FRACTION),
         )
         self.builder = ControllerBuilds()
         self._sessions: dict[str, Session] = {}
@@ -1445,12 +1541,14 @@ class SessionManager:
                     f"use. {later}"
                 )
             reserved = sum(s.cost_s for s in self._sessions.values())
-            if self.budget.exceeded(cost, reserved):
+            why = self.budget.refusal(cost, reserved)
+            if why:
                 budget = self.budget.budget_s or 0.0
                 raise SeatsFull(
                     f"The classroom is full: {len(seats)} sessions take the loop's time on this "
-                    f"machine ({reserved * 1e6:.0f} of {budget * 1e6:.0f} us a period; a new "
-                    f"{session.mode.upper()} session needs {cost * 1e6:.0f}). {later}"
+                    f"machine ({reserved * 1e6:.0f} of {budget * 1e6:.0f} us a period reserved; "
+                    f"a new {session.mode.upper()} session needs {cost * 1e6:.0f}): {why}. "
+                    f"{later}"
                 )
             mine = sum(1 for s in seats if s.owner == owner)
             if not exempt and owner and mine >= self.max_per_client:
@@ -1497,7 +1595,9 @@ class SessionManager:
         self.scheduler.remove(s)
 
     def _reap_loop(self) -> None:
+        self.load.sample()
         while not self._stop.wait(1.0):
+            self.load.sample()
             self.reap()
 
     def reap(self) -> None:
@@ -1538,6 +1638,10 @@ class SessionManager:
             "loop_budget_s": budget,
             "loop_reserved_s": self.budget.reserved_s(),
             "seats_per_client": self.max_per_client,
+            # how the loop kept real time over the last LOAD_WINDOW_S, and why no seat is
+            # given now (None: seats are given while the caps and the budget allow)
+            "recent": self.load.shares(),
+            "admission_closed": self.budget.behind(),
             "sessions_live": sum(1 for s in self.sessions() if s.live),
             "reaped": self.reaped,
             **{

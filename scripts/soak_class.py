@@ -125,8 +125,9 @@ class Counts:
     upload_s: list = field(default_factory=list)
     replays: int = 0
     config_changes: Counter = field(default_factory=Counter)
-    #: changes the server refused because the loop's budget was full (422 "loop is full"):
-    #: the server doing its job, not an error
+    #: changes the server refused because the loop's budget was full (422 "loop is full")
+    #: or the loop behind real time ("behind real time"): the server doing its job, not an
+    #: error
     budget_refusals: Counter = field(default_factory=Counter)
     zips: int = 0
     teacher_polls: int = 0
@@ -212,9 +213,9 @@ class ClassSoak:
             self.counts.error(f"{route} {type(exc).__name__}", str(exc))
             return None
         self.counts.requests[route] += 1
-        refused = (r.status_code == 422 and "loop is full" in r.text) or (
-            r.status_code == 503 and "loop's time" in r.text
-        )
+        refused = (
+            r.status_code == 422 and ("loop is full" in r.text or "behind real time" in r.text)
+        ) or (r.status_code == 503 and "loop's time" in r.text)
         if refused:  # a change or a seat the loop's budget had no room for
             self.counts.budget_refusals[route] += 1
         elif r.status_code >= 400:
@@ -442,6 +443,8 @@ class ClassSoak:
             "resyncs": v.get("resyncs"),
             "max_lag_s": v.get("max_lag_s"),
             "seats_used": v.get("seats_used"),
+            # the server's own window (its admission reads it): no seat is given while closed
+            "admission_closed": bool(v.get("admission_closed")),
             "sessions_live": v.get("sessions_live"),
             "nmpc_sessions": sum(s.controller == "nmpc" for s in self.students),
             "clients": self.counts.brief(),
@@ -560,6 +563,8 @@ def summarise(samples: list[dict], a, counts: Counts) -> dict:
         "resyncs": resyncs,
         "host_steal_fraction": None if steal is None else round(steal, 4),
         "host_steal_fraction_windows": steals,
+        # samples in which the server gave no new seat (its loop behind real time)
+        "admission_closed_samples": sum(1 for r in rows if r.get("admission_closed")),
         "threads": [first.get("threads"), last.get("threads")],
         # after the settling minutes and at the end: what the RSS is made of
         **{

@@ -86,9 +86,13 @@ async function refresh() {
       el("t-seats").textContent += `, loop ${fmt(pct, 0)} % taken`;
       el("t-seats").title = `the seated sessions' steps take ${fmt(srv.loop_reserved_s * 1e6, 0)} of the ${fmt(srv.loop_budget_s * 1e6, 0)} us a period the loop has for them: a new session or a costlier setting is refused past it`;
     }
-    el("t-loop").textContent = `loop: ${srv.late_steps} late of ${srv.steps}${srv.resyncs ? `, ${srv.resyncs} resyncs` : ""}`;
-    el("t-loop").className = `chip num ${srv.late_fraction > 0.01 || srv.resyncs ? "bad" : ""}`;
-    el("t-loop").title = `the scheduler since the server started: ${fmt(srv.late_fraction * 100, 2)} % late steps, max lag ${fmt(srv.max_lag_s * 1e3, 1)} ms; ${srv.sessions_live} sessions running; ${srv.reaped} closed for being idle`;
+    const w = srv.recent;
+    const steal = w.host_steal_fraction == null ? "" : `; the host took ${fmt(w.host_steal_fraction * 100, 0)} % of the CPU`;
+    el("t-loop").textContent = `loop: ${fmt(w.late_fraction * 100, 1)} % late (last ${fmt(w.window_s, 0)} s)${w.resyncs ? `, ${w.resyncs} resyncs` : ""}`;
+    el("t-loop").className = `chip num ${w.late_fraction > 0.01 || w.resyncs ? "bad" : ""}`;
+    el("t-loop").title = `over the last ${fmt(w.window_s, 0)} s: ${w.late_steps} of ${w.steps} steps started late${steal}. Since the server started: ${srv.late_steps} of ${srv.steps} (${fmt(srv.late_fraction * 100, 2)} %), ${srv.resyncs} resyncs, max lag ${fmt(srv.max_lag_s * 1e3, 1)} ms; ${srv.sessions_live} sessions running; ${srv.reaped} closed for being idle`;
+    el("t-admit").hidden = !srv.admission_closed;
+    el("t-admit").title = srv.admission_closed || "";
     el("t-conn").textContent = "live";
     el("t-conn").className = "chip good";
     renderRows(data.sessions);

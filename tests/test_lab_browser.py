@@ -360,6 +360,13 @@ def test_the_teacher_view_lists_both_sessions_and_needs_its_token(cls):
             "#sessions tr[data-session-id]", "rs => rs.map(r => r.dataset.sessionId)"
         )
         assert set(ids) <= set(listed), (ids, listed)
+        # the loop's chip: its late share over the recent window, no seat refused for it
+        page.wait_for_function(
+            r"() => /% late \(last \d+ s\)/.test(document.getElementById('t-loop').textContent)",
+            timeout=10000,
+        )
+        assert "steps started late" in page.get_attribute("#t-loop", "title")
+        assert page.is_hidden("#t-admit")
         # click A's row: the teacher follows A in 3D, read-only
         token = srv.get(f"/api/sessions/{ids[0]}").json()["follow_token"]
         page.click(f'#sessions tr[data-session-id="{ids[0]}"]')

@@ -420,6 +420,80 @@ def test_a_costlier_change_past_the_loop_budget_is_refused_naming_the_field_and_
     assert s.cost_s < costly
 
 
+def _turns(mgr: SessionManager, n: int, late_by_periods: float) -> None:
+    """n turns of the manager's scheduler with every session's step due ``late_by_periods``
+    ago (the fault injected: a loop behind real time, or one on time at 0)."""
+    for _ in range(n):
+        for s in mgr.scheduler.sessions():
+            s.t0 = time.perf_counter() - (s.k + late_by_periods) * T
+        mgr.scheduler.turn()
+
+
+def test_a_loop_behind_real_time_gives_no_seat_and_no_costlier_change_until_it_keeps_time(
+    model,
+):
+    """The budget's costs (measured alone) leave room, but the loop's recent steps start
+    late: a new seat and a costlier change are refused, in words, with the late share; a
+    change that costs no more passes; once the window's steps are on time, seats are given
+    again. The server's state says both."""
+    mgr = SessionManager(max_sessions=10, max_per_client=10, model=model)
+    mgr.budget.budget_s = 1.0  # the costs alone never refuse here
+    a, b = mgr.create(), mgr.create()
+    for s in (a, b):
+        s.set_target(MOVE)
+    mgr.scheduler.turn()  # both anchored on the grid (a first step, on time)
+    mgr.load.sample(now=100.0)
+    _turns(mgr, 300, late_by_periods=3)  # every step starts 3 periods late
+    mgr.load.sample(now=101.0)
+    recent = mgr.server_state()["recent"]
+    assert recent["steps"] == 600 and recent["late_steps"] == 600, recent
+    assert recent["window_s"] == 1.0 and recent["resyncs"] == 0
+    assert recent["host_steal_fraction"] is None or 0 <= recent["host_steal_fraction"] <= 1
+    closed = mgr.server_state()["admission_closed"]
+    assert "behind real time: 100.0 % of its steps in the last 1 s started late" in closed
+    with pytest.raises(SeatsFull) as err:
+        mgr.create()
+    assert "behind real time" in str(err.value) and not err.value.per_client
+    assert len(mgr.sessions()) == 2 and len(mgr.scheduler.sessions()) == 2
+    before = fingerprint(a)
+    long = replace(a.config, controller="nmpc", mpc=a.config.mpc.replace(prediction_horizon=10))
+    with pytest.raises(ConfigError) as cerr:
+        a.configure(long)
+    assert cerr.value.field == "controller" and "behind real time" in str(cerr.value)
+    assert fingerprint(a) == before
+    a.configure(replace(a.config, mpc=a.config.mpc.replace(ecr=42.0)))  # costs no more
+    assert a.config.mpc.ecr == 42.0
+    # the loop keeps time again: the late readings leave the window, seats are given
+    _turns(mgr, 300, late_by_periods=0)
+    mgr.load.sample(now=101.0 + mgr.load.window_s + 1.0)
+    recent = mgr.server_state()["recent"]
+    assert recent["steps"] == 600 and recent["late_steps"] == 0, recent
+    assert mgr.server_state()["admission_closed"] is None
+    assert mgr.create().cost_s > 0
+    a.configure(long)
+    assert a.config.controller == "nmpc"
+
+
+def test_a_loop_window_with_few_steps_or_no_budget_refuses_nothing(model):
+    """Under LOAD_MIN_STEPS steps the late share says nothing yet; without a budget
+    (MPCLAB_LOOP_BUDGET=0) the late share refuses nothing either."""
+    mgr = SessionManager(max_sessions=10, max_per_client=10, model=model)
+    mgr.budget.budget_s = 1.0
+    mgr.create()
+    mgr.scheduler.turn()  # anchored
+    mgr.load.sample(now=0.0)
+    _turns(mgr, sessions_module.LOAD_MIN_STEPS - 1, late_by_periods=3)
+    mgr.load.sample(now=1.0)
+    assert mgr.server_state()["recent"]["late_steps"] == sessions_module.LOAD_MIN_STEPS - 1
+    assert mgr.budget.behind() is None
+    _turns(mgr, 1, late_by_periods=3)
+    mgr.load.sample(now=2.0)
+    assert mgr.budget.behind() is not None
+    mgr.budget.budget_s = None
+    assert mgr.budget.behind() is None
+    assert mgr.create().id
+
+
 def test_lookup_by_id_leads_and_by_follow_token_follows(model):
     mgr = SessionManager(max_sessions=2, model=model)
     s = mgr.create(owner="a")
