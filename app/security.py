@@ -477,15 +477,36 @@ def process_status(pid: int | str = "self") -> dict:
     psutil; what cannot be read is left out ({} for a process that is gone)."""
     import psutil
 
-    out: dict[str, int] = {}
+    out: dict[str, float] = {}
     try:
         proc = psutil.Process(None if pid == "self" else int(pid))
         out["rss_kb"] = proc.memory_info().rss // 1024
+        cpu = proc.cpu_times()
+        out["cpu_s"] = cpu.user + cpu.system  # CPU time used since it started [s]
         out["threads"] = proc.num_threads()
         out["open_fds"] = proc.num_fds()  # POSIX only
     except (psutil.Error, ValueError, AttributeError):
         pass
     return out
+
+
+def children_status() -> dict:
+    """The server's worker processes (metrics, uploads, builds, studies; recursive): how
+    many, their RSS summed [kB] and their CPU time summed [s], so that the server's memory
+    and CPU are told whole."""
+    import psutil
+
+    rss, cpu, n = 0, 0.0, 0
+    try:
+        for child in psutil.Process().children(recursive=True):
+            with contextlib.suppress(psutil.Error):
+                rss += child.memory_info().rss // 1024
+                times = child.cpu_times()
+                cpu += times.user + times.system
+                n += 1
+    except psutil.Error:
+        pass
+    return {"processes": n, "rss_kb": rss, "cpu_s": cpu}
 
 
 class _MallInfo2(ctypes.Structure):
@@ -584,6 +605,7 @@ def health_router(ctx, guard_stats: GuardStats, settings: Settings) -> APIRouter
             **process_status(),
             "heap": heap_status(),
             "host_cpu": host_cpu(),
+            "children": children_status(),
             "python_threads": threading.active_count(),
             "asyncio_tasks": len(asyncio.all_tasks()),
             "viewers": ctx.viewers(),

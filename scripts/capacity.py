@@ -119,7 +119,8 @@ async def measure(
         try:
             await asyncio.sleep(warmup)
             a = await _server(client)
-            cpu0 = (await client.get("/api/health")).json().get("host_cpu", {})
+            health0 = (await client.get("/api/health")).json()
+            cpu0 = health0.get("host_cpu", {})
             m0 = counts.get("messages", 0)
             w0 = time.monotonic()
             await asyncio.sleep(window)
@@ -145,12 +146,28 @@ async def measure(
         "resyncs": b["resyncs"] - a["resyncs"],
         "max_lag_s": b["max_lag_s"],
         "rss_mb": health.get("rss_kb", 0) / 1024,
+        # its worker processes (the metrics worker's, for one), beside the server's own
+        "workers_rss_mb": health.get("children", {}).get("rss_kb", 0) / 1024,
         "reserved_s": b.get("loop_reserved_s"),
         "stream_messages_per_s": (m1 - m0) / wall,
         # the hypervisor's share of the machine's CPU in the window: a loop that is late on
         # a host that steals is not told apart from a slow loop by the late steps alone
         "host_cpu": cpu_shares(cpu0, health.get("host_cpu", {})),
+        # CPU the server process used in the window, in cores (its threads share one GIL:
+        # near 1 it has no room left), and its worker processes beside it
+        "server_cpu": _cpu_rate(health0, health, wall),
+        "workers_cpu": _cpu_rate(health0.get("children", {}), health.get("children", {}), wall),
     }
+
+
+def _cores(x: float | None) -> str:
+    return "?" if x is None else f"{x:.2f}"
+
+
+def _cpu_rate(before: dict, after: dict, wall: float) -> float | None:
+    if "cpu_s" not in before or "cpu_s" not in after or wall <= 0:
+        return None
+    return max(0.0, after["cpu_s"] - before["cpu_s"]) / wall
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -196,9 +213,11 @@ def main(argv: list[str] | None = None) -> int:
                     f"{a.mode:5s} {r['sessions']:3d} sessions{seated}: {r['steps']:7d} steps "
                     f"({r['steps_expected']} expected), late {r['late_steps']:6d} "
                     f"({100 * (r['late_fraction'] or 0):5.2f} %), resyncs {r['resyncs']}, "
-                    f"max lag {1000 * r['max_lag_s']:.0f} ms, RSS {r['rss_mb']:.0f} MB, "
+                    f"max lag {1000 * r['max_lag_s']:.0f} ms, RSS {r['rss_mb']:.0f} MB "
+                    f"(+ workers {r['workers_rss_mb']:.0f}), "
                     f"reserved {100 * (r['reserved_s'] or 0) / PERIOD_S:.0f} % of the period, "
-                    f"{r['stream_messages_per_s']:.0f} stream messages/s, "
+                    f"{r['stream_messages_per_s']:.0f} stream messages/s, server CPU "
+                    f"{_cores(r['server_cpu'])} cores (workers {_cores(r['workers_cpu'])}), "
                     f"host CPU stolen {100 * r['host_cpu'].get('steal', 0):.1f} %: "
                     f"{'real time' if r['real_time'] else 'NOT real time'}",
                     flush=True,

@@ -424,6 +424,8 @@ class ClassSoak:
             "t_s": round(self.now(), 1),
             "wall": time.strftime("%Y-%m-%dT%H:%M:%S"),
             "rss_mb": round(h["rss_kb"] / 1024, 1) if "rss_kb" in h else None,
+            # the server's worker processes (metrics, uploads, builds), beside its own RSS
+            "workers_rss_mb": round(h.get("children", {}).get("rss_kb", 0) / 1024, 1),
             "stored_runs_mb": round(self.stored.mb(), 1),
             # a leak or the allocator's keeping: Python's live blocks, glibc's heap [MB]
             "python_blocks": h.get("heap", {}).get("python_blocks"),
@@ -549,6 +551,7 @@ def summarise(samples: list[dict], a, counts: Counts) -> dict:
         "rss_mb_at_2min": at2.get("rss_mb") if at2 else None,
         "rss_mb_at_2min_t_s": at2.get("t_s") if at2 else None,
         "rss_mb_end": last.get("rss_mb"),
+        "workers_rss_mb_end": last.get("workers_rss_mb"),
         "stored_runs_mb_end": last.get("stored_runs_mb"),
         "slope_after_s": settle_s,
         "slope_points": len(late),
@@ -591,7 +594,8 @@ def print_summary(s: dict) -> None:
     print(
         f"  RSS {mb(s['rss_mb_start'])} at start, {mb(s['rss_mb_at_2min'])} at "
         f"{s['rss_mb_at_2min_t_s']} s, {mb(s['rss_mb_end'])} at the end "
-        f"(uploaded runs kept: {mb(s['stored_runs_mb_end'])})"
+        f"(uploaded runs kept: {mb(s['stored_runs_mb_end'])}); its worker processes "
+        f"{mb(s.get('workers_rss_mb_end'))} at the end"
     )
     print(
         f"  RSS slope after {s['slope_after_s']:.0f} s ({s['slope_points']} points): "

@@ -20,6 +20,8 @@ import math
 import os
 import re
 import socket
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -42,9 +44,11 @@ from mpclab.app.security import (
     GuardStats,
     RateLimits,
     Settings,
+    children_status,
     cpu_shares,
     heap_status,
     host_cpu,
+    process_status,
     same_origin,
     trim_heap,
 )
@@ -1254,6 +1258,37 @@ def test_the_host_cpu_is_read_as_the_kernel_counts_it():
     assert cpu_shares({}, after) == {} and cpu_shares(after, after) == {}
     live = cpu_shares(reading, host_cpu())
     assert live == {} or (sum(live.values()) == pytest.approx(1.0) and min(live.values()) >= 0)
+
+
+def test_the_servers_cpu_and_its_workers_are_read_as_the_kernel_counts_them():
+    """process_status's CPU time against os.times() (two readers of one counter), growing
+    by the work done; children_status counts a child process with its RSS and CPU, and
+    counts it no more once it is gone."""
+    before, t0 = process_status(), os.times()
+    assert abs(before["cpu_s"] - (t0.user + t0.system)) < 0.05
+    x, end = 0, time.process_time() + 0.3
+    while time.process_time() < end:  # 0.3 s of this process's CPU
+        x += 1
+    after = process_status()
+    assert 0.25 < after["cpu_s"] - before["cpu_s"] < 2.0
+    alone = children_status()
+    child = subprocess.Popen(
+        [sys.executable, "-c", "import time\nend = time.process_time() + 0.3\n"
+         "while time.process_time() < end: pass\ntime.sleep(30)"]
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            now = children_status()
+            if now["processes"] == alone["processes"] + 1 and now["cpu_s"] - alone["cpu_s"] > 0.25:
+                break
+            time.sleep(0.1)
+        assert now["processes"] == alone["processes"] + 1, now
+        assert now["rss_kb"] - alone["rss_kb"] > 1000 and now["cpu_s"] - alone["cpu_s"] > 0.25
+    finally:
+        child.kill()
+        child.wait()
+    assert children_status()["processes"] == alone["processes"]
 
 
 _KEPT_SCRIPT = """
