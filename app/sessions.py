@@ -850,7 +850,10 @@ class Session:
                 return epoch, seq if self._stream else 0, []
             first = self._stream[0][0]
             start = max(0, seq - first + 1, len(self._stream) - limit)
-            items = list(itertools.islice(self._stream, start, None))
+            # from the right end: a deque sliced from the left walks every sample before
+            # ``start`` (4000 kept; 8 % of the server's GIL at 40 sessions, by py-spy)
+            items = list(itertools.islice(reversed(self._stream), len(self._stream) - start))
+            items.reverse()
         last = items[-1][0]
         return (
             epoch,
