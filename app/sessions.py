@@ -67,7 +67,11 @@ STREAM_KEEP = 4000  # streamed samples kept per session (40 s at 100 Hz)
 FAST_BATCH = 20  # steps of a "fast" session per turn of the scheduler
 METRICS_PERIOD_S = 0.25  # s between metric computations of a watched session (4 Hz)
 WATCHED_S = 2.0  # a session seen (stream, state, 3D view) this recently is watched
-BUSY_WATCHED = 16  # more watched sessions than this: metrics at half the rate
+#: Watched sessions past which their metrics come at half the rate, then at a quarter (a
+#: move's rise time, overshoot and errors at 2 Hz, then 1 Hz: a class of 40 watched NMPC
+#: sessions took 0.88 / 0.85 server cores at 2 Hz against 0.83 / 0.81 at 1 Hz, alternating
+#: runs of scripts/capacity.py, and 6.0 / 2.9 % of the steps late against 4.3 / 2.4 %)
+BUSY_WATCHED = (16, 32)
 GATE_YIELD_S = 0.001  # s the metrics thread sleeps between two jobs (one session each)
 RUNS_KEEP = 6  # saved runs kept per session
 MAX_STORED_SAMPLES = 1_500_000  # samples of kept runs on the whole server (~160 MB)
@@ -1086,6 +1090,13 @@ class Session:
         return None
 
 
+def metrics_period(watched: int) -> float:
+    """Seconds between two metric computations of a watched session, with ``watched`` of
+    them: METRICS_PERIOD_S (4 Hz), doubled past each of BUSY_WATCHED (a class: 2 Hz, a
+    large one: 1 Hz)."""
+    return METRICS_PERIOD_S * 2 ** sum(watched > n for n in BUSY_WATCHED)
+
+
 def run_samples(run: dict) -> int:
     """Samples a kept run holds (all its lanes)."""
     return int(sum(len(lane["t"]) for lane in run["lanes"].values()))
@@ -1492,10 +1503,10 @@ class SessionManager:
         while not self._stop.wait(METRICS_PERIOD_S):
             now = time.monotonic()
             watched = [s for s in self.sessions() if s.live and now - s.last_seen <= WATCHED_S]
-            busy = len(watched) > BUSY_WATCHED  # a class: every other turn (2 Hz)
+            period = metrics_period(len(watched))
             for s in watched:  # sessions nobody looks at: their metrics can wait
                 try:
-                    s.update_metrics(period_s=2 * METRICS_PERIOD_S if busy else METRICS_PERIOD_S)
+                    s.update_metrics(period_s=period)
                     time.sleep(GATE_YIELD_S)  # the lock is not fair: let a waiting turn in
                 except Exception:  # keep the others going: log and go on
                     log.exception("metrics of session %s failed", s.id[:6])

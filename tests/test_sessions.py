@@ -494,6 +494,28 @@ def test_a_loop_window_with_few_steps_or_no_budget_refuses_nothing(model):
     assert mgr.create().id
 
 
+def test_the_metrics_slow_down_as_a_class_grows_and_a_watched_session_gets_them(model):
+    """4 Hz for up to 16 watched sessions, 2 Hz to 32, 1 Hz past; the metrics thread gives
+    a watched session its move's metrics, and leaves one nobody looks at."""
+    period = sessions_module.metrics_period
+    assert [period(n) for n in (0, 16, 17, 32, 33, 60)] == [0.25, 0.25, 0.5, 0.5, 1.0, 1.0]
+    mgr = SessionManager(max_sessions=4, max_per_client=4, model=model, loop_budget=0)
+    watched, unwatched = mgr.create(), mgr.create()
+    for s in (watched, unwatched):
+        s.set_target(MOVE)
+    unwatched.last_seen -= 10 * sessions_module.WATCHED_S
+    mgr.start()
+    try:
+        end = time.monotonic() + 20
+        while time.monotonic() < end and watched.primary.metrics is None:
+            watched.touch()
+            time.sleep(0.05)
+        assert watched.primary.metrics is not None and watched.primary.metrics["samples"] > 1
+        assert unwatched.primary.metrics is None
+    finally:
+        mgr.stop()
+
+
 def test_lookup_by_id_leads_and_by_follow_token_follows(model):
     mgr = SessionManager(max_sessions=2, model=model)
     s = mgr.create(owner="a")
