@@ -113,6 +113,7 @@ def _terminate(pool: cf.ProcessPoolExecutor) -> None:
 
 BUILD_DEADLINE_S = 90.0  # s a controller build may take in its worker
 BUILD_MEMORY_BYTES = 3 << 30  # address space of a build worker (its compiler included)
+WORKER_EXIT_S = 1.0  # s a worker that has answered gets to exit before it is stopped
 
 
 class BuildCancelled(RuntimeError):
@@ -152,9 +153,11 @@ def end_worker(proc, sig: int = signal.SIGTERM) -> None:
         os.kill(pid, sig)
 
 
-def stop_workers(procs, wait_s: float = 2.0) -> None:
-    """SIGTERM each worker's group, wait up to ``wait_s`` in all, then SIGKILL what is left."""
-    for proc in procs:
+def stop_workers(procs, wait_s: float = 2.0) -> int:
+    """SIGTERM each worker's group, wait up to ``wait_s`` in all, then SIGKILL what is left;
+    returns how many were still running (and were signalled)."""
+    running = [proc for proc in procs if proc.exitcode is None]
+    for proc in running:
         end_worker(proc)
     deadline = time.monotonic() + wait_s
     for proc in procs:
@@ -163,6 +166,7 @@ def stop_workers(procs, wait_s: float = 2.0) -> None:
         if proc.is_alive():
             end_worker(proc, signal.SIGKILL)
             proc.join(1.0)
+    return len(running)
 
 
 def _build_job(conn, names, mpc, memory_limit_bytes) -> None:
@@ -202,6 +206,7 @@ class ControllerBuilds:
         self.builds = 0
         self.cancelled = 0
         self.timeouts = 0
+        self.stopped = 0  # workers that had to be signalled (cancelled, late, or stuck)
 
     def build(self, owner: str, names, mpc) -> None:
         """Build ``names`` for ``mpc`` in a worker; blocks the calling (request) thread only.
@@ -233,10 +238,12 @@ class ControllerBuilds:
                 kind, message = parent.recv()
             except EOFError:  # the process ended without a word: cancelled, or killed
                 raise BuildCancelled("a newer change to this session replaced it") from None
+            proc.join(WORKER_EXIT_S)  # it answered and is on its way out: let it end itself
             if kind != "ok":
                 raise BuildFailed(message)
         finally:
-            stop_workers([proc])
+            if stop_workers([proc]):  # one that answered has ended by itself by now
+                self.stopped += 1
             parent.close()
             with self._lock:
                 if self._jobs.get(owner) is proc:

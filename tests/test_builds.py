@@ -30,6 +30,7 @@ def test_a_worker_build_leaves_the_functions_ready_for_this_process(fresh_cache)
     builds = ControllerBuilds(deadline_s=120)
     builds.build("s1", ["lmpc"], mpc)
     assert functions_ready(default_model(), "lmpc", mpc)  # through the on-disk index
+    assert builds.stopped == 0  # the worker that answered ended by itself, unsignalled
 
 
 def test_a_newer_build_cancels_the_older_and_the_deadline_holds(fresh_cache):
