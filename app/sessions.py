@@ -178,18 +178,34 @@ class LoopStats:
         }
 
 
-#: A stream row of one lane: y (6, m and rad), target (6), u (6, rad/s), the cost terms,
-#: then solve time [s], QP iterations, slack, MV at bound, rate at bound, fallback code.
-STREAM_SCALARS = 18 + len(COST_TERMS)
+def _stream_columns() -> dict[str, slice | int]:
+    """Where each field of a lane's stream row is (the one layout, read by name): y (6, m
+    and rad), target (6), u (6, rad/s), the cost terms, then solve time [s], QP iterations,
+    slack, MV at bound, rate at bound, fallback code (FALLBACK_CODES)."""
+    n = len(COST_TERMS)
+    columns: dict[str, slice | int] = {
+        "y": slice(0, 6),
+        "target": slice(6, 12),
+        "u": slice(12, 18),
+        "cost": slice(18, 18 + n),
+    }
+    scalars = ("solve_time_s", "iterations", "slack", "mv_at_bound", "rate_at_bound")
+    for i, name in enumerate((*scalars, "fallback"), start=18 + n):
+        columns[name] = i
+    return columns
+
+
+COL = _stream_columns()
+STREAM_SCALARS = 18 + len(COST_TERMS)  # where the row's scalars start
 STREAM_WIDTH = STREAM_SCALARS + 6
 
 
 def fill_row(row: np.ndarray, sample) -> None:
-    """Write a sample's stream row (STREAM_WIDTH floats) into ``row``."""
+    """Write a sample's stream row (STREAM_WIDTH floats, laid out as COL) into ``row``."""
     r = sample.record
-    row[0:6], row[6:12], row[12:18] = sample.y, sample.target, sample.u
-    row[18:STREAM_SCALARS] = [r.cost.get(k, 0.0) for k in COST_TERMS]
-    row[STREAM_SCALARS:] = (
+    row[COL["y"]], row[COL["target"]], row[COL["u"]] = sample.y, sample.target, sample.u
+    row[COL["cost"]] = [r.cost.get(k, 0.0) for k in COST_TERMS]
+    row[STREAM_SCALARS:] = (  # in COL's order
         r.solve_time_s,
         r.iterations,
         r.slack,
@@ -247,37 +263,37 @@ class MoveBuffer:
 
     def copy(self) -> dict[str, np.ndarray]:
         """The move's columns, as :func:`move_metrics` reads them."""
-        n, k = self.n, STREAM_SCALARS
+        n = self.n
         rows = self.rows[:n]
         return {
             "t": self.t[:n].copy(),
-            "y": rows[:, 0:6].copy(),
-            "target": rows[:, 6:12].copy(),
-            "solve_time_s": rows[:, k].copy(),
+            "y": rows[:, COL["y"]].copy(),
+            "target": rows[:, COL["target"]].copy(),
+            "solve_time_s": rows[:, COL["solve_time_s"]].copy(),
             "ok": self.ok[:n].copy(),
-            "fallback": rows[:, k + 5].astype(np.intp),
-            "slack": rows[:, k + 2].copy(),
-            "mv_at_bound": rows[:, k + 3].astype(np.int16),
-            "rate_at_bound": rows[:, k + 4].astype(np.int16),
+            "fallback": rows[:, COL["fallback"]].astype(np.intp),
+            "slack": rows[:, COL["slack"]].copy(),
+            "mv_at_bound": rows[:, COL["mv_at_bound"]].astype(np.int16),
+            "rate_at_bound": rows[:, COL["rate_at_bound"]].astype(np.int16),
         }
 
 
 def _lanes(names: tuple[str, ...], rows: np.ndarray) -> dict[str, tuple]:
     """A stream row as the stream's message reads it: per lane (y, target, u, cost terms,
     solve_time_s, iterations, slack, mv_at_bound, rate_at_bound, fallback code)."""
-    k = STREAM_SCALARS
+    c = COL
     return {
         name: (
-            row[0:6],
-            row[6:12],
-            row[12:18],
-            tuple(row[18:k].tolist()),
-            float(row[k]),
-            int(row[k + 1]),
-            float(row[k + 2]),
-            int(row[k + 3]),
-            int(row[k + 4]),
-            int(row[k + 5]),
+            row[c["y"]],
+            row[c["target"]],
+            row[c["u"]],
+            tuple(row[c["cost"]].tolist()),
+            float(row[c["solve_time_s"]]),
+            int(row[c["iterations"]]),
+            float(row[c["slack"]]),
+            int(row[c["mv_at_bound"]]),
+            int(row[c["rate_at_bound"]]),
+            int(row[c["fallback"]]),
         )
         for name, row in zip(names, rows, strict=True)
     }

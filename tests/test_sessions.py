@@ -516,6 +516,37 @@ def test_the_metrics_slow_down_as_a_class_grows_and_a_watched_session_gets_them(
         mgr.stop()
 
 
+def test_a_stream_row_reads_back_every_field_of_its_sample_by_name():
+    """The one row layout (COL) covers each of the STREAM_WIDTH cells once; a real sample's
+    row, read by the stream (_lanes) and by the move buffer (copy), gives back its fields."""
+    from mpclab.core.report import COST_TERMS
+
+    cells = []
+    for where in sessions_module.COL.values():
+        cells += list(range(where.start, where.stop)) if isinstance(where, slice) else [where]
+    assert sorted(cells) == list(range(sessions_module.STREAM_WIDTH))
+    s = new_session("nmpc")
+    s.set_target(MOVE)
+    s.step_now(30)
+    lane = s.primary
+    sample, r = lane.latest, lane.latest.record
+    row = lane.move.rows[lane.move.n - 1]
+    y, target, u, cost, solve, iters, slack, mvb, rb, fb = sessions_module._lanes(("x",), [row])[
+        "x"
+    ]
+    assert np.array_equal(y, sample.y) and np.array_equal(target, sample.target)
+    assert np.array_equal(u, sample.u)
+    assert cost == tuple(r.cost.get(k, 0.0) for k in COST_TERMS)
+    assert (solve, iters, slack, mvb, rb) == (
+        r.solve_time_s, r.iterations, r.slack, r.mv_at_bound, r.rate_at_bound
+    )  # fmt: skip
+    assert fb == sessions_module.FALLBACK_CODES[r.fallback]
+    data = lane.move.copy()
+    assert np.array_equal(data["y"][-1], sample.y) and data["t"][-1] == sample.t
+    assert data["solve_time_s"][-1] == r.solve_time_s and data["slack"][-1] == r.slack
+    assert data["mv_at_bound"][-1] == r.mv_at_bound and data["ok"][-1] == r.ok
+
+
 def test_lookup_by_id_leads_and_by_follow_token_follows(model):
     mgr = SessionManager(max_sessions=2, model=model)
     s = mgr.create(owner="a")
