@@ -121,6 +121,10 @@ ADMIT_LATE_FRACTION = 0.01
 LOAD_WINDOW_S = 30.0
 #: Steps in the window below which its late share says nothing yet (5 session-seconds)
 LOAD_MIN_STEPS = 500
+#: Nor before the window spans this much: the first seconds of a server (or of a class
+#: joining at once) are late by a few steps while the sessions are made. A soak's start,
+#: 14 students seated in a second, read 1.9 % late over a 1 s window and refused the 15th.
+LOAD_MIN_WINDOW_S = 10.0
 COST_WARMUP_STEPS = 10  # steps of a probe session before its steps are timed
 COST_STEPS = 40  # steps timed; a configuration's cost is their lower quartile
 
@@ -1243,7 +1247,11 @@ class LoopBudget:
         if self.budget_s is None or self.load is None:
             return None
         w = self.load.shares()
-        if w["steps"] < LOAD_MIN_STEPS or w["late_fraction"] <= self.late_fraction:
+        if (
+            w["steps"] < LOAD_MIN_STEPS
+            or w["window_s"] < LOAD_MIN_WINDOW_S
+            or w["late_fraction"] <= self.late_fraction
+        ):
             return None
         steal = w["host_steal_fraction"]
         host = (

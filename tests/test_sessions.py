@@ -445,12 +445,14 @@ def test_a_loop_behind_real_time_gives_no_seat_and_no_costlier_change_until_it_k
     mgr.load.sample(now=100.0)
     _turns(mgr, 300, late_by_periods=3)  # every step starts 3 periods late
     mgr.load.sample(now=101.0)
+    assert mgr.budget.behind() is None  # a window of 1 s says nothing yet
+    mgr.load.sample(now=112.0)  # nothing stepped since: the window spans 12 s
     recent = mgr.server_state()["recent"]
     assert recent["steps"] == 600 and recent["late_steps"] == 600, recent
-    assert recent["window_s"] == 1.0 and recent["resyncs"] == 0
+    assert recent["window_s"] == 12.0 and recent["resyncs"] == 0
     assert recent["host_steal_fraction"] is None or 0 <= recent["host_steal_fraction"] <= 1
     closed = mgr.server_state()["admission_closed"]
-    assert "behind real time: 100.0 % of its steps in the last 1 s started late" in closed
+    assert "behind real time: 100.0 % of its steps in the last 12 s started late" in closed
     with pytest.raises(SeatsFull) as err:
         mgr.create()
     assert "behind real time" in str(err.value) and not err.value.per_client
@@ -465,7 +467,7 @@ def test_a_loop_behind_real_time_gives_no_seat_and_no_costlier_change_until_it_k
     assert a.config.mpc.ecr == 42.0
     # the loop keeps time again: the late readings leave the window, seats are given
     _turns(mgr, 300, late_by_periods=0)
-    mgr.load.sample(now=101.0 + mgr.load.window_s + 1.0)
+    mgr.load.sample(now=112.0 + mgr.load.window_s + 1.0)
     recent = mgr.server_state()["recent"]
     assert recent["steps"] == 600 and recent["late_steps"] == 0, recent
     assert mgr.server_state()["admission_closed"] is None
@@ -475,7 +477,8 @@ def test_a_loop_behind_real_time_gives_no_seat_and_no_costlier_change_until_it_k
 
 
 def test_a_loop_window_with_few_steps_or_no_budget_refuses_nothing(model):
-    """Under LOAD_MIN_STEPS steps the late share says nothing yet; without a budget
+    """Under LOAD_MIN_STEPS steps (or LOAD_MIN_WINDOW_S) the late share says nothing yet;
+    without a budget
     (MPCLAB_LOOP_BUDGET=0) the late share refuses nothing either."""
     mgr = SessionManager(max_sessions=10, max_per_client=10, model=model)
     mgr.budget.budget_s = 1.0
@@ -483,11 +486,11 @@ def test_a_loop_window_with_few_steps_or_no_budget_refuses_nothing(model):
     mgr.scheduler.turn()  # anchored
     mgr.load.sample(now=0.0)
     _turns(mgr, sessions_module.LOAD_MIN_STEPS - 1, late_by_periods=3)
-    mgr.load.sample(now=1.0)
+    mgr.load.sample(now=11.0)
     assert mgr.server_state()["recent"]["late_steps"] == sessions_module.LOAD_MIN_STEPS - 1
     assert mgr.budget.behind() is None
     _turns(mgr, 1, late_by_periods=3)
-    mgr.load.sample(now=2.0)
+    mgr.load.sample(now=12.0)
     assert mgr.budget.behind() is not None
     mgr.budget.budget_s = None
     assert mgr.budget.behind() is None
