@@ -1265,12 +1265,16 @@ class LoopBudget:
             f"{self.late_fraction * 100:g} %){host}. The sessions seated keep their seats"
         )
 
+    def over(self, cost_s: float, others_s: float) -> bool:
+        """Would ``cost_s`` beside ``others_s`` reserved pass the budget?"""
+        return self.budget_s is not None and others_s + cost_s > self.budget_s
+
     def refusal(self, cost_s: float, others_s: float) -> str | None:
         """Why ``cost_s`` beside ``others_s`` reserved does not fit, in words, or None: past
-        the budget, or with the loop behind real time (:meth:`behind`)."""
+        the budget (:meth:`over`), or with the loop behind real time (:meth:`behind`)."""
         if self.budget_s is None:
             return None
-        if others_s + cost_s > self.budget_s:
+        if self.over(cost_s, others_s):
             free = max(self.budget_s - others_s, 0.0)
             return (
                 f"the server's loop is full: this takes about {cost_s * 1e6:.0f} us a step "
@@ -1579,14 +1583,18 @@ class SessionManager:
                     f"use. {later}"
                 )
             reserved = sum(s.cost_s for s in self._sessions.values())
-            why = self.budget.refusal(cost, reserved)
-            if why:
+            if self.budget.over(cost, reserved):
                 budget = self.budget.budget_s or 0.0
                 raise SeatsFull(
                     f"The classroom is full: {len(seats)} sessions take the loop's time on this "
-                    f"machine ({reserved * 1e6:.0f} of {budget * 1e6:.0f} us a period reserved; "
-                    f"a new {session.mode.upper()} session needs {cost * 1e6:.0f}): {why}. "
-                    f"{later}"
+                    f"machine ({reserved * 1e6:.0f} of {budget * 1e6:.0f} us a period; a new "
+                    f"{session.mode.upper()} session needs {cost * 1e6:.0f}). {later}"
+                )
+            behind = self.budget.behind()
+            if behind:
+                raise SeatsFull(
+                    f"The classroom is full: {behind}, and a new session would make them later."
+                    f" {later}"
                 )
             mine = sum(1 for s in seats if s.owner == owner)
             if not exempt and owner and mine >= self.max_per_client:

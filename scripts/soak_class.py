@@ -213,9 +213,10 @@ class ClassSoak:
             self.counts.error(f"{route} {type(exc).__name__}", str(exc))
             return None
         self.counts.requests[route] += 1
-        refused = (
-            r.status_code == 422 and ("loop is full" in r.text or "behind real time" in r.text)
-        ) or (r.status_code == 503 and "loop's time" in r.text)
+        text = r.text if r.status_code in (422, 503) else ""
+        refused = "behind real time" in text or (
+            "loop is full" in text if r.status_code == 422 else "loop's time" in text
+        )
         if refused:  # a change or a seat the loop's budget had no room for
             self.counts.budget_refusals[route] += 1
         elif r.status_code >= 400:
