@@ -53,9 +53,18 @@ def parse_replay(raw: bytes, max_samples: int) -> dict:
 class Workers:
     """A small pool of worker processes for jobs with deadlines."""
 
-    def __init__(self, processes: int = 1, memory_limit_bytes: int | None = 2 << 30):
+    def __init__(
+        self,
+        processes: int = 1,
+        memory_limit_bytes: int | None = 2 << 30,
+        jobs_per_process: int | None = 1,
+    ):
         self.processes = processes
         self.memory_limit_bytes = memory_limit_bytes
+        #: a worker process ends after this many jobs (None: never), so that what a job
+        #: made goes back to the system: a class soak's upload and report workers held
+        #: 459 MB between jobs after 29 uploads of 5-30 MB and 9 zips (the server: 563 MB)
+        self.jobs_per_process = jobs_per_process
         self._lock = threading.Lock()
         self._pool: cf.ProcessPoolExecutor | None = None
         self.jobs = 0
@@ -69,6 +78,7 @@ class Workers:
                     mp_context=mp.get_context("spawn"),
                     initializer=_limit_memory,
                     initargs=(self.memory_limit_bytes,),
+                    max_tasks_per_child=self.jobs_per_process,
                 )
             return self._pool
 

@@ -6,6 +6,7 @@ import threading
 import time
 
 import pytest
+from mpclab.app import workers
 from mpclab.app.sessions import SessionManager
 from mpclab.app.workers import BuildCancelled, BuildFailed, ControllerBuilds
 from mpclab.core import native
@@ -129,3 +130,31 @@ def test_a_stopped_build_worker_takes_its_compiler_and_temporary_files_with_it(t
     assert [p.pid for p in gone] == [child.pid], "the worker's child outlived it"
     assert not (tmp_path / "source.c").exists()
     assert took < 2.0
+
+
+def _keep_lists(n: int) -> int:
+    """In a worker: what a JSON parse leaves, many small objects (freed, but kept by the
+    allocator in the process), then a small answer."""
+    rows = [[float(i)] * 8 for i in range(n)]
+    count = len(rows)
+    del rows
+    return count
+
+
+def test_a_pool_worker_ends_after_its_job_and_hands_its_memory_back():
+    """A Workers job that made ~150 MB of small objects: its process ends after it, so the
+    server's workers hold at most a fresh process (tens of MB) between jobs."""
+    import asyncio
+
+    from mpclab.app.security import children_status
+
+    w = workers.Workers(processes=1)
+    try:
+        assert asyncio.run(w.run(120, _keep_lists, 1_000_000)) == 1_000_000
+        assert asyncio.run(w.run(120, _keep_lists, 10)) == 10  # and the pool goes on
+        end = time.monotonic() + 20
+        while time.monotonic() < end and children_status()["rss_kb"] > 100_000:
+            time.sleep(0.2)
+        assert children_status()["rss_kb"] <= 100_000, children_status()
+    finally:
+        w.stop()
