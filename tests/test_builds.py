@@ -2,6 +2,7 @@
 time per session (a newer change cancels the older build), while the arm keeps its
 controller; the server process then loads the compiled library without building it."""
 
+import contextlib
 import threading
 import time
 
@@ -143,18 +144,30 @@ def _keep_lists(n: int) -> int:
 
 def test_a_pool_worker_ends_after_its_job_and_hands_its_memory_back():
     """A Workers job that made ~150 MB of small objects: its process ends after it, so the
-    server's workers hold at most a fresh process (tens of MB) between jobs."""
+    pool holds at most a fresh process (tens of MB) between jobs. Only the processes made
+    by this pool are counted (other tests' servers may be children of this process too)."""
     import asyncio
 
-    from mpclab.app.security import children_status
+    import psutil
+
+    me = psutil.Process()
+    before = {p.pid for p in me.children(recursive=True)}
+
+    def pool_rss_kb() -> int:
+        total = 0
+        for p in me.children(recursive=True):
+            if p.pid not in before:
+                with contextlib.suppress(psutil.Error):
+                    total += p.memory_info().rss // 1024
+        return total
 
     w = workers.Workers(processes=1)
     try:
         assert asyncio.run(w.run(120, _keep_lists, 1_000_000)) == 1_000_000
         assert asyncio.run(w.run(120, _keep_lists, 10)) == 10  # and the pool goes on
         end = time.monotonic() + 20
-        while time.monotonic() < end and children_status()["rss_kb"] > 100_000:
+        while time.monotonic() < end and pool_rss_kb() > 100_000:
             time.sleep(0.2)
-        assert children_status()["rss_kb"] <= 100_000, children_status()
+        assert pool_rss_kb() <= 100_000
     finally:
         w.stop()
