@@ -491,7 +491,7 @@ def process_status(pid: int | str = "self") -> dict:
 
 
 def children_status() -> dict:
-    """The server's worker processes (metrics, uploads, builds, studies; recursive): how
+    """The server's worker processes (uploads, reports, builds, studies; recursive): how
     many, their RSS summed [kB] and their CPU time summed [s], so that the server's memory
     and CPU are told whole."""
     import psutil

@@ -200,8 +200,8 @@ def _stream_columns() -> dict[str, slice | int]:
 
 
 COL = _stream_columns()
-STREAM_SCALARS = 18 + len(COST_TERMS)  # where the row's scalars start
-STREAM_WIDTH = STREAM_SCALARS + 6
+STREAM_SCALARS = COL["solve_time_s"]  # where the row's scalars start
+STREAM_WIDTH = COL["fallback"] + 1
 
 
 def fill_row(row: np.ndarray, sample) -> None:

@@ -146,7 +146,7 @@ async def measure(
         "resyncs": b["resyncs"] - a["resyncs"],
         "max_lag_s": b["max_lag_s"],
         "rss_mb": health.get("rss_kb", 0) / 1024,
-        # its worker processes (the metrics worker's, for one), beside the server's own
+        # its worker processes (uploads, reports, builds), beside the server's own
         "workers_rss_mb": health.get("children", {}).get("rss_kb", 0) / 1024,
         "reserved_s": b.get("loop_reserved_s"),
         "stream_messages_per_s": (m1 - m0) / wall,

@@ -425,7 +425,7 @@ class ClassSoak:
             "t_s": round(self.now(), 1),
             "wall": time.strftime("%Y-%m-%dT%H:%M:%S"),
             "rss_mb": round(h["rss_kb"] / 1024, 1) if "rss_kb" in h else None,
-            # the server's worker processes (metrics, uploads, builds), beside its own RSS
+            # the server's worker processes (uploads, reports, builds), beside its own RSS
             "workers_rss_mb": round(h.get("children", {}).get("rss_kb", 0) / 1024, 1),
             "stored_runs_mb": round(self.stored.mb(), 1),
             # a leak or the allocator's keeping: Python's live blocks, glibc's heap [MB]
