@@ -4,6 +4,7 @@
     .venv/bin/python scripts/soak_class.py --sessions 10 --minutes 3
     nohup .venv/bin/python scripts/soak_class.py > runs/soak-class.log 2>&1 &
     .venv/bin/python scripts/soak_class.py --url http://127.0.0.1:8000 --token TOKEN
+    .venv/bin/python scripts/soak_class.py --loop-budget 0   # every student seated
 
 Without ``--url`` it starts a real server (``python -m mpclab.app.server``, what ``mpclab
 serve`` runs, by :mod:`mpclab.app.launcher`: free loopback ports, enough seats, its log
@@ -624,6 +625,9 @@ def print_summary(s: dict) -> None:
         f"  resyncs {s['resyncs']}; threads {s['threads']}, open fds {s['open_fds']}, "
         f"asyncio tasks {s['asyncio_tasks']}"
     )
+    closed = s.get("admission_closed_samples")
+    if closed is not None:
+        print(f"  samples with new seats closed (the loop behind real time): {closed}")
     print(
         f"  clients: {c['requests']} requests, {c['errors']} errors {c['errors_by_kind']}, "
         f"{c['stream_messages']} stream messages, {c['stream_reconnects']} reconnects, "
@@ -655,6 +659,12 @@ def parse_args(argv):
     p.add_argument("--max-rss-slope-mb-h", type=float, default=20.0)
     p.add_argument("--seed", type=int, default=12)
     p.add_argument("--quiet", action="store_true", help="no line per sample")
+    p.add_argument(
+        "--loop-budget",
+        type=float,
+        help="the started server's MPCLAB_LOOP_BUDGET (a fraction of the period; 0: no "
+        "admission by cost or late share, every asked session seated); default: the server's",
+    )
     a = p.parse_args(argv)
     if not 1 <= a.sessions <= MAX_SESSIONS:
         p.error(f"--sessions: 1 to {MAX_SESSIONS}")
@@ -686,6 +696,8 @@ def main(argv: list[str] | None = None) -> int:
             "MPCLAB_TEACHER_TOKEN": token,
             "MPCLAB_MAX_SESSIONS": str(max(a.sessions, 40)),
         }
+        if a.loop_budget is not None:
+            env["MPCLAB_LOOP_BUDGET"] = str(a.loop_budget)
         server = ServerProcess(env=env, log_path=a.out.with_suffix(".server.log")).start()
         base = server.base
         print(f"server {base} (pid {server.pid}), log {server.log_path}", flush=True)
