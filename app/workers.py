@@ -7,8 +7,9 @@ worker processes (``spawn``: no inherited threads or locks), each job with a dea
 the server process receives only the compact result (numpy arrays).
 
 A job that overruns its deadline is abandoned and its process pool replaced (the old
-workers are terminated), so a hostile file cannot hold a worker either. The pool is shut
-down, its processes terminated, when the server stops.
+workers are terminated), so a hostile file cannot hold a worker either. A pool without
+work for a while (``WORKER_IDLE_S``) lets its processes end; it is shut down, its
+processes terminated, when the server stops.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ log = logging.getLogger("mpclab.workers")
 
 UPLOAD_DEADLINE_S = 60.0  # s a run record may take to parse
 WORKER_NICE = 10  # the workers' priority below the server's
+WORKER_IDLE_S = 30.0  # s without a job after which a pool's worker processes end
 
 
 def _limit_memory(max_bytes: int | None) -> None:
@@ -51,13 +53,16 @@ def parse_replay(raw: bytes, max_samples: int) -> dict:
 
 
 class Workers:
-    """A small pool of worker processes for jobs with deadlines."""
+    """A small pool of worker processes for jobs with deadlines. The processes exist while
+    there is work: once no job has run for ``idle_s`` the pool is shut down, and the next
+    job starts a new one."""
 
     def __init__(
         self,
         processes: int = 1,
         memory_limit_bytes: int | None = 2 << 30,
         jobs_per_process: int | None = 1,
+        idle_s: float | None = WORKER_IDLE_S,
     ):
         self.processes = processes
         self.memory_limit_bytes = memory_limit_bytes
@@ -65,10 +70,17 @@ class Workers:
         #: made goes back to the system: a class soak's upload and report workers held
         #: 459 MB between jobs after 29 uploads of 5-30 MB and 9 zips (the server: 563 MB)
         self.jobs_per_process = jobs_per_process
+        #: s without a job after which the pool's processes end (None: never). A pool
+        #: replaces a process that ended after its job at once, and a fresh one imports
+        #: what the server's main module does: two idle ones held 340 MB in a class soak
+        self.idle_s = idle_s
         self._lock = threading.Lock()
         self._pool: cf.ProcessPoolExecutor | None = None
+        self._in_flight = 0
+        self._last_done = 0.0
         self.jobs = 0
         self.timeouts = 0
+        self.idle_shutdowns = 0
 
     def _executor(self) -> cf.ProcessPoolExecutor:
         with self._lock:
@@ -80,6 +92,7 @@ class Workers:
                     initargs=(self.memory_limit_bytes,),
                     max_tasks_per_child=self.jobs_per_process,
                 )
+            self._in_flight += 1
             return self._pool
 
     async def run(self, deadline_s: float, fn, *args):
@@ -87,8 +100,8 @@ class Workers:
         then replaced, its processes terminated)."""
         pool = self._executor()
         self.jobs += 1
-        future = asyncio.wrap_future(pool.submit(fn, *args))
         try:
+            future = asyncio.wrap_future(pool.submit(fn, *args))
             return await asyncio.wait_for(future, deadline_s)
         except TimeoutError:
             self.timeouts += 1
@@ -97,6 +110,39 @@ class Workers:
         except cf.process.BrokenProcessPool:  # a worker died (out of memory): a new pool
             self._replace(pool)
             raise MemoryError("the worker process ended while doing this job") from None
+        finally:
+            with self._lock:
+                self._in_flight -= 1
+                self._last_done = time.monotonic()
+            if self.idle_s is not None:
+                asyncio.get_running_loop().call_later(self.idle_s, self.stop_if_idle)
+
+    @property
+    def processes_alive(self) -> int:
+        """The pool's worker processes now (0 when it is shut down)."""
+        with self._lock:
+            pool = self._pool
+        procs = getattr(pool, "_processes", None) or {}  # no public handle
+        return sum(1 for p in list(procs.values()) if p.is_alive())
+
+    def stop_if_idle(self) -> bool:
+        """Shut the pool down if no job is running and none has ended for ``idle_s``; its
+        idle processes exit by themselves. True if it was shut down."""
+        with self._lock:
+            pool = self._pool
+            idle = (
+                pool is not None
+                and self.idle_s is not None
+                and self._in_flight == 0
+                and time.monotonic() - self._last_done >= self.idle_s * 0.999
+            )
+            if not idle:
+                return False
+            self._pool = None
+            self.idle_shutdowns += 1
+        assert pool is not None
+        pool.shutdown(wait=False, cancel_futures=True)
+        return True
 
     def _replace(self, pool: cf.ProcessPoolExecutor) -> None:
         with self._lock:

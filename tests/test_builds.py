@@ -142,6 +142,57 @@ def _keep_lists(n: int) -> int:
     return count
 
 
+def _sleep(s: float) -> float:
+    time.sleep(s)
+    return s
+
+
+def test_a_pool_without_work_lets_its_processes_end_and_a_new_job_starts_one():
+    """After its last job a pool holds a process (the one that replaced the worker that
+    ended) only for ``idle_s``: then no process of it is left, and the next job is served
+    by a new pool. A job still running when an earlier job's idle check comes is not cut."""
+    import asyncio
+
+    import psutil
+
+    me = psutil.Process()
+    before = {p.pid for p in me.children()}
+
+    def pool_processes() -> int:
+        """This process's own new workers (multiprocessing's resource tracker, a child
+        too, stays; other tests' servers' workers are grandchildren)."""
+        n = 0
+        for p in me.children():
+            with contextlib.suppress(psutil.Error):
+                n += p.pid not in before and "spawn_main" in " ".join(p.cmdline())
+        return n
+
+    async def until(predicate, timeout_s: float) -> bool:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            if predicate():
+                return True
+            await asyncio.sleep(0.05)
+        return predicate()
+
+    w = workers.Workers(processes=1, idle_s=1.0)
+
+    async def go():
+        assert await w.run(120, _sleep, 0.0) == 0.0
+        assert await until(lambda: pool_processes() >= 1, 5), "no process kept for the next job"
+        # the first job's idle check comes 1 s after it, while this one runs: not cut
+        assert await w.run(120, _sleep, 2.0) == 2.0
+        assert w.idle_shutdowns == 0
+        assert await until(lambda: pool_processes() == 0, 15), "an idle pool kept its process"
+        assert w.idle_shutdowns == 1 and w.processes_alive == 0
+        assert await w.run(120, _sleep, 0.0) == 0.0  # a new pool for the next job
+
+    try:
+        asyncio.run(go())
+    finally:
+        w.stop()
+
+
 def test_a_pool_worker_ends_after_its_job_and_hands_its_memory_back():
     """A Workers job that made ~150 MB of small objects: its process ends after it, so the
     pool holds at most a fresh process (tens of MB) between jobs. Only the processes made
