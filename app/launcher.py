@@ -137,10 +137,14 @@ class ServerProcess:
                     return False
         except (OSError, urllib.error.URLError):
             return False
+        # an HTTP request, not a bare connection: viser logs a connection closed before
+        # its request line as a failed WebSocket handshake, with three tracebacks
         try:
-            with socket.create_connection((self.host, self.viser_port), timeout=5.0):
+            with _OPENER.open(f"http://{self.host}:{self.viser_port}/mpclab-ready", timeout=5.0):
                 return True
-        except OSError:
+        except urllib.error.HTTPError:  # any answer (404 here) means the port serves
+            return True
+        except (OSError, urllib.error.URLError):
             return False
 
     def wait_ready(self, timeout_s: float = READY_TIMEOUT_S) -> None:

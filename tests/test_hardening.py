@@ -335,7 +335,11 @@ def test_sigterm_when_idle(tmp_path):
     with SigtermCase(tmp_path) as case:
         time.sleep(1.0)
         r = case.sigterm()
+        log = case.server.log_text()
     check_sigterm("idle", r)
+    # a clean start (the launcher's readiness checks on both ports included) and stop: no
+    # traceback in the log (a bare connection to the 3D port logged a failed handshake)
+    assert "Traceback" not in log and "handshake failed" not in log, log[-3000:]
 
 
 @pytest.mark.timeout(180)
