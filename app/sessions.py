@@ -575,16 +575,18 @@ class Session:
 
     def live_check(self, config: SimulationConfig) -> None:
         """Refuse what would stall every session of the server: the one loop thread steps
-        them all, and a controller step holds it (IPOPT holds the GIL ~50 ms a step, five
-        sample periods). ``MPCLAB_ALLOW_SLOW_LIVE=1`` (a lab of one) lets it run behind real
-        time instead, which the session's ``realtime`` then says."""
+        them all, and a controller step holds it (an IPOPT step held it 16 ms, median, and 34
+        ms at p99 on the standard move here: more than the 10 ms sample period).
+        ``MPCLAB_ALLOW_SLOW_LIVE=1`` (a lab of one) lets it run behind real time instead,
+        which the session's ``realtime`` then says."""
         mpc = config.mpc
         if mpc.control_horizon > LIVE_MAX_CONTROL_HORIZON:
             raise ConfigError(
                 "control_horizon",
                 f"at most {LIVE_MAX_CONTROL_HORIZON} in the live lab: the QP grows with 6 m "
                 f"variables and a step at m = {mpc.control_horizon} would take more of the one "
-                "loop than a class can spare (measured: 11 ms at m = 25, 0.6 s at m = 100). "
+                "loop than a class can spare (measured here at p = 50: 0.3 ms median and 1.9 "
+                "ms at p99 at m = 10; 0.6 and 9.6 ms at m = 25). "
                 "Larger horizons run offline: Compare, `mpclab run`, `mpclab tune`",
             )
         if mpc.prediction_horizon > LIVE_MAX_PREDICTION_HORIZON:
@@ -597,8 +599,9 @@ class Session:
         if nmpc and config.mpc.nmpc_method == "ipopt" and not ALLOW_SLOW_LIVE():
             raise ConfigError(
                 "nmpc_method",
-                "ipopt takes about 50 ms a step here, five times the 10 ms sample period: in "
-                "the live lab it would stall every arm on this server. Use rti or sqp live, "
+                "ipopt takes 16 ms a step here (median; 34 ms at p99), more than the 10 ms "
+                "sample period: in the live lab it would stall every arm on this server. Use "
+                "rti or sqp live, "
                 "and ipopt in Compare or `mpclab run --nmpc-method ipopt`",
             )
 
