@@ -26,14 +26,6 @@ with ``--json``; exit status 0.
 
 The following clients run on the same machine and take some of its CPU: the figures are a
 lower bound for students whose browsers run elsewhere.
-
-``--alone`` measures the loop's own part instead: the N sessions made in this process and
-stepped one after another in one thread, as the scheduler's turn does, with no server, no
-streams and no clients (targets alternating every ``--move-every`` s of simulated time),
-for ``--window`` s of simulated time. It prints the wall and CPU time of a period's turn:
-what the loop would take of a core with nothing else beside it. The server's figures less
-these are what the rest of the server (its event loop, streams, metrics, on the same GIL)
-costs the loop.
 """
 
 from __future__ import annotations
@@ -168,51 +160,6 @@ async def measure(
     }
 
 
-def measure_alone(mode: str, n: int, window: float, move_every: float) -> dict:
-    """N sessions stepped in this process, in one thread, with nothing else running."""
-    import numpy as np
-    from mpclab.app.sessions import Session
-    from mpclab.core.robot import default_model
-
-    model = default_model()
-    sessions = [Session(f"alone-{i}", f"f-{i}", mode=mode, model=model) for i in range(n)]
-    poses = [
-        np.array([t["x"], t["y"], t["z"], *np.radians([t["roll"], t["pitch"], t["yaw"]])])
-        for t in TARGETS
-    ]
-    every = max(1, round(move_every / PERIOD_S))
-    periods = max(1, round(window / PERIOD_S))
-    turn_s = np.empty(periods)
-    c0 = time.process_time()
-    w0 = time.perf_counter()
-    for k in range(periods):
-        t0 = time.perf_counter()
-        for i, s in enumerate(sessions):
-            if (k + i * every // n) % every == 0:  # staggered, as the clients move them
-                s.set_target(poses[(k // every) % 2])
-            s.step()
-        turn_s[k] = time.perf_counter() - t0
-    wall = time.perf_counter() - w0
-    cpu = time.process_time() - c0
-    steps = periods * n
-    return {
-        "mode": mode,
-        "sessions": n,
-        "alone": True,
-        "periods": periods,
-        "step_wall_us": 1e6 * wall / steps,
-        "step_cpu_us": 1e6 * cpu / steps,
-        "turn_ms_median": 1e3 * float(np.median(turn_s)),
-        "turn_ms_p99": 1e3 * float(np.percentile(turn_s, 99)),
-        # the turn's share of the 10 ms period: what the loop alone takes of a core
-        "core_share": float(np.median(turn_s)) / PERIOD_S,
-        "turns_over_period": int(np.count_nonzero(turn_s > PERIOD_S)),
-        # what each session did: its steps, and the set-point changes it was given
-        "steps_per_session": [s.seq for s in sessions],
-        "moves_per_session": [len(s.primary.sim.target_changes) - 1 for s in sessions],
-    }
-
-
 def _cores(x: float | None) -> str:
     return "?" if x is None else f"{x:.2f}"
 
@@ -237,19 +184,12 @@ def main(argv: list[str] | None = None) -> int:
         default="0",
         help="the server's MPCLAB_LOOP_BUDGET (a fraction of the period; 0, the default: none)",
     )
-    p.add_argument(
-        "--alone",
-        action="store_true",
-        help="step the sessions in this process, one thread, no server: the loop's own cost",
-    )
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     if not all(1 <= n <= MAX_SESSIONS for n in a.sessions):
         p.error(f"--sessions: 1 to {MAX_SESSIONS}")
     if not (a.warmup >= 0 and a.window > 0 and a.move_every > 0):
         p.error("--warmup >= 0, --window > 0, --move-every > 0")
-    if a.alone:
-        return _alone(a)
     results = []
     env = {
         "MPCLAB_MAX_SESSIONS": str(max(a.sessions)),
@@ -289,22 +229,6 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"held in real time (late <= {100 * a.max_late_fraction:g} %, no resync): "
             f"{max(held) if held else 0} sessions of {a.mode}"
-        )
-    return 0
-
-
-def _alone(a) -> int:
-    results = [measure_alone(a.mode, n, a.window, a.move_every) for n in a.sessions]
-    if a.json:
-        print(json.dumps({"results": results}, indent=1))
-        return 0
-    for r in results:
-        print(
-            f"{a.mode:5s} {r['sessions']:3d} sessions alone: a step {r['step_wall_us']:.1f} us "
-            f"(CPU {r['step_cpu_us']:.1f} us), a period's turn {r['turn_ms_median']:.2f} ms "
-            f"(p99 {r['turn_ms_p99']:.2f} ms), {100 * r['core_share']:.0f} % of a core; "
-            f"{r['turns_over_period']} of {r['periods']} turns over the 10 ms period",
-            flush=True,
         )
     return 0
 

@@ -29,28 +29,12 @@ from helpers import ROOT, ApiServerProcess, client_from, server_errors
 from mpclab.app.launcher import ServerProcess
 
 
-def _script(name: str):
-    spec = importlib.util.spec_from_file_location(f"mpclab_{name}", ROOT / "scripts" / f"{name}.py")
+def _soak_module():
+    spec = importlib.util.spec_from_file_location("mpclab_soak", ROOT / "scripts" / "soak.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # (its dataclasses look their module up)
     spec.loader.exec_module(module)
     return module
-
-
-def test_the_loop_alone_steps_every_session_once_a_period_and_moves_each_in_turn():
-    """``scripts/capacity.py --alone``: the loop's own cost, with no server. 100 periods of
-    3 sessions, a new target every 25 periods of each (staggered, alternating poses)."""
-    capacity = _script("capacity")
-    r = capacity.measure_alone("lmpc", 3, window=1.0, move_every=0.25)
-    assert r["periods"] == 100 and r["sessions"] == 3
-    assert r["steps_per_session"] == [100, 100, 100]
-    # 4 targets each, alternating from the standard one (its first pose: no change)
-    assert r["moves_per_session"] == [3, 3, 3]
-    assert 0 < r["step_cpu_us"] and 0 < r["turn_ms_median"] <= r["turn_ms_p99"]
-
-
-def _soak_module():
-    return _script("soak")
 
 
 SOAK_CLIENTS, SOAK_S, SOAK_CYCLES = 20, 8.0, 60
