@@ -1,6 +1,6 @@
 # MPC Lab in a container: a build stage makes the wheel, the runtime stage installs it
 # (non-editable, dependencies from PyPI) and serves the dashboard.
-#   docker build -t mpclab . && docker run -p 8000:8000 -p 8081:8081 mpclab
+#   docker build -t mpclab . && docker run -p 127.0.0.1:8000:8000 -p 127.0.0.1:8081:8081 mpclab
 
 # ---- build: the wheel, from only what the build reads (see .dockerignore)
 FROM python:3.11-slim AS build
