@@ -29,12 +29,35 @@ from helpers import ROOT, ApiServerProcess, client_from, server_errors
 from mpclab.app.launcher import ServerProcess
 
 
-def _soak_module():
-    spec = importlib.util.spec_from_file_location("mpclab_soak", ROOT / "scripts" / "soak.py")
+def _script(name: str):
+    spec = importlib.util.spec_from_file_location(f"mpclab_{name}", ROOT / "scripts" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # (its dataclasses look their module up)
     spec.loader.exec_module(module)
     return module
+
+
+def _soak_module():
+    return _script("soak")
+
+
+def test_the_loop_in_a_process_of_its_own_steps_and_moves_every_session_and_counts_it():
+    """``scripts/step_cost.py --realtime``: the sessions on the server's Scheduler with
+    nothing else in the process. Its figures are the scheduler's counts, every session is
+    stepped on its schedule (1.5 s at 100 Hz: 150 steps each, fewer only if the machine
+    stalls) and moved in turn."""
+    from mpclab.app.sessions import Session
+
+    step_cost = _script("step_cost")
+    sessions = [Session(f"rt{i}", f"f{i}", mode="lmpc") for i in range(3)]
+    r = step_cost.realtime(sessions, 1.5, move_every=0.3)
+    assert r["steps"] == sum(s.loop.steps for s in sessions)
+    assert r["late_steps"] == sum(s.loop.late_steps for s in sessions)
+    assert r["resyncs"] == sum(s.loop.resyncs for s in sessions)
+    assert all(50 <= s.loop.steps <= 160 for s in sessions), [s.loop.steps for s in sessions]
+    # a move every 0.3 s, in turn: each of the 3 sessions moved at least once
+    assert all(len(s.primary.sim.target_changes) >= 2 for s in sessions)
+    assert 0 < r["cpu_cores"] and 0 <= r["late_fraction"] <= 1 and 0 <= r["steal"] <= 1
 
 
 SOAK_CLIENTS, SOAK_S, SOAK_CYCLES = 20, 8.0, 60
