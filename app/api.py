@@ -486,7 +486,8 @@ def state_of(ctx, session: Session, role: str = "leader") -> dict:
     """A session's state at the edge: SI as core keeps it, plus degrees where named."""
     s = session.snapshot()
     s["role"] = role
-    if role != "leader":
+    if role != "leader":  # the id is the session's write key: a follower never sees it
+        s["id"] = None
         s.pop("follow_token", None)
     s["target_deg"] = s["target"][:3] + [math.degrees(v) for v in s["target"][3:]]
     if s.get("y") is not None:

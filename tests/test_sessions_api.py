@@ -566,7 +566,11 @@ def test_a_races_stream_has_three_lanes_and_its_table_and_a_follower_streams_too
     assert table, {m["type"] for m in msgs}
     msgs = wait_for_stream(srv, a.follower().prefix, {"samples", "state"})
     state = next(m for m in msgs if m["type"] == "state")
-    assert state["role"] == "follower" and state["id"] == a.id
+    # the id is the write key: neither the follower's stream nor its state route gives it
+    assert state["role"] == "follower" and state["id"] is None
+    assert a.id not in json.dumps(msgs)
+    r = srv.get(a.follower().prefix + "/state")
+    assert r.status_code == 200 and r.json()["id"] is None and a.id not in r.text
 
 
 # --------------------------------------------------------------------------- guards
