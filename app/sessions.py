@@ -162,6 +162,7 @@ class LoopStats:
     resyncs: int = 0  # times a schedule was re-anchored after a slip > RESYNC_S
     last_step_wall_s: float = 0.0  # wall time of the latest step (controllers + plants)
     deadline_misses: int = 0  # steps whose wall time exceeded the sample period
+    faults: int = 0  # sessions stopped because their step raised (Session.fault)
 
     def count(self, lag: float, period: float) -> None:
         self.steps += 1
@@ -179,6 +180,7 @@ class LoopStats:
             "resyncs": self.resyncs,
             "last_step_wall_s": self.last_step_wall_s,
             "deadline_misses": self.deadline_misses,
+            "faults": self.faults,
         }
 
 
@@ -422,6 +424,9 @@ class Session:
         )
         self.paused = False
         self.idle_paused = False
+        #: why the loop stopped this session (its step raised), in words; None: it runs.
+        #: A broken session is paused so that the others keep their schedule; Reset clears it
+        self.fault: str | None = None
         self.speed = "realtime"
         self.loop = LoopStats()
         #: (wall s, simulated s, deadline misses) every RT_EVERY steps: the pace of the loop
@@ -722,6 +727,8 @@ class Session:
             self._after_reset_locked()
 
     def _after_reset_locked(self) -> None:
+        if self.fault is not None:  # a fresh start: the loop may step it again
+            self.fault, self.paused = None, False
         for lane in self.lanes.values():
             lane.clear()
         self._stream.clear()
@@ -963,6 +970,7 @@ class Session:
                 "plant": sim.config.plant,
                 "paused": self.paused,
                 "idle_paused": self.idle_paused,
+                "fault": self.fault,
                 "speed": self.speed,
                 "target": sim.target.copy(),
                 "move_start_s": float(sim.target_changes[-1][0]),
@@ -1035,6 +1043,7 @@ class Session:
                     "late_steps": loop.late_steps,
                     "steps": loop.steps,
                     "resyncs": loop.resyncs,
+                    "fault": self.fault,
                     "idle_s": time.monotonic() - self.last_seen,
                     "shared": self.shared,
                 }
@@ -1380,6 +1389,18 @@ class Scheduler:
                 self._wake.wait(delay)
                 self._wake.clear()
 
+    def _stop_on_fault(self, s: Session, exc: Exception) -> None:
+        """A session whose step raised is paused with the reason (its lock is held): stepped
+        again at once it would raise again, first in every turn, and make the others late."""
+        log.exception("session %s: its step raised; paused", s.id)
+        s.paused = True
+        s.fault = (
+            f"the simulation stopped at t = {s.primary.sim.t:.2f} s: its step raised "
+            f"{type(exc).__name__}: {str(exc)[:200]}. The other sessions go on; Reset starts "
+            "this one again"
+        )
+        self.stats.faults += 1
+
     def turn(self) -> float:
         """Step every session that is due; return the time until the next due step."""
         T = self.period_s
@@ -1417,6 +1438,8 @@ class Scheduler:
                 s.loop.count(lag, T)
                 self.stats.count(lag, T)
                 s.step()
+            except Exception as exc:  # this session only: the others keep their schedule
+                self._stop_on_fault(s, exc)
             finally:
                 s.lock.release()
             s.k += 1
@@ -1434,6 +1457,10 @@ class Scheduler:
                     for _ in range(FAST_BATCH):
                         s.step()
                         s.loop.steps += 1
+                        if time.perf_counter() >= budget_end:  # a race's batch: ~12 ms
+                            break
+                except Exception as exc:
+                    self._stop_on_fault(s, exc)
                 finally:
                     s.lock.release()
                 self.busy_s += time.perf_counter() - start

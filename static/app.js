@@ -790,7 +790,10 @@ function renderChips(s) {
   const ratio = span > 0.9 ? (s.t - first.t) / span : null;
   stats.realtimeRatio = ratio;
   const rt = el("st-rt");
-  if (s.paused) { setText(rt, "paused"); setClass(rt, "chip warn"); rt.title = "paused: Resume goes on"; }
+  // a session whose step raised is stopped by the server (the others go on): said in words
+  if (s.fault) say("fault", s.fault, "error"); else unsay("fault");
+  if (s.fault) { setText(rt, "stopped"); setClass(rt, "chip bad"); rt.title = s.fault; }
+  else if (s.paused) { setText(rt, "paused"); setClass(rt, "chip warn"); rt.title = "paused: Resume goes on"; }
   else if (s.idle_paused) { setText(rt, "paused while idle"); setClass(rt, "chip warn"); rt.title = "nobody watched this lab for a while: it goes on when watched"; }
   else if (s.realtime && isNum(s.realtime.factor)) {
     // the server measures its own pace (simulated s per wall s at the loop)

@@ -24,6 +24,7 @@ function targetText(t) {
 }
 
 function stateText(s) {
+  if (s.fault) return ["stopped: its step failed", "bad"];
   if (s.paused) return ["paused", "warn"];
   if (s.idle_paused) return ["paused while idle", "warn"];
   return ["running", "good"];
@@ -51,7 +52,7 @@ function renderRows(list) {
       `<td>${escapeHtml(name)}</td><td style="color:${s.mode === "race" ? "inherit" : ctrlColor(s.controller)}">${escapeHtml(mode)}</td>` +
       `<td>${targetText(s.target)}</td><td>${!isNum(s.error_mm) ? "–" : s.error_mm < 0.1 ? "< 0.1" : fmtSig(s.error_mm, 3)}</td><td>${fmt(s.t, 1)}</td>` +
       `<td>${lesson}</td><td class="${s.late_steps > 0.01 * s.steps ? "violated" : ""}">${late}</td><td>${fmtDuration(s.idle_s)}</td>` +
-      `<td><span class="chip ${cls}">${state}</span></td></tr>`;
+      `<td><span class="chip ${cls}"${s.fault ? ` title="${escapeHtml(s.fault)}"` : ""}>${state}</span></td></tr>`;
   }).join("");
   body.querySelectorAll("tr[data-session-id]").forEach((tr) => {
     tr.addEventListener("click", () => follow(tr.dataset.follow));

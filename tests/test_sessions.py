@@ -84,6 +84,41 @@ def test_the_scheduler_steps_every_session_and_counts_per_session_and_for_the_se
     assert sched._thread is None  # stopped
 
 
+def test_a_session_whose_step_raises_is_stopped_in_words_and_the_others_keep_their_schedule():
+    """A fault injected in one session's step: that session is paused with the reason (the
+    page and the teacher's list say it), the server counts it, the other session's turns go
+    on, and Reset starts the broken one again. Real time and "fast" alike."""
+    sched = Scheduler()
+    broken, ok = new_session(name="broken"), new_session(name="ok")
+    sched.add(broken)
+    sched.add(ok)
+
+    def fail():
+        raise RuntimeError("injected: evaluation failed")
+
+    for speed in ("realtime", "fast"):
+        broken.set_speed(speed)
+        broken.primary.step = fail  # the lane's step, as a solver or CasADi error raises
+        before = ok.loop.steps
+        for _ in range(5):
+            sched.turn()  # never raises
+            ok.t0 -= T  # the next step of the good session is due
+        assert broken.paused and broken.fault is not None, speed
+        assert "RuntimeError: injected" in broken.fault and "Reset" in broken.fault
+        assert broken.snapshot()["fault"] == broken.fault
+        assert broken.summary()["fault"] == broken.fault  # the teacher's row
+        assert ok.loop.steps >= before + 4 and ok.fault is None and not ok.paused
+        steps = broken.loop.steps
+        sched.turn()
+        assert broken.loop.steps == steps  # paused: not stepped again
+        del broken.primary.step
+        broken.reset()
+        assert broken.fault is None and not broken.paused
+        sched.turn()
+        assert broken.loop.steps >= 1 and broken.fault is None
+    assert sched.stats.faults == 2
+
+
 def test_a_late_step_is_counted_and_a_slip_past_resync_s_reanchors_instead_of_a_burst():
     sched = Scheduler()
     s, other = new_session(name="late"), new_session(name="on-time")
