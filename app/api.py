@@ -950,7 +950,8 @@ def report_body(
     session_label, session_id = who
     stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
     label = session_label or session_id[:6]
-    safe = "".join(c if c.isalnum() or c in "-_" else "-" for c in label)[:40]
+    # ASCII only: the name goes into a Content-Disposition header, which is Latin-1
+    safe = "".join(c if (c.isascii() and c.isalnum()) or c in "-_" else "-" for c in label)[:40]
     name = f"mpclab-{safe}-{source}-{stamp}"
     title = f"MPC Lab {'comparison' if source == 'compare' or len(records) > 1 else 'run'}: {label}"
     if format == "html":

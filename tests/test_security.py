@@ -525,6 +525,16 @@ def test_reports_are_built_from_memory_by_opaque_names_only(lab):
     assert re.fullmatch(
         r'attachment; filename="mpclab-[A-Za-z0-9_-]+-run-\d{8}-\d{6}\.json"', disposition
     ), disposition
+    # a student's name in any script: the label takes it, the file name stays ASCII (HTTP
+    # headers are Latin-1: "Łukasz" made the report a 500 after it was rendered)
+    assert lab.put("/label", {"label": "Łukasz Żółć 日本"}).status_code == 200
+    r = lab.get("/report", params={"format": "json"})
+    assert r.status_code == 200, r.text[:300]
+    disposition = r.headers["content-disposition"]
+    assert re.fullmatch(
+        r'attachment; filename="mpclab-[A-Za-z0-9_-]+-run-\d{8}-\d{6}\.json"', disposition
+    ), disposition
+    assert "ukasz" in disposition
     # no route takes a file path: every path parameter is an opaque key or number
     schema = lab.server.get("/openapi.json").json()
     for path in schema["paths"]:
