@@ -854,12 +854,14 @@ class Session:
             return self._save_run_locked(label or f"move to ({t[0]:.2f}, {t[1]:.2f}, {t[2]:.2f})")
 
     def add_run(self, label: str, lanes: dict, extra: dict | None = None) -> dict:
-        """Store a run: per lane ``t`` (N,), ``q`` (N, 6), ``y`` (N, 6) as numpy arrays."""
+        """Store a run: per lane ``t`` (N,), ``q`` (N, 6), ``y`` (N, 6) as numpy arrays of
+        their own (copied: a view of the recorder's columns kept the whole column buffer, up
+        to 65 536 rows, alive as long as the run)."""
         run = {
             "id": next(self._run_ids),
             "label": label,
             "lanes": {
-                name: {k: np.asarray(v, float) for k, v in lane.items()}
+                name: {k: np.array(v, dtype=float) for k, v in lane.items()}
                 for name, lane in lanes.items()
             },
             "time": time.time(),

@@ -119,6 +119,26 @@ def test_a_session_whose_step_raises_is_stopped_in_words_and_the_others_keep_the
     assert sched.stats.faults == 2
 
 
+def test_a_kept_run_holds_arrays_of_its_own_not_views_of_the_recorders_columns():
+    """A run is bounded by its own samples: a view of the recorder kept its whole column
+    buffer alive (the recorder grows by doubling and compacts: up to 65 536 rows)."""
+    s = new_session(mode="lmpc")
+    s.step_now(300)
+    s.set_target(np.array([0.40, 0.10, 0.45, math.pi, 0.0, 2.6]))
+    s.step_now(150)
+    run = s.save_run()
+    assert run is not None
+    lane = run["lanes"]["lmpc"]
+    rec = s.primary.sim.recorder
+    n = len(lane["t"])
+    assert 140 <= n <= 160  # the current move
+    for key, arr in lane.items():
+        assert arr.base is None and arr.flags.owndata, key  # its own memory
+        for column in (rec.t, rec.q, rec.y, rec.target):
+            assert not np.shares_memory(arr, column), key
+    assert lane["q"].nbytes == n * 6 * 8 and lane["target"].shape == (6,)
+
+
 def test_a_late_step_is_counted_and_a_slip_past_resync_s_reanchors_instead_of_a_burst():
     sched = Scheduler()
     s, other = new_session(name="late"), new_session(name="on-time")
