@@ -653,10 +653,11 @@ def session_routes(ctx, resolve) -> APIRouter:
         return ctx.scene_visibility(ref.session)
 
     @router.put("/scene", summary="Show or hide the soft bounds box, trail, predicted path")
-    def put_scene(body: SceneIn, ref: Reader) -> dict:
-        # a viewing choice, not a change of the session: followers may make it too
+    def put_scene(body: SceneIn, session: Writer) -> dict:
+        # the leader's: it is kept per session, so a follower's choice changed the
+        # leader's 3D view too
         return ctx.set_scene_visibility(
-            ref.session,
+            session,
             bounds=body.show_bounds,
             trail=body.show_trail,
             prediction=body.show_prediction,

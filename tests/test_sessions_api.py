@@ -143,6 +143,7 @@ def test_a_follower_reads_and_gets_403_on_every_write(srv, sessions):
         ("POST", "/compare", {"duration_s": 1.0}),
         ("POST", "/lessons/horizon/start", None),
         ("POST", "/lessons/horizon/variants", None),
+        ("PUT", "/scene", {"show_bounds": False, "show_prediction": False}),  # the leader's view
         ("DELETE", "", None),
     ]
     for method, path, body in writes:
@@ -158,6 +159,7 @@ def test_a_follower_reads_and_gets_403_on_every_write(srv, sessions):
     assert after["t"] >= before["t"] and after["epoch"] == before["epoch"]
     assert a.config()["mpc"]["ecr"] == 500
     assert srv.get(f"/api/sessions/{a.id}").status_code == 200  # not closed
+    assert a.get("/scene").json() == f.get("/scene").json() and all(a.get("/scene").json().values())
 
 
 def test_the_unscoped_routes_act_on_the_shared_default_session(srv, sessions):
