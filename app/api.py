@@ -751,6 +751,12 @@ def session_routes(ctx, resolve) -> APIRouter:
             raise FieldError(
                 exc.field, exc.message, "a run record (schema mpclab.run/1) or a comparison"
             ) from None
+        except (TypeError, ValueError, KeyError, AttributeError) as exc:  # a shape not foreseen
+            raise FieldError(
+                "body",
+                f"not a run record: {type(exc).__name__}: {str(exc)[:200]}",
+                "a run record (schema mpclab.run/1) or a comparison",
+            ) from None
         except TimeoutError:
             raise ApiError(
                 422, "body", f"the file could not be read within {UPLOAD_DEADLINE_S:g} s"

@@ -666,8 +666,14 @@ def load_replay(text: str | bytes, max_samples: int = MAX_REPLAY_SAMPLES) -> dic
     ):
         records = doc  # a comparison: one record per controller
     else:
-        records = {doc.get("controller", "run") if isinstance(doc, dict) else "run": doc}
-    if sum(len(r.get("t", ())) for r in records.values() if isinstance(r, dict)) > max_samples:
+        name = doc.get("controller") if isinstance(doc, dict) else None
+        records = {name if isinstance(name, str) else "run": doc}
+
+    def samples(r) -> int:  # before the checks: any JSON may come here
+        t = r.get("t") if isinstance(r, dict) else None
+        return len(t) if isinstance(t, list) else 0
+
+    if sum(samples(r) for r in records.values()) > max_samples:
         raise RunRecordError("t", f"more than {max_samples} samples in all")
     lanes = {}
     for name, rec in records.items():

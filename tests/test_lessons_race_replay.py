@@ -112,6 +112,26 @@ def test_replay_loads_a_comparison_as_one_lane_per_controller():
     assert str(info.value).count("q:") == 1  # said once, not "schema: schema: ..."
 
 
+@pytest.mark.parametrize(
+    "doc",
+    [
+        {"schema": "mpclab.run/1", "t": 0},  # t not a list
+        {"schema": "mpclab.run/1", "controller": [1], "t": []},  # an unhashable name
+        {"schema": "mpclab.run/1", "controller": {"a": 1}},
+        {"lmpc": {"schema": "mpclab.run/1", "t": 5}, "ampc": {"schema": "mpclab.run/1"}},
+        [1, 2, 3],
+        "a string",
+        None,
+    ],
+)
+def test_replay_of_a_malformed_record_is_a_run_record_error_not_a_crash(doc):
+    """Every shape of JSON gets RunRecordError naming a field (the route's 422), never a
+    TypeError on the way (which the server answered as a plain-text 500)."""
+    with pytest.raises(RunRecordError) as info:
+        load_replay(json.dumps(doc))
+    assert info.value.field and info.value.message
+
+
 def test_replay_refuses_more_samples_than_its_cap():
     rec = _record_json(duration=0.5)
     with pytest.raises(RunRecordError) as info:

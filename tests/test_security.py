@@ -760,6 +760,10 @@ def test_the_replay_route_declares_its_larger_body_limit_scoped_and_unscoped(lab
             lab.url("/replay"), headers={**json_type, "Content-Length": str(len(big))}, content=big
         )
         assert r.status_code == 413
+        # shapes a parser may trip on get the one envelope (a TypeError was a text 500)
+        for odd in (b'{"schema": "mpclab.run/1", "t": 0}', b'{"controller": [1], "t": []}'):
+            r = http.post(lab.url("/replay"), content=odd, headers=json_type)
+            assert r.status_code == 422 and r.json()["detail"][0]["field"], (odd, r.text[:200])
 
 
 # --------------------------------------------------------------------------- rate limits
