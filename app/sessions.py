@@ -565,15 +565,18 @@ class Session:
         if need and self.builder is not None:
             what = ", ".join(n.upper() for n in need)
             mpc = config.mpc
-            self.build_state = {
+            mine = {
                 "status": "building",
                 "what": f"{what} with p = {mpc.prediction_horizon}, m = {mpc.control_horizon}",
                 "since_s": time.time(),
             }
+            self.build_state = mine
             try:
                 self.builder.build(self.id, need, mpc)
             finally:
-                self.build_state = None
+                # a newer change's build (which cancelled this one) keeps its own state
+                if self.build_state is mine:
+                    self.build_state = None
         with self._build_lock:
             for name in names:
                 make_controller(name, self._build_robot, config.mpc)

@@ -86,6 +86,53 @@ def test_the_session_keeps_its_controller_while_a_build_runs(fresh_cache):
         manager.stop()
 
 
+def test_a_cancelled_build_leaves_the_newer_builds_state(fresh_cache):
+    """Two changes that need a build: the newer one cancels the older (as ControllerBuilds
+    does), and the older one's end must not clear the state the newer one shows ("building
+    p = 9" stays until that build ends). The builder is a stand-in that blocks: the fault
+    (a cancel at a chosen moment) is injected."""
+    from mpclab.app.sessions import Session
+
+    session = Session("b", "bf", mode="ampc")
+    first_started, second_started, release = (threading.Event() for _ in range(3))
+
+    class Builder:
+        def build(self, owner, names, mpc):
+            if mpc.prediction_horizon == 7:
+                first_started.set()
+                assert second_started.wait(30)
+                raise BuildCancelled("a newer change to this session replaced it")
+            second_started.set()
+            assert release.wait(30)
+            raise BuildCancelled("stopped by the test")  # no build here: nothing compiles
+
+    session.builder = Builder()
+    errors = []
+
+    def change(p):
+        try:
+            session.prebuild(
+                SimulationConfig(
+                    controller="ampc", mpc=MPCConfig(prediction_horizon=p, control_horizon=2)
+                )
+            )
+        except BuildCancelled as exc:
+            errors.append((p, str(exc)))
+
+    older = threading.Thread(target=change, args=(7,))
+    older.start()
+    assert first_started.wait(30)
+    newer = threading.Thread(target=change, args=(9,))
+    newer.start()
+    older.join(30)
+    assert [p for p, _ in errors] == [7]
+    state = session.build_state
+    assert state is not None and "p = 9" in state["what"], state
+    release.set()
+    newer.join(30)
+    assert session.build_state is None and [p for p, _ in errors] == [7, 9]
+
+
 def _compiling_worker(ready, scratch: str) -> None:
     """A stand-in for a build worker at its compile: its own group, a child process that
     would run long (as gcc and cc1 do), a temporary file removed in ``finally``."""
