@@ -212,6 +212,7 @@ def end_worker(proc, sig: int = signal.SIGTERM) -> None:
 def stop_workers(procs, wait_s: float = 2.0) -> int:
     """SIGTERM each worker's group, wait up to ``wait_s`` in all, then SIGKILL what is left;
     returns how many were still running (and were signalled)."""
+    procs = [proc for proc in procs if proc.pid is not None]  # one not started: no process
     running = [proc for proc in procs if proc.exitcode is None]
     for proc in running:
         end_worker(proc)
@@ -284,16 +285,31 @@ class ControllerBuilds:
         if older is not None and older.is_alive():
             self.cancelled += 1
             end_worker(older)
-        proc.start()
-        child.close()
         try:
+            try:
+                proc.start()
+            except Exception as exc:  # out of processes or file descriptors: said, not a 500
+                raise BuildFailed(f"no worker process could start: {exc}") from None
+            finally:
+                child.close()
             if not parent.poll(self.deadline_s):
                 self.timeouts += 1
                 raise BuildFailed(f"the build took more than {self.deadline_s:g} s")
             try:
                 kind, message = parent.recv()
             except EOFError:  # the process ended without a word: cancelled, or killed
-                raise BuildCancelled("a newer change to this session replaced it") from None
+                with self._lock:
+                    replaced = self._stopping or self._jobs.get(owner) is not proc
+                if replaced:
+                    raise BuildCancelled(
+                        "the server is stopping"
+                        if self._stopping
+                        else "a newer change to this session replaced it"
+                    ) from None
+                proc.join(WORKER_EXIT_S)
+                raise BuildFailed(  # killed (out of memory) or crashed in native code
+                    f"the build worker ended without an answer (exit code {proc.exitcode})"
+                ) from None
             proc.join(WORKER_EXIT_S)  # it answered and is on its way out: let it end itself
             if kind != "ok":
                 raise BuildFailed(message)

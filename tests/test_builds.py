@@ -58,6 +58,35 @@ def test_a_newer_build_cancels_the_older_and_the_deadline_holds(fresh_cache):
         quick.build("s2", ["nmpc"], MPCConfig(prediction_horizon=4, control_horizon=2))
 
 
+def test_a_build_worker_that_dies_without_a_newer_change_is_a_failure_not_a_cancel(fresh_cache):
+    """A worker killed mid-build (as the kernel's out-of-memory killer does) with no newer
+    change for the session: the request is told the build failed (422), not that a newer
+    change replaced it (409), which would have it wait for a change that never comes."""
+    import os
+    import signal
+
+    builds = ControllerBuilds(deadline_s=120)
+    killed = []
+
+    def kill_once_started():
+        end = time.monotonic() + 30
+        while time.monotonic() < end and not killed:
+            proc = builds._jobs.get("s1")
+            if proc is not None and proc.pid is not None:
+                time.sleep(0.3)  # into its imports and build
+                os.kill(proc.pid, signal.SIGKILL)
+                killed.append(proc.pid)
+            time.sleep(0.02)
+
+    killer = threading.Thread(target=kill_once_started)
+    killer.start()
+    with pytest.raises(BuildFailed, match="ended without an answer") as info:
+        builds.build("s1", ["ampc"], MPCConfig(prediction_horizon=9, control_horizon=3))
+    killer.join(30)
+    assert killed and "exit code -9" in str(info.value)
+    assert builds.cancelled == 0 and "s1" not in builds._jobs
+
+
 def test_the_session_keeps_its_controller_while_a_build_runs(fresh_cache):
     manager = SessionManager(max_sessions=2, max_per_client=2)
     session = manager.create(owner="t", mode="ampc")
