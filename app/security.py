@@ -12,7 +12,10 @@
 * **Body size** (:class:`Guard`): every request body is capped at :data:`MAX_BODY_BYTES`
   (413), chunked bodies included. A route that takes more declares it where it is defined,
   ``openapi_extra={"x-max-body-bytes": N}``; :func:`install` reads the declarations off the
-  app's routes, so renaming a route keeps its limit.
+  app's routes, so renaming a route keeps its limit. A body is received within
+  :data:`BODY_TIMEOUT_S` (408), at most :data:`MAX_BODIES_PER_CLIENT` at once from one
+  address and :data:`MAX_LARGE_BODIES` large ones server-wide (503), before the request
+  counts among the :data:`MAX_IN_FLIGHT` being answered: slow bodies hold no answer's slot.
 * **Rate limits**: the ``limits`` package (moving window per client address), attached to
   the routes they guard as a FastAPI dependency (:meth:`RateLimits.limit`): 429 with
   ``Retry-After``.
@@ -56,6 +59,13 @@ MAX_BODY_BYTES = 64 * 1024  # B: the largest request body (a full ConfigIn is ~2
 MAX_WS_MESSAGE_BYTES = 64 * 1024  # B: the largest WebSocket message a client may send
 MAX_IN_FLIGHT = 128  # HTTP requests being answered at once (503 beyond); idle sockets free
 BODY_TIMEOUT_S = 30.0  # s a client has to send a request body (408 beyond)
+#: Bodies being received at once from one client address (503 beyond). A body on its way is
+#: not a request being answered: 128 slow bodies counted in flight locked everyone out
+MAX_BODIES_PER_CLIENT = 8
+#: Bodies above LARGE_BODY_BYTES (uploads, up to 32 MiB) received at once server-wide (503
+#: beyond): each is held whole before its route runs
+MAX_LARGE_BODIES = 2
+LARGE_BODY_BYTES = 1024 * 1024
 MAX_STREAM_CLIENTS = 64  # live stream WebSocket clients at once (503 beyond)
 SEND_TIMEOUT_S = 5.0  # s a stream client may take no data before it is dropped
 DISCONNECT_GRACE_S = 0.05  # s a WebSocket route has to end by itself once its client left
@@ -78,6 +88,7 @@ class GuardStats:
     too_large: int = 0  # 413
     rate_limited: int = 0  # 429 by a rate limit
     busy: int = 0  # 429: too many configuration changes in flight
+    bodies_refused: int = 0  # 503: a client's bodies, or the large ones, at their cap
 
 
 @dataclass
@@ -296,6 +307,8 @@ class Guard:
         self.settings = settings or Settings()
         self.stats = stats or GuardStats()
         self._in_flight = 0  # requests being answered (one event loop: no lock needed)
+        self._bodies: dict[str, int] = {}  # bodies being received, per client address
+        self._large_bodies = 0
 
     async def __call__(self, scope, receive, send):
         kind = scope["type"]
@@ -315,6 +328,26 @@ class Guard:
 
     # ------------------------------------------------------------------ http
     async def _http(self, scope, receive, send):
+        headers = _headers(scope)
+        method, path = scope.get("method", "GET"), scope.get("path", "")
+        if method in UNSAFE_METHODS:
+            refused = self._origin_refused(headers, scope.get("scheme", "http"))
+            if refused:
+                return await _respond(send, 403, refused)
+        limit = self.settings.body_limit(method, path)
+        length = headers.get("content-length")
+        declared = None
+        if length is not None:
+            try:
+                declared = int(length)
+            except ValueError:
+                return await _respond(send, 400, "Content-Length is not a number")
+            if declared > limit:
+                return await self._too_large(send, limit)
+        body = await self._receive_body(scope, receive, send, headers, declared, limit)
+        if body is None:
+            return  # answered: too large, too slow, or too many at once
+        # only now a request to answer: one whose body is still on its way holds no slot
         if self._in_flight >= MAX_IN_FLIGHT:
             self.stats.busy += 1
             return await _respond(
@@ -325,39 +358,53 @@ class Guard:
             )
         self._in_flight += 1
         try:
-            await self._http_guarded(scope, receive, send)
+            await self.app(scope, _Replay(body, receive), send)
         finally:
             self._in_flight -= 1
 
-    async def _http_guarded(self, scope, receive, send):
-        headers = _headers(scope)
-        method, path = scope.get("method", "GET"), scope.get("path", "")
-        if method in UNSAFE_METHODS:
-            refused = self._origin_refused(headers, scope.get("scheme", "http"))
-            if refused:
-                return await _respond(send, 403, refused)
-        limit = self.settings.body_limit(method, path)
-        length = headers.get("content-length")
-        if length is not None:
-            try:
-                too_large = int(length) > limit
-            except ValueError:
-                return await _respond(send, 400, "Content-Length is not a number")
-            if too_large:
-                return await self._too_large(send, limit)
+    async def _receive_body(self, scope, receive, send, headers, declared, limit):
+        """The request's body, within BODY_TIMEOUT_S and the caps on bodies being received
+        (MAX_BODIES_PER_CLIENT, MAX_LARGE_BODIES); None once it has been answered."""
+        if declared == 0 or (declared is None and "transfer-encoding" not in headers):
+            body = await self._read_body(receive, limit)  # none on its way: at once
+            if body is None:
+                await self._too_large(send, limit)
+            return body
+        client = (scope.get("client") or ("?", 0))[0]
+        large = (declared or limit) > LARGE_BODY_BYTES
+        mine = self._bodies.get(client, 0)
+        if mine >= MAX_BODIES_PER_CLIENT or (large and self._large_bodies >= MAX_LARGE_BODIES):
+            self.stats.bodies_refused += 1
+            what = (
+                f"{MAX_LARGE_BODIES} large uploads are being received"
+                if mine < MAX_BODIES_PER_CLIENT
+                else f"{MAX_BODIES_PER_CLIENT} request bodies from this address are on their way"
+            )
+            await _respond(send, 503, f"{what}; retry", {"Retry-After": 2, "Connection": "close"})
+            return None
+        self._bodies[client] = mine + 1
+        self._large_bodies += large
         try:
             async with asyncio.timeout(BODY_TIMEOUT_S):
                 body = await self._read_body(receive, limit)
         except TimeoutError:
-            return await _respond(
+            await _respond(
                 send,
                 408,
                 f"the request body did not arrive within {BODY_TIMEOUT_S:g} s",
                 {"Connection": "close"},
             )
+            return None
+        finally:
+            self._large_bodies -= large
+            left = self._bodies[client] - 1
+            if left:
+                self._bodies[client] = left
+            else:
+                del self._bodies[client]
         if body is None:
-            return await self._too_large(send, limit)
-        await self.app(scope, _Replay(body, receive), send)
+            await self._too_large(send, limit)
+        return body
 
     async def _too_large(self, send, limit: int):
         self.stats.too_large += 1

@@ -54,6 +54,8 @@ SLOW_BYTE_PERIOD_S = 0.5  # a byte of the request head every 0.5 s
 SLOW_SEND_S = 15.0  # s the slow sockets keep sending
 SLOW_CLOSE_WAIT_S = 15.0  # s more for the server to close those still open
 LEGIT_PERIOD_S = 0.5  # a legitimate /api/health (new connection) this often meanwhile
+SLOW_BODY_ADDRESSES = 20  # slow bodies from this many loopback addresses, ...
+SLOW_BODY_S = 8.0  # ... each with its cap of bodies dribbled a byte every 0.5 s this long
 
 WS_BURST = 200  # WebSockets opened at once
 WS_ADDRESSES = 100  # from this many loopback addresses (2 each)
@@ -604,6 +606,94 @@ def test_slow_request_heads_do_not_lock_out_legitimate_requests(srv):
     assert all(a[2] == 200 for a in during), line
     assert len(closed) == SLOW_SOCKETS, line
     assert min(times) >= HEAD_TIMEOUT_S, line  # none before its deadline
+
+
+async def _slow_body(host, port, source, path, length, seconds, out) -> None:
+    """One client sending a whole request head, then its body a byte every
+    SLOW_BYTE_PERIOD_S for ``seconds``; records what the server answered meanwhile."""
+    loop = asyncio.get_running_loop()
+    head = (
+        f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+        f"Content-Length: {length}\r\n\r\n"
+    ).encode()
+    result = {"answer": b"", "source": source}
+    try:
+        reader, writer = await asyncio.open_connection(host, port, local_addr=(source, 0))
+    except OSError as exc:
+        result["connect_error"] = repr(exc)
+        out.append(result)
+        return
+    writer.write(head)
+    reading = asyncio.ensure_future(reader.read(4096))
+    t0 = loop.time()
+    try:
+        while loop.time() - t0 < seconds and not reading.done():
+            writer.write(b" ")
+            with contextlib.suppress(ConnectionError):
+                await writer.drain()
+            await asyncio.wait({reading}, timeout=SLOW_BYTE_PERIOD_S)
+        if reading.done():
+            with contextlib.suppress(ConnectionError):
+                result["answer"] = reading.result()
+    finally:
+        reading.cancel()
+        writer.close()
+        with contextlib.suppress(Exception):
+            await writer.wait_closed()
+    out.append(result)
+
+
+@pytest.mark.timeout(180)
+def test_slow_request_bodies_do_not_lock_out_legitimate_requests(srv):
+    """160 requests whose heads arrive whole and whose bodies come a byte every 0.5 s (8 from
+    each of 20 addresses: more than the 128 requests answered at once). Meanwhile a GET
+    /api/health every 0.5 s is answered 200 every time: a body on its way holds no answer's
+    slot. A 9th body from one address, and a 3rd large upload at once, get 503 at once."""
+    host, port = srv.base.removeprefix("http://").split(":")
+    per_client = security.MAX_BODIES_PER_CLIENT
+    sources = [f"127.0.4.{i + 1}" for i in range(SLOW_BODY_ADDRESSES)]
+
+    async def attack() -> tuple[list, list, list]:
+        slow: list = []
+        extra: list = []
+        large: list = []
+        tasks = [
+            _slow_body(host, int(port), src, "/api/target", 1000, SLOW_BODY_S, slow)
+            for src in sources
+            for _ in range(per_client)
+        ]
+        tasks += [  # uploads (the replay route takes 32 MiB), all from one more address
+            _slow_body(host, int(port), "127.0.4.200", "/api/replay", 30_000_000, 4.0, large)
+            for _ in range(security.MAX_LARGE_BODIES + 1)
+        ]
+        running = [asyncio.ensure_future(t) for t in tasks]
+        await asyncio.sleep(2.0)  # every slow body is on its way
+        await _slow_body(host, int(port), sources[0], "/api/target", 1000, 3.0, extra)
+        await asyncio.gather(*running)
+        return slow, extra, large
+
+    with Poller(srv.base, LEGIT_PERIOD_S, fresh=True, max_s=SLOW_BODY_S + 10) as legit:
+        t0 = time.time()
+        slow, extra, large = asyncio.run(attack())
+        t1 = t0 + SLOW_BODY_S
+    during = legit.within(t0 + 1.0, t1)
+    line = report(
+        "slow bodies",
+        sockets=len(slow),
+        connect_errors=sum("connect_error" in r for r in slow + extra + large),
+        answered_early=[r["answer"][:12].decode("latin-1") for r in slow if r["answer"]][:5],
+        extra=[r["answer"][:40].decode("latin-1") for r in extra],
+        large=[r["answer"][:12].decode("latin-1") for r in large],
+        legit_requests=len(during),
+        legit_other=[a[2] for a in during if a[2] != 200][:5],
+    )
+    assert not any("connect_error" in r for r in slow + extra + large), line
+    assert len(slow) == SLOW_BODY_ADDRESSES * per_client > security.MAX_IN_FLIGHT, line
+    assert not any(r["answer"] for r in slow), line  # each within its deadline and its cap
+    assert len(during) >= 0.6 * (SLOW_BODY_S - 1) / LEGIT_PERIOD_S, line  # the poller ran
+    assert all(a[2] == 200 for a in during), line
+    assert extra and extra[0]["answer"].startswith(b"HTTP/1.1 503"), line
+    assert sum(r["answer"].startswith(b"HTTP/1.1 503") for r in large) == 1, line
 
 
 # =========================================================================== WebSocket burst
