@@ -720,6 +720,10 @@ class Session:
             target = np.asarray(target, float)
             if target.shape != (6,) or not np.all(np.isfinite(target)):
                 raise ConfigError("target", "expected 6 finite values")
+        if config is not None and self.budget is not None:
+            # the step cost of a configuration not seen yet is measured here, unlocked (50
+            # probe steps): under the lock it held a stream that holds the scheduler's gate
+            self.budget.cost_of(self.mode if self.mode == "race" else config.controller, config)
         with self.lock:
             if config is not None:
                 self.configure(config, prebuilt=True)

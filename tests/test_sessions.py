@@ -429,6 +429,39 @@ def test_the_loop_budget_seats_what_it_holds_and_refuses_the_next_in_words(model
     assert mgr.create().cost_s == cost  # its share came back
 
 
+def test_a_reset_to_a_new_configuration_measures_its_cost_without_holding_the_session(
+    model, monkeypatch
+):
+    """A preset or a lesson resets to a configuration whose step cost is not known yet: it
+    is measured (50 probe steps) before the session's lock is taken. Held, a stream holding
+    the scheduler's gate waited for it, and so did every session of the server."""
+    mgr = SessionManager(max_sessions=4, max_per_client=4, model=model)
+    s = mgr.create()
+    held_during = []
+    measure = sessions_module.measure_step_cost
+
+    def watched(model_, mode, config):
+        free = []
+
+        def probe():  # from another thread, as the scheduler or a stream would
+            got = s.lock.acquire(blocking=False)
+            if got:
+                s.lock.release()
+            free.append(got)
+
+        t = threading.Thread(target=probe)
+        t.start()
+        t.join()
+        held_during.append(not free[0])
+        return measure(model_, mode, config)
+
+    monkeypatch.setattr(sessions_module, "measure_step_cost", watched)
+    fresh = SimulationConfig(controller="ampc", mpc=MPCConfig(ecr=123.0, prediction_horizon=6))
+    s.reset(config=fresh)
+    assert held_during == [False]  # measured once, with the session free
+    assert s.config.mpc.prediction_horizon == 6 and s.cost_s == mgr.budget.cost_of("ampc", fresh)
+
+
 def test_a_costlier_change_past_the_loop_budget_is_refused_naming_the_field_and_changes_nothing(
     model,
 ):
