@@ -29,6 +29,7 @@ log = logging.getLogger("mpclab.workers")
 UPLOAD_DEADLINE_S = 60.0  # s a run record may take to parse
 WORKER_NICE = 10  # the workers' priority below the server's
 WORKER_IDLE_S = 30.0  # s without a job after which a pool's worker processes end
+QUEUE_POLL_S = 0.05  # s between looks for a free worker process by a job waiting for one
 
 
 def _limit_memory(max_bytes: int | None) -> None:
@@ -82,8 +83,11 @@ class Workers:
         self.timeouts = 0
         self.idle_shutdowns = 0
 
-    def _executor(self) -> cf.ProcessPoolExecutor:
+    def _executor(self) -> cf.ProcessPoolExecutor | None:
+        """The pool, with a process taken for one job; None while every process has one."""
         with self._lock:
+            if self._in_flight >= self.processes:
+                return None
             if self._pool is None:
                 self._pool = cf.ProcessPoolExecutor(
                     max_workers=self.processes,
@@ -96,13 +100,20 @@ class Workers:
             return self._pool
 
     async def run(self, deadline_s: float, fn, *args):
-        """``fn(*args)`` in a worker process; TimeoutError past the deadline (the pool is
-        then replaced, its processes terminated)."""
-        pool = self._executor()
+        """``fn(*args)`` in a worker process; TimeoutError past the deadline. A job waits
+        for a free process first (no more jobs than processes are in the pool): the wait
+        counts in its deadline, but only a job that overran its own run replaces the pool
+        (its processes terminated), so one slow job never ends another, or a queued one."""
+        end = time.monotonic() + deadline_s
+        while (pool := self._executor()) is None:
+            if time.monotonic() >= end:
+                self.timeouts += 1
+                raise TimeoutError("every worker process was busy")
+            await asyncio.sleep(QUEUE_POLL_S)
         self.jobs += 1
         try:
             future = asyncio.wrap_future(pool.submit(fn, *args))
-            return await asyncio.wait_for(future, deadline_s)
+            return await asyncio.wait_for(future, max(0.0, end - time.monotonic()))
         except TimeoutError:
             self.timeouts += 1
             self._replace(pool)

@@ -269,6 +269,29 @@ def test_a_pool_without_work_lets_its_processes_end_and_a_new_job_starts_one():
         w.stop()
 
 
+def test_a_job_that_waits_for_a_busy_worker_times_out_alone_and_ends_no_other_job():
+    """One worker process, a 3 s job running and a second job with a 1.5 s deadline behind
+    it: the second times out while it waits, and the first ends with its answer (a queued
+    job's timeout used to replace the pool: the running job then ended as 'out of memory')."""
+    import asyncio
+
+    w = workers.Workers(processes=1, idle_s=None)
+
+    async def go():
+        first = asyncio.ensure_future(w.run(60, _sleep, 3.0))
+        await asyncio.sleep(0.2)
+        with pytest.raises(TimeoutError, match="busy"):
+            await w.run(1.5, _sleep, 0.0)
+        assert await first == 3.0
+        assert await w.run(60, _sleep, 0.0) == 0.0  # and the pool goes on
+
+    try:
+        asyncio.run(go())
+        assert w.timeouts == 1
+    finally:
+        w.stop()
+
+
 def test_a_pool_worker_ends_after_its_job_and_hands_its_memory_back():
     """A Workers job that made ~150 MB of small objects: its process ends after it, so the
     pool holds at most a fresh process (tens of MB) between jobs. Only the processes made
