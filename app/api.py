@@ -785,9 +785,13 @@ def session_routes(ctx, resolve) -> APIRouter:
     )
     async def lesson_variants(lesson_id: str, session: Writer) -> dict:
         lesson = lesson_by_id(lesson_id)
-        records = await asyncio.to_thread(
-            lambda: {v.label: run_variant(lesson, v) for v in lesson.variants}
-        )
+        # one lesson's variants at a time, server-wide: they run in this process (~0.1 s of
+        # simulation a lesson; a worker process would take ~1.5 s of CPU to start), so a
+        # class clicking at once shares the loop's GIL with one of them, not forty
+        async with ctx.variants_lock:
+            records = await asyncio.to_thread(
+                lambda: {v.label: run_variant(lesson, v) for v in lesson.variants}
+            )
         ok, text = lesson.check(records)
         ids = []
         for label, rec in records.items():

@@ -91,6 +91,8 @@ class ServerContext:
         self.report_workers = Workers()
         self._comparisons: dict[str, Comparison] = {}
         self._comparisons_lock = threading.Lock()
+        #: one lesson's variants run at a time, server-wide (they run in this process)
+        self.variants_lock = asyncio.Lock()
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
