@@ -166,6 +166,8 @@ class PageStudy:
     view: dict[str, Any] | None = None
     view_key: tuple | None = None
     view_lock: asyncio.Lock = field(default_factory=asyncio.Lock)
+    #: the finished study this one replaces: kept (and shown) until this one has started
+    previous: "PageStudy | None" = None
 
     def progress(self) -> dict[str, Any]:
         """{status, ran, target, feasible, error}; status: starting, running, done,
@@ -205,9 +207,12 @@ class PageStudy:
             self.stopped = True
 
     def discard(self) -> None:
-        """Stop it and remove its storage."""
+        """Stop it and remove its storage (and the finished one it was to replace)."""
         self.stop()
         shutil.rmtree(self.folder, ignore_errors=True)
+        previous, self.previous = self.previous, None
+        if previous is not None:
+            previous.discard()
 
 
 class Studies:
@@ -307,16 +312,25 @@ class Studies:
             self._count += 1
             folder = FilePath(tempfile.mkdtemp(prefix="mpclab-study-"))
             spec, request = spec_of(folder, f"page-{session.id[:6]}-{self._count}")
-            study = PageStudy(session.id, spec, folder, request)
+            study = PageStudy(session.id, spec, folder, request, previous=mine)
             self._studies[session.id] = study
-        if mine is not None:
-            mine.discard()
         return study
 
+    def started(self, study: PageStudy) -> None:
+        """The new study runs: the finished one it replaces goes (its trials, its folder)."""
+        previous, study.previous = study.previous, None
+        if previous is not None:
+            previous.discard()
+
     def forget(self, study: PageStudy) -> None:
+        """A study that could not start goes; the finished one it was to replace stays."""
         with self._lock:
             if self._studies.get(study.session_id) is study:
-                del self._studies[study.session_id]
+                if study.previous is not None:
+                    self._studies[study.session_id] = study.previous
+                else:
+                    del self._studies[study.session_id]
+        study.previous = None
         study.discard()
 
 
@@ -444,9 +458,13 @@ def study_routes(ctx, studies: Studies, resolve) -> APIRouter:
         except ConfigError as exc:
             studies.forget(study)
             raise FieldError(exc.field, exc.message) from None
+        except OSError as exc:  # no process could start (out of processes, of memory)
+            studies.forget(study)
+            raise ApiError(503, "study", f"the study's process could not start: {exc}") from None
         except BaseException:
             studies.forget(study)
             raise
+        studies.started(study)
         _niced(study.handle.process.pid)
         return study_out(study)
 

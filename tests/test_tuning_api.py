@@ -283,3 +283,38 @@ def test_starting_studies_is_rate_limited_per_client_and_refusals_cost_nothing(o
         stop_all(own)
     fields = envelope(own.post("/study", tiny), 429)
     assert "too many study requests" in fields[0]["msg"] and "retry in" in fields[0]["msg"]
+
+
+def test_a_new_study_that_cannot_start_leaves_the_finished_one_it_was_to_replace():
+    """A session's finished study is replaced only once the new one has started: a start
+    that fails (its worker late, no process) leaves the finished one, its trials on disk and
+    shown; a start that succeeds removes it. The study's process is stood in for (finished)."""
+    from types import SimpleNamespace
+
+    from mpclab.app.sessions import Session
+    from mpclab.app.tuning import Studies
+
+    session = Session("st-id", "st-follow", mode="lmpc")
+    studies = Studies(SimpleNamespace(sessions=lambda: [session]))
+    finished = SimpleNamespace(process=SimpleNamespace(is_alive=lambda: False, pid=None))
+
+    def spec_of(folder, name):
+        return SimpleNamespace(folder=folder, name=name, trials=10), {"study": name}
+
+    try:
+        first = studies.reserve(session, spec_of)
+        first.handle = finished
+        studies.started(first)
+        (first.folder / "journal").write_text("the first study's trials")
+        second = studies.reserve(session, spec_of)
+        assert studies.of(session) is second and (first.folder / "journal").exists()
+        studies.forget(second)  # its start failed
+        assert studies.of(session) is first and (first.folder / "journal").exists()
+        assert not second.folder.exists()
+        third = studies.reserve(session, spec_of)
+        third.handle = finished
+        studies.started(third)
+        assert studies.of(session) is third and not first.folder.exists()
+    finally:
+        studies.stop()
+    assert not third.folder.exists()
