@@ -741,7 +741,7 @@ def session_routes(ctx, resolve) -> APIRouter:
         "/replay",
         summary="Upload a run record (JSON, as `mpclab run --out` writes) to replay",
         openapi_extra={"x-max-body-bytes": UPLOAD_MAX_BYTES},
-        dependencies=[ctx.rate_limits.limit("upload", "10/minute")],
+        dependencies=[ctx.rate_limits.limit("upload", "10/minute", charge_refused=True)],
     )
     async def post_replay(request: Request, session: Writer) -> dict:
         raw = await request.body()

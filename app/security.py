@@ -169,10 +169,11 @@ class RateLimits:
         self._pending_lock = threading.Lock()
         self.rules: dict[str, RateLimitItem] = {}
 
-    def limit(self, name: str, rate: str, exempt=None):
+    def limit(self, name: str, rate: str, exempt=None, charge_refused: bool = False):
         """A FastAPI dependency; ``exempt(request) -> bool`` lets some requests through (the
         teacher's). A request the route refuses (an error raised through the dependency)
-        costs nothing."""
+        costs nothing, unless ``charge_refused``: for a route whose work is done before it
+        can refuse (an upload is parsed in full to find it is not a run record)."""
         item = parse(rate)
         self.rules[name] = item
 
@@ -198,10 +199,14 @@ class RateLimits:
                     f"retry in {retry} s",
                     headers={"Retry-After": str(retry)},
                 )
+            paid = False
             try:
                 yield  # the route runs; only a call that succeeds pays (a 409 or 422 does not)
+                paid = True
                 self.limiter.hit(item, name, client)
             finally:
+                if charge_refused and not paid:
+                    self.limiter.hit(item, name, client)
                 with self._pending_lock:
                     left = self._pending.get(key, 1) - 1
                     if left > 0:

@@ -803,6 +803,11 @@ def test_uploads_are_rate_limited_per_client(srv, own):
         codes, r = _limited(http, lambda h: h.post(own.url("/replay"), content=good), 10)
         assert codes == [200] * 10 + [429], codes
         _check_429(r, "upload")
+    # refused uploads pay too: each was read and parsed in full before it was refused
+    bad = b'{"schema": "mpclab.run/1", "t": [0.0]}'
+    with client_from(srv.base, "127.0.0.34") as http:
+        codes, r = _limited(http, lambda h: h.post(own.url("/replay"), content=bad), 10)
+        assert codes == [422] * 10 + [429], codes
 
 
 def test_new_sessions_are_rate_limited_per_client_the_teacher_exempt(srv):
