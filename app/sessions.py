@@ -623,22 +623,32 @@ class Session:
             self.mode_check(config.controller)
         if not prebuilt:
             self.prebuild(config)
+        held = self.cost_s
         self._admit(self.mode if self.mode == "race" else config.controller, config)
         with self.lock:
-            configs = {
-                name: (config if self.mode != "race" else replace(config, controller=name))
-                for name in self.lanes
-            }
+            lanes = dict(self.lanes)
             if self.mode != "race":  # the single lane may switch controller
-                (name,) = self.lanes
-                lane = self.lanes.pop(name)
-                lane.name = config.controller
-                self.lanes = {config.controller: lane}
+                (lane,) = lanes.values()
                 configs = {config.controller: config}
-            for name, lane in self.lanes.items():
-                lane.sim.configure(configs[name])
+                lanes = {config.controller: lane}
+            else:
+                configs = {name: replace(config, controller=name) for name in lanes}
+            applied: list[tuple[Lane, SimulationConfig]] = []
+            try:
+                for name, lane in lanes.items():
+                    old = lane.sim.config
+                    lane.sim.configure(configs[name])  # raises before it changes its lane
+                    applied.append((lane, old))
+            except Exception:  # every lane as it was, and the loop's time it held
+                for lane, old in reversed(applied):
+                    lane.sim.configure(old)
+                self.cost_s = held
+                raise
             if self.mode != "race":
+                (lane,) = lanes.values()
+                lane.name = config.controller
                 self.mode = config.controller
+            self.lanes = lanes
             self.config_version += 1
 
     def _admit(self, mode: str, config: SimulationConfig, field: str | None = None) -> None:
@@ -684,8 +694,13 @@ class Session:
             q, target = first.plant.q.copy(), first.target.copy()
         if mode == "race" or mode == "nmpc":
             self.live_check(replace(cfg, controller="nmpc"))
+        held = self.cost_s
         self._admit(mode, cfg, field="mode")
-        lanes = self._new_lanes(mode, cfg, q, target)  # built unlocked: the loop goes on
+        try:
+            lanes = self._new_lanes(mode, cfg, q, target)  # built unlocked: the loop goes on
+        except Exception:
+            self.cost_s = held  # nothing changed: nor does the loop's time it holds
+            raise
         with self.lock:
             self.lanes, self.mode = lanes, mode
             self._after_reset_locked()
@@ -1245,7 +1260,9 @@ class LoopBudget:
         self.load = load
         self.late_fraction = late_fraction
         self._costs: dict[tuple, float] = {}
-        self._lock = threading.Lock()
+        #: held while a seat or a costlier change is admitted (seats: with the
+        #: manager's lock inside it; the manager's never before it)
+        self.admitting = threading.Lock()
 
     def cost_of(self, mode: str, config: SimulationConfig) -> float:
         key = cost_key(mode, config)
@@ -1308,7 +1325,7 @@ class LoopBudget:
         """Reserve ``cost_s`` for ``session`` (seated or about to be), or raise ConfigError
         on ``field``. A change that costs no more than what the session holds passes. (A
         new seat is checked by the manager, under its own lock: :meth:`refusal`.)"""
-        with self._lock:
+        with self.admitting:
             others = self.reserved_s(but=session)
             why = self.refusal(cost_s, others) if cost_s > session.cost_s else None
             if why:
@@ -1614,7 +1631,9 @@ class SessionManager:
             f"Try again when a session ends (idle ones are closed after {self.idle_reap_s:g} "
             "s), or follow a share link."
         )
-        with self._lock:
+        # the budget's admission lock first: a costlier change admitted meanwhile
+        # (LoopBudget.admit) is counted here, and this seat there
+        with self.budget.admitting, self._lock:
             seats = [s for s in self._sessions.values() if not s.shared]
             if len(seats) >= self.max_sessions:
                 raise SeatsFull(

@@ -462,6 +462,40 @@ def test_a_reset_to_a_new_configuration_measures_its_cost_without_holding_the_se
     assert s.config.mpc.prediction_horizon == 6 and s.cost_s == mgr.budget.cost_of("ampc", fresh)
 
 
+def test_a_change_that_fails_in_one_lane_leaves_every_lane_and_the_reserved_time_as_they_were(
+    model,
+):
+    """A fault injected in the last lane's configure: in a race the lanes configured before
+    it go back, and a single session that was switching controller keeps its lane's name
+    and mode; either way the loop's time the session holds is what it held."""
+    mgr = SessionManager(max_sessions=4, max_per_client=4, model=model)
+
+    def fail(_config):
+        raise RuntimeError("injected: the build failed late")
+
+    for mode, change in (
+        ("race", lambda c: replace(c, mpc=c.mpc.replace(ecr=77.0))),
+        ("lmpc", lambda c: replace(c, controller="ampc", mpc=c.mpc.replace(ecr=77.0))),
+    ):
+        s = mgr.create(mode=mode)
+        s.step_now(3)
+        before = fingerprint(s)
+        held = s.cost_s
+        last = list(s.lanes.values())[-1]
+        last.sim.configure = fail  # the lane's own configure raises
+        with pytest.raises(RuntimeError, match="injected"):
+            s.configure(change(s.config))
+        del last.sim.configure
+        after = fingerprint(s)
+        before.pop("controllers"), after.pop("controllers")  # rebuilt, as they were
+        assert after == before, mode
+        assert [lane.name for lane in s.lanes.values()] == list(s.lanes), mode
+        assert all(lane.sim.config.mpc.ecr != 77.0 for lane in s.lanes.values()), mode
+        assert s.cost_s == held, mode
+        s.configure(change(s.config))  # and the same change applies once nothing fails
+        assert all(lane.sim.config.mpc.ecr == 77.0 for lane in s.lanes.values()), mode
+
+
 def test_a_costlier_change_past_the_loop_budget_is_refused_naming_the_field_and_changes_nothing(
     model,
 ):
