@@ -354,7 +354,10 @@ class Lane:
         self.move_changes = len(sim.target_changes)
         self.latest = None  # the latest Sample
         self.metrics: dict | None = None
-        self.metrics_changes = -1  # len(sim.target_changes) when the metrics were computed
+        #: the current move's number: one more at every new move and at every clear (a
+        #: count of set-point changes is not one: a trim folds old ones into one)
+        self.move_id = 0
+        self.metrics_move = -1  # the move_id the metrics are of
         self.stability: dict | None = None  # core's verdict over the last seconds, in words
 
     def step(self):
@@ -362,6 +365,7 @@ class Lane:
         if len(sim.target_changes) != self.move_changes:
             self.move.clear()
             self.move_changes = len(sim.target_changes)
+            self.move_id += 1
         sample = sim.step()
         self.latest = sample
         row = self.move.add(sample)
@@ -373,6 +377,7 @@ class Lane:
     def clear(self) -> None:
         self.move.clear()
         self.move_changes = len(self.sim.target_changes)
+        self.move_id += 1
         self.latest = None
         self.metrics = None
         self.stability = None
@@ -1103,27 +1108,30 @@ class Session:
             self.update_diagnostics()
             T = self.sample_time_s
             with self.lock:
+                # each lane with its move's number: a reset, a new mode or a new move
+                # while the work below runs unlocked makes what it finds stale
                 moves = {
-                    name: (lane.move.copy(), len(lane.sim.target_changes))
+                    name: (lane, lane.move_id, lane.move.copy())
                     for name, lane in self.lanes.items()
                     if lane.move.n >= 2
                 }
                 # the last seconds of each record: views of cells never written again
-                recent = {name: _recent(lane.sim) for name, lane in self.lanes.items()}
-            for name, args in recent.items():
+                recent = {
+                    name: (lane, lane.move_id, _recent(lane.sim))
+                    for name, lane in self.lanes.items()
+                }
+            for name, (lane, move_id, args) in recent.items():
                 verdict = clean_json(stability(**args)) if args is not None else None
                 with self.lock:
-                    lane = self.lanes.get(name)
-                    if lane is not None:
+                    if self.lanes.get(name) is lane and lane.move_id == move_id:
                         lane.stability = verdict
-            for name, (data, changes) in moves.items():
+            for name, (lane, move_id, data) in moves.items():
                 m = move_metrics(data, T)
                 m["samples"] = len(data["t"])
                 with self.lock:
-                    lane = self.lanes.get(name)
-                    if lane is not None:
+                    if self.lanes.get(name) is lane and lane.move_id == move_id:
                         lane.metrics = clean_json(m)
-                        lane.metrics_changes = changes
+                        lane.metrics_move = move_id
 
     def table(self) -> list[dict] | None:
         """The live Table 3 of the lanes over the current move (a race's comparison), from
@@ -1135,9 +1143,7 @@ class Session:
                 if any(lane.move.n < 2 for lane in lanes):
                     return None
                 if all(
-                    lane.metrics is not None
-                    and lane.metrics_changes == len(lane.sim.target_changes)
-                    for lane in lanes
+                    lane.metrics is not None and lane.metrics_move == lane.move_id for lane in lanes
                 ):
                     records = {name: {"metrics": lane.metrics} for name, lane in self.lanes.items()}
                     return clean_json(table3_rows(records))

@@ -496,6 +496,31 @@ def test_a_change_that_fails_in_one_lane_leaves_every_lane_and_the_reserved_time
         assert all(lane.sim.config.mpc.ecr == 77.0 for lane in s.lanes.values()), mode
 
 
+def test_metrics_computed_across_a_reset_are_not_taken_for_the_new_move(monkeypatch):
+    """The metrics are computed unlocked from a copy of the move: a reset that arrives
+    meanwhile (injected inside the computation) makes them stale, and they are dropped,
+    not written onto the cleared lane as the new move's; the next ones are taken."""
+    s = new_session(mode="lmpc")
+    s.set_target(MOVE)
+    s.step_now(120)
+    real = sessions_module.move_metrics
+
+    def with_a_reset_meanwhile(data, T):
+        out = real(data, T)
+        s.reset()
+        return out
+
+    monkeypatch.setattr(sessions_module, "move_metrics", with_a_reset_meanwhile)
+    s.update_metrics(force=True)
+    lane = s.primary
+    assert lane.metrics is None and lane.metrics_move != lane.move_id
+    monkeypatch.setattr(sessions_module, "move_metrics", real)
+    s.step_now(60)
+    s.update_metrics(force=True)
+    assert lane.metrics is not None and lane.metrics_move == lane.move_id
+    assert lane.metrics["samples"] == lane.move.n
+
+
 def test_a_costlier_change_past_the_loop_budget_is_refused_naming_the_field_and_changes_nothing(
     model,
 ):
