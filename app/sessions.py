@@ -539,12 +539,21 @@ class Session:
 
     def touch(self) -> None:
         """A viewer was seen: an idle-paused session goes on."""
-        self.last_seen = time.monotonic()
-        if self.idle_paused:
-            with self.lock:
+        with self.lock:  # with the reaper's decision (idle_pause): one or the other first
+            self.last_seen = time.monotonic()
+            if self.idle_paused:
                 self.idle_paused = False
                 self.resync = True
                 self._restart_pace()
+
+    def idle_pause(self, idle_s: float) -> bool:
+        """Pause it for being idle if nothing has seen it for ``idle_s`` (decided under the
+        lock, with the latest sight: a touch just before wins). True if it was paused."""
+        with self.lock:
+            if self.idle_paused or time.monotonic() - self.last_seen <= idle_s:
+                return False
+            self.idle_paused = True
+            return True
 
     # ------------------------------------------------------------------ changes
     def set_target(self, pose, *, from_lesson: bool = False) -> None:
@@ -1720,7 +1729,7 @@ class SessionManager:
                 self.remove(s.id)
                 self.reaped += 1
             elif idle > self.idle_pause_s and not s.idle_paused:
-                s.idle_paused = True
+                s.idle_pause(self.idle_pause_s)
 
     def bound_runs(self, max_samples: int = MAX_STORED_SAMPLES) -> int:
         """Drop the oldest kept runs, server-wide, until they hold at most ``max_samples``

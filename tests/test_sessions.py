@@ -521,6 +521,21 @@ def test_metrics_computed_across_a_reset_are_not_taken_for_the_new_move(monkeypa
     assert lane.metrics["samples"] == lane.move.n
 
 
+def test_the_idle_pause_is_decided_with_the_latest_sight_of_the_session():
+    """The reaper read an old last_seen, a request touched the session, and the reaper then
+    paused it anyway. Now the pause is decided under the session's lock, on its latest
+    sight: a touch before it wins; one after it resumes the session."""
+    s = new_session(mode="lmpc")
+    s.last_seen -= 100.0  # what the reaper saw: idle for 100 s
+    s.touch()  # a request meanwhile
+    assert not s.idle_pause(60.0) and not s.idle_paused
+    s.last_seen -= 100.0
+    assert s.idle_pause(60.0) and s.idle_paused and not s.live
+    assert not s.idle_pause(60.0)  # once
+    s.touch()
+    assert not s.idle_paused and s.live
+
+
 def test_a_costlier_change_past_the_loop_budget_is_refused_naming_the_field_and_changes_nothing(
     model,
 ):
