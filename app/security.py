@@ -23,7 +23,9 @@
   :data:`BUILD_PER_CLIENT` such changes per client and :data:`BUILD_MAX` server-wide are in
   flight (:meth:`Builds.slot`, a dependency of the routes that build; 429 beyond).
 * **Live stream** (every WebSocket route): at most :data:`MAX_STREAM_CLIENTS` clients (503
-  beyond; the slot is taken at the handshake, so a burst cannot overshoot the cap). A client
+  beyond; the slot is taken at the handshake, so a burst cannot overshoot the cap), and
+  :data:`MAX_STREAMS_PER_CLIENT` from one address (429; the teacher's token, in
+  ``X-Teacher-Token``, is exempt). A client
   that takes no data for :data:`SEND_TIMEOUT_S` is dropped (the page reconnects).
 
 Every refusal is the API's one error envelope (:mod:`mpclab.app.errors`).
@@ -44,6 +46,7 @@ import re
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from urllib.parse import urlsplit
 
@@ -67,6 +70,9 @@ MAX_BODIES_PER_CLIENT = 8
 MAX_LARGE_BODIES = 2
 LARGE_BODY_BYTES = 1024 * 1024
 MAX_STREAM_CLIENTS = 64  # live stream WebSocket clients at once (503 beyond)
+#: ... and from one client address (429 beyond; the teacher's token is exempt): a student's
+#: tabs and their followers, not a script taking every stream of the class
+MAX_STREAMS_PER_CLIENT = 16
 SEND_TIMEOUT_S = 5.0  # s a stream client may take no data before it is dropped
 DISCONNECT_GRACE_S = 0.05  # s a WebSocket route has to end by itself once its client left
 BUILD_PER_CLIENT = 2  # configuration changes in flight per client address
@@ -85,6 +91,7 @@ class GuardStats:
     stream_dropped: int = 0  # clients dropped for taking no data for SEND_TIMEOUT_S
     refused_origin: int = 0
     refused_full: int = 0  # stream handshakes refused at MAX_STREAM_CLIENTS
+    refused_per_client: int = 0  # ... and at MAX_STREAMS_PER_CLIENT from one address
     too_large: int = 0  # 413
     rate_limited: int = 0  # 429 by a rate limit
     busy: int = 0  # 429: too many configuration changes in flight
@@ -99,6 +106,10 @@ class Settings:
     loopback_only: bool = True
     max_body_bytes: int = MAX_BODY_BYTES
     max_stream_clients: int = MAX_STREAM_CLIENTS
+    max_streams_per_client: int = MAX_STREAMS_PER_CLIENT
+    #: headers (dict) -> True for a handshake past the per-client cap (the teacher's token
+    #: in X-Teacher-Token: a script that follows a whole class); None: none is
+    stream_exempt: Callable[[dict], bool] | None = None
     send_timeout_s: float = SEND_TIMEOUT_S
     build_per_client: int = BUILD_PER_CLIENT
     build_max: int = BUILD_MAX
@@ -313,6 +324,7 @@ class Guard:
         self.stats = stats or GuardStats()
         self._in_flight = 0  # requests being answered (one event loop: no lock needed)
         self._bodies: dict[str, int] = {}  # bodies being received, per client address
+        self._streams: dict[str, int] = {}  # live streams, per client address
         self._large_bodies = 0
 
     async def __call__(self, scope, receive, send):
@@ -453,9 +465,24 @@ class Guard:
                     "a tab and reload"
                 ),
             )
+        client = (scope.get("client") or ("?", 0))[0]
+        mine = self._streams.get(client, 0)
+        exempt = self.settings.stream_exempt
+        if mine >= self.settings.max_streams_per_client and not (exempt and exempt(headers)):
+            stats.refused_per_client += 1
+            return await _refuse_handshake(
+                scope,
+                send,
+                429,
+                (
+                    f"this address already has {mine} live streams open (at most "
+                    f"{self.settings.max_streams_per_client}); close a tab and reload"
+                ),
+            )
         stats.stream_clients += 1
         stats.stream_total += 1
         stats.stream_peak = max(stats.stream_peak, stats.stream_clients)
+        self._streams[client] = mine + 1
         timeout = self.settings.send_timeout_s
 
         async def guarded_send(message):
@@ -473,6 +500,11 @@ class Guard:
             await self._run_until_gone(scope, receive, guarded_send)
         finally:
             stats.stream_clients -= 1
+            left = self._streams.get(client, 1) - 1
+            if left > 0:
+                self._streams[client] = left
+            else:
+                self._streams.pop(client, None)
 
     async def _run_until_gone(self, scope, receive, send) -> None:
         """Run a WebSocket route, and end it as soon as its client is gone. A route that
@@ -666,6 +698,7 @@ def health_router(ctx, guard_stats: GuardStats, settings: Settings) -> APIRouter
             "limits": {
                 "max_body_bytes": settings.max_body_bytes,
                 "max_stream_clients": settings.max_stream_clients,
+                "max_streams_per_client": settings.max_streams_per_client,
                 "send_timeout_s": settings.send_timeout_s,
                 "build_per_client": settings.build_per_client,
                 "build_max": settings.build_max,
@@ -735,6 +768,10 @@ def install(app, ctx, settings: Settings | None = None) -> GuardStats:
     stats = ctx.guard_stats
     app.include_router(health_router(ctx, stats, settings))
     settings.body_limits = declared_body_limits(app)
+    if settings.stream_exempt is None:
+        settings.stream_exempt = lambda headers: ctx.is_teacher_token(
+            headers.get("x-teacher-token")
+        )
     app.add_middleware(Guard, settings=settings, stats=stats)
     if settings.loopback_only:
         app.add_middleware(TrustedHost, allowed_hosts=list(LOOPBACK_HOSTS))

@@ -66,7 +66,10 @@ async def _session(client: httpx.AsyncClient, mode: str) -> str | None:
 
 async def _follow(ws_base: str, sid: str, stop: asyncio.Event, counts: dict) -> None:
     """Read the session's stream as the page does, until stopped."""
-    async with websockets.connect(f"{ws_base}/api/sessions/{sid}/stream?decimate=2") as ws:
+    async with websockets.connect(  # as the teacher: past one address's cap of streams
+        f"{ws_base}/api/sessions/{sid}/stream?decimate=2",
+        additional_headers={"X-Teacher-Token": TEACHER_TOKEN},
+    ) as ws:
         while not stop.is_set():
             try:
                 message = await asyncio.wait_for(ws.recv(), 1.0)

@@ -70,30 +70,40 @@ class ClientStats:
     largest_message: int = 0
 
 
+def _source(block: int, i: int) -> str:
+    """A loopback address of its own for client ``i`` (127.0.``block``.x): the server caps
+    the live streams of one address, as it would the tabs of one student."""
+    return f"127.0.{block}.{i % 250 + 1}"
+
+
 def _ws_url(base: str, decimate: int = 2) -> str:
     return base.replace("http://", "ws://", 1) + f"/api/stream?decimate={decimate}"
 
 
-async def _slow_socket(base: str) -> socket.socket:
+async def _slow_socket(base: str, source: str) -> socket.socket:
     """A connected socket with a small receive buffer: the server sees a slow reader."""
     parts = urlsplit(base)
     s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    s.bind((source, 0))
     s.setblocking(False)
     await asyncio.get_running_loop().sock_connect(s, (parts.hostname, parts.port))
     return s
 
 
 async def stream_client(
-    base: str, stop_at: float, stats: ClientStats, slow: bool, slow_period_s: float
+    base: str, stop_at: float, stats: ClientStats, slow: bool, slow_period_s: float, source: str
 ) -> None:
-    """Read /api/stream until stop_at; reconnect when the server drops the connection."""
+    """Read /api/stream until stop_at (from address ``source``); reconnect when the server
+    drops the connection."""
     loop = asyncio.get_running_loop()
     while loop.time() < stop_at:
-        kw = dict(max_size=16 * 1024 * 1024, proxy=None, open_timeout=10, close_timeout=2)
+        kw: dict = dict(max_size=16 * 1024 * 1024, proxy=None, open_timeout=10, close_timeout=2)
         try:
             if slow:
-                kw.update(sock=await _slow_socket(base), max_queue=1)
+                kw.update(sock=await _slow_socket(base, source), max_queue=1)
+            else:
+                kw.update(local_addr=(source, 0))
             async with connect(_ws_url(base), **kw) as ws:
                 last_t = None
                 epoch = None
@@ -131,11 +141,13 @@ async def stream_client(
             await asyncio.sleep(0.5)
 
 
-async def stalled_client(base: str, stop_at: float) -> None:
+async def stalled_client(base: str, stop_at: float, source: str) -> None:
     """Handshake, then never read until stop_at (the server should drop it: by its send
     timeout, or by uvicorn's keepalive ping timeout, whichever comes first)."""
     parts = urlsplit(base)
-    reader, writer = await asyncio.open_connection(parts.hostname, parts.port)
+    reader, writer = await asyncio.open_connection(
+        parts.hostname, parts.port, local_addr=(source, 0)
+    )
     try:
         sock = writer.get_extra_info("socket")
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
@@ -177,7 +189,11 @@ async def connect_leave(
                 await asyncio.wait_for(ws.recv(), 10)
             return None
         async with connect(
-            _ws_url(base), proxy=None, open_timeout=10, max_size=16 * 1024 * 1024
+            _ws_url(base),
+            proxy=None,
+            open_timeout=10,
+            max_size=16 * 1024 * 1024,
+            local_addr=(_source(6, i), 0),
         ) as ws:
             await asyncio.wait_for(ws.recv(), 10)
             if i % 3 == 2:  # abrupt: no closing handshake
@@ -250,12 +266,14 @@ async def soak(
         stats = [ClientStats() for _ in range(clients)]
         health: list[dict] = []
         tasks = [
-            asyncio.create_task(stream_client(base, stop_at, st, i < slow, slow_period_s))
+            asyncio.create_task(
+                stream_client(base, stop_at, st, i < slow, slow_period_s, _source(5, i))
+            )
             for i, st in enumerate(stats)
         ]
         tasks += [
-            asyncio.create_task(stalled_client(base, stop_at))
-            for _ in range(max(0, min(stalled, 10)))
+            asyncio.create_task(stalled_client(base, stop_at, _source(7, i)))
+            for i in range(max(0, min(stalled, 10)))
         ]
         poller = asyncio.create_task(_poll(http, stop_at - 1.0, health, 5.0))
         await asyncio.wait_for(asyncio.gather(*tasks, poller), seconds + 60)

@@ -366,8 +366,11 @@ def test_sigterm_with_twenty_sessions_live_and_their_streams_open(tmp_path):
 
         async def follow(sid: str) -> None:
             try:
-                async with connect(
-                    f"{ws_base}/api/sessions/{sid}/stream", proxy=None, open_timeout=30
+                async with connect(  # a student each, from an address each
+                    f"{ws_base}/api/sessions/{sid}/stream",
+                    proxy=None,
+                    open_timeout=30,
+                    local_addr=(f"127.0.8.{sids.index(sid) + 1}", 0),
                 ) as ws:
                     await asyncio.wait_for(ws.recv(), 30)
                     streaming.append(sid)

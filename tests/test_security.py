@@ -14,6 +14,7 @@ that use up a per-address limit come from a loopback address of their own (127.0
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
 import math
@@ -938,10 +939,12 @@ def test_the_stream_cap_holds_when_many_connect_at_once(srv, own):
         hold = asyncio.Event()
         outcome: list = []
 
-        async def one(url):
+        async def one(i, url):
             await gate.wait()
-            try:
-                async with connect(url, proxy=None, open_timeout=30) as ws:
+            try:  # each from an address of its own: one address has a cap of its own
+                async with connect(
+                    url, proxy=None, open_timeout=30, local_addr=(f"127.0.9.{i + 1}", 0)
+                ) as ws:
                     await asyncio.wait_for(ws.recv(), 30)
                     outcome.append(101)
                     await hold.wait()
@@ -949,7 +952,7 @@ def test_the_stream_cap_holds_when_many_connect_at_once(srv, own):
                 outcome.append(exc.response.status_code)
                 outcome.append(("body", exc.response.body))
 
-        tasks = [asyncio.create_task(one(url)) for url in urls]
+        tasks = [asyncio.create_task(one(i, url)) for i, url in enumerate(urls)]
         await asyncio.sleep(0.2)
         gate.set()
         deadline = asyncio.get_running_loop().time() + 60
@@ -969,6 +972,52 @@ def test_the_stream_cap_holds_when_many_connect_at_once(srv, own):
     assert health["guards"]["stream_clients"] <= cap and health["guards"]["stream_peak"] <= cap
     for _, body in (o for o in outcome if isinstance(o, tuple)):
         assert json.loads(body)["detail"][0]["msg"], body
+    deadline = time.monotonic() + 10
+    while srv.get("/api/health").json()["guards"]["stream_clients"] and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert srv.get("/api/health").json()["guards"]["stream_clients"] == 0
+
+
+@pytest.mark.timeout(120)
+def test_one_address_cannot_take_every_stream_the_teacher_exempt(srv, own):
+    """From one address the 17th live stream is refused (429, in words) while the 16 stay
+    open; another address still gets one; the teacher's token (X-Teacher-Token) opens
+    more from the first address. Closed, the address's count goes back to 0."""
+    from websockets.asyncio.client import connect
+    from websockets.exceptions import InvalidStatus
+
+    cap = security.MAX_STREAMS_PER_CLIENT
+    url = srv.base.replace("http://", "ws://") + own.url("/stream")
+
+    async def go():
+        async with contextlib.AsyncExitStack() as stack:
+            for _ in range(cap):
+                ws = await stack.enter_async_context(
+                    connect(url, proxy=None, open_timeout=30, local_addr=("127.0.0.61", 0))
+                )
+                await asyncio.wait_for(ws.recv(), 30)
+            with pytest.raises(InvalidStatus) as refused:
+                async with connect(url, proxy=None, local_addr=("127.0.0.61", 0)):
+                    pass
+            other = await stack.enter_async_context(
+                connect(url, proxy=None, local_addr=("127.0.0.62", 0))
+            )
+            await asyncio.wait_for(other.recv(), 30)
+            teacher = await stack.enter_async_context(
+                connect(
+                    url,
+                    proxy=None,
+                    local_addr=("127.0.0.61", 0),
+                    additional_headers={"X-Teacher-Token": srv.teacher_token},
+                )
+            )
+            await asyncio.wait_for(teacher.recv(), 30)
+            return refused.value.response
+
+    response = asyncio.run(go())
+    assert response.status_code == 429, response.status_code
+    msg = json.loads(response.body)["detail"][0]["msg"]
+    assert f"already has {cap} live streams" in msg, msg
     deadline = time.monotonic() + 10
     while srv.get("/api/health").json()["guards"]["stream_clients"] and time.monotonic() < deadline:
         time.sleep(0.1)
