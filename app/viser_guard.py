@@ -39,9 +39,10 @@ What is refused, in this order:
   send one), or when it is the Viser port's own origin for the host name the client used
   (the iframe's page: the ``Host`` header's scheme://host:port), or one of the page origins
   the caller allows (the API port's). ``Origin: null`` and anything else: 403.
-* **Connections**: at most :attr:`ViserGuardSettings.max_connections` at once (503 beyond).
-  The slot is taken in ``process_request``, which runs on the server's one event loop
-  without awaiting, so a burst cannot overshoot the cap.
+* **Connections**: at most :attr:`ViserGuardSettings.max_connections` at once (503 beyond),
+  and :attr:`ViserGuardSettings.max_views_per_client` 3D views (WebSockets) from one client
+  address (429 beyond). The slot is taken in ``process_request``, which runs on the
+  server's one event loop without awaiting, so a burst cannot overshoot the cap.
 
 Every HTTP response (viser's files and the refusals) carries
 ``Content-Security-Policy: frame-ancestors <page origins>`` so that only the dashboard's
@@ -82,6 +83,10 @@ from .security import is_loopback_name, same_origin, split_host
 log = logging.getLogger("mpclab.viser_guard")
 
 MAX_CONNECTIONS = 96  # Viser connections at once (HTTP requests and WebSockets; 503 beyond)
+#: 3D views (WebSockets) open at once from one client address (429 beyond): a student's
+#: tabs, not a script holding the class's slots (its asset requests are not counted: a page
+#: load fetches several at once, and they end)
+MAX_VIEWS_PER_CLIENT = 16
 MAX_FRAME_BYTES = 1 << 20  # B: the largest frame/message a Viser client may send (1 MiB)
 VISER_HANDLER_MODULE = "viser.infra._infra"  # where viser's ws_handler is defined (1.1.1)
 
@@ -122,6 +127,7 @@ class ViserGuardSettings:
 
     loopback_only: bool | None = None
     max_connections: int = MAX_CONNECTIONS
+    max_views_per_client: int = MAX_VIEWS_PER_CLIENT
     max_frame_bytes: int = MAX_FRAME_BYTES
 
 
@@ -135,6 +141,7 @@ class ViserGuardStats:
     refused_host: int = 0  # 400: foreign Host
     refused_origin: int = 0  # 403: foreign Origin on a handshake
     refused_full: int = 0  # 503: no slot left
+    refused_per_client: int = 0  # 429: MAX_VIEWS_PER_CLIENT views open from the address
     closed_too_large: int = 0  # connections closed for a frame over the cap (1009)
     index_styled: int = 0  # viser index.html answers given EMBED_STYLE
     index_unstyled: int = 0  # viser index.html answers it could not be added to (no <head>)
@@ -181,6 +188,7 @@ class ViserGuard:
         self.stats = ViserGuardStats()
         self._lock = threading.Lock()
         self._holders: set[int] = set()  # id() of the connections holding a slot
+        self._views: dict[int, str] = {}  # id() of the WebSockets -> their client address
         self.installed = 0  # times viser's serve() went through the wrapper
         self._styled: dict[tuple[bytes, str], bytes | None] = {}  # viser's body -> ours
 
@@ -230,23 +238,37 @@ class ViserGuard:
         return f"Origin {origin!r} refused: only the dashboard's page may open the 3D view"
 
     # ------------------------------------------------------------------ slots
-    def _take_slot(self, connection) -> bool:
+    def _views_of(self, connection) -> tuple[str, int]:
+        """(the connection's client address, the 3D views it has open now)."""
+        address = (getattr(connection, "remote_address", None) or ("?",))[0]
+        return address, sum(1 for a in self._views.values() if a == address)
+
+    def _take_slot(self, connection, view: bool = False) -> str | None:
+        """Take a slot (and, for a WebSocket, one of its address's views): None, or why not
+        ("full", "client")."""
         with self._lock:
             key = id(connection)
             if key in self._holders:
-                return True
+                return None
             if len(self._holders) >= self.settings.max_connections:
                 self.stats.refused_full += 1
-                return False
+                return "full"
+            if view:
+                address, open_views = self._views_of(connection)
+                if open_views >= self.settings.max_views_per_client:
+                    self.stats.refused_per_client += 1
+                    return "client"
+                self._views[key] = address
             self._holders.add(key)
             stats = self.stats
             stats.connections = len(self._holders)
             stats.peak = max(stats.peak, stats.connections)
-            return True
+            return None
 
     def _release(self, connection) -> None:
         with self._lock:
             self._holders.discard(id(connection))
+            self._views.pop(id(connection), None)
             self.stats.connections = len(self._holders)
             sent = getattr(connection.protocol, "close_sent", None)
             if sent is not None and sent.code == 1009:
@@ -257,6 +279,7 @@ class ViserGuard:
             return {
                 **asdict(self.stats),
                 "max_connections": self.settings.max_connections,
+                "max_views_per_client": self.settings.max_views_per_client,
                 "max_frame_bytes": self.settings.max_frame_bytes,
                 "loopback_only": self.loopback_only,
             }
@@ -340,11 +363,18 @@ class ViserGuard:
                 if refused:
                     self.stats.refused_origin += 1
                     return self._refuse(403, refused)
-            if not self._take_slot(connection):
+            refused_slot = self._take_slot(connection, view=upgrade)
+            if refused_slot == "full":
                 return self._refuse(
                     503,
                     f"too many 3D views open (at most {self.settings.max_connections}); "
                     "close a tab and reload",
+                )
+            if refused_slot == "client":
+                return self._refuse(
+                    429,
+                    f"this address already has {self.settings.max_views_per_client} 3D views "
+                    "open; close a tab and reload",
                 )
             self.stats.accepted += 1
             response = inner(connection, request) if inner is not None else None

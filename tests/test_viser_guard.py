@@ -27,6 +27,7 @@ from mpclab.app.viser_guard import (
     EMBED_STYLE_ID,
     MAX_CONNECTIONS,
     MAX_FRAME_BYTES,
+    MAX_VIEWS_PER_CLIENT,
     loopback_page_origins,
 )
 from websockets.asyncio.client import connect as async_connect
@@ -165,15 +166,18 @@ def test_200_connections_at_once_get_at_most_the_cap(scene):
     port = scene.port
 
     async def burst():
-        async def one():
-            try:
+        async def one(i):
+            try:  # two from each of 100 addresses: under one address's cap of views
                 return await async_connect(
-                    f"ws://127.0.0.1:{port}/", subprotocols=[SUBPROTOCOL], open_timeout=10
+                    f"ws://127.0.0.1:{port}/",
+                    subprotocols=[SUBPROTOCOL],
+                    open_timeout=10,
+                    local_addr=(f"127.0.10.{i % 100 + 1}", 0),
                 )
             except InvalidStatus as exc:
                 return exc.response.status_code
 
-        results = await asyncio.gather(*(one() for _ in range(200)))
+        results = await asyncio.gather(*(one(i) for i in range(200)))
         opened = [r for r in results if not isinstance(r, int)]
         statuses = sorted({r for r in results if isinstance(r, int)})
         peak = scene.guard.stats.connections
@@ -186,6 +190,43 @@ def test_200_connections_at_once_get_at_most_the_cap(scene):
     assert statuses == [503]
     assert peak == MAX_CONNECTIONS
     # the slots come back when the connections close
+    deadline = time.monotonic() + 5
+    while scene.guard.stats.connections and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert scene.guard.stats.connections == 0
+    assert refused_status(port) is None
+
+
+def test_one_address_gets_at_most_its_cap_of_3d_views(scene):
+    """16 3D views from one address stay open, the 17th is refused (429, in words), another
+    address still gets one; the views' slots come back when they close."""
+    port = scene.port
+    cap = MAX_VIEWS_PER_CLIENT
+
+    async def go():
+        def view(address):
+            return async_connect(
+                f"ws://127.0.0.1:{port}/",
+                subprotocols=[SUBPROTOCOL],
+                open_timeout=10,
+                local_addr=(address, 0),
+            )
+
+        mine = [await view("127.0.0.71") for _ in range(cap)]
+        try:
+            with pytest.raises(InvalidStatus) as refused:
+                await view("127.0.0.71")
+            other = await view("127.0.0.72")
+            await other.close()
+        finally:
+            for ws in mine:
+                await ws.close()
+        return refused.value.response
+
+    response = asyncio.run(go())
+    assert response.status_code == 429
+    assert f"already has {cap} 3D views" in response.body.decode()
+    assert scene.guard.stats.refused_per_client >= 1
     deadline = time.monotonic() + 5
     while scene.guard.stats.connections and time.monotonic() < deadline:
         time.sleep(0.02)
