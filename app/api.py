@@ -59,7 +59,7 @@ from .sessions import (
     clean_json,
     json_bytes,
 )
-from .workers import UPLOAD_DEADLINE_S, parse_replay
+from .workers import UPLOAD_DEADLINE_S, WorkersBusy, parse_replay
 
 DEG = math.pi / 180.0
 STREAM_PERIOD_S = 0.05  # the WebSocket pushes increments at 20 Hz
@@ -757,6 +757,10 @@ def session_routes(ctx, resolve) -> APIRouter:
                 f"not a run record: {type(exc).__name__}: {str(exc)[:200]}",
                 "a run record (schema mpclab.run/1) or a comparison",
             ) from None
+        except WorkersBusy as exc:  # never tried: the server is busy, not the file bad
+            raise ApiError(
+                503, "body", f"the file was not read: {exc}", headers={"Retry-After": "5"}
+            ) from None
         except TimeoutError:
             raise ApiError(
                 422, "body", f"the file could not be read within {UPLOAD_DEADLINE_S:g} s"
@@ -986,6 +990,8 @@ async def worker_call(workers, deadline_s: float, status: int, field: str, what:
     :class:`ApiError` of ``status`` naming ``field``, ``what`` saying what could not be done."""
     try:
         return await workers.run(deadline_s, fn, *args)
+    except WorkersBusy as exc:  # never tried: the server is busy
+        raise ApiError(503, field, f"{what}: {exc}", headers={"Retry-After": "5"}) from None
     except TimeoutError:
         raise ApiError(status, field, f"{what} within {deadline_s:g} s") from None
     except MemoryError as exc:

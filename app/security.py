@@ -210,14 +210,15 @@ class RateLimits:
                     f"retry in {retry} s",
                     headers={"Retry-After": str(retry)},
                 )
-            paid = False
             try:
                 yield  # the route runs; only a call that succeeds pays (a 409 or 422 does not)
-                paid = True
                 self.limiter.hit(item, name, client)
-            finally:
-                if charge_refused and not paid:
+            except BaseException as exc:
+                # ... unless charge_refused; a busy server's 503 is not the caller's doing
+                if charge_refused and getattr(exc, "status", None) != 503:
                     self.limiter.hit(item, name, client)
+                raise
+            finally:
                 with self._pending_lock:
                     left = self._pending.get(key, 1) - 1
                     if left > 0:

@@ -15,6 +15,7 @@ processes terminated, when the server stops.
 from __future__ import annotations
 
 import asyncio
+import collections
 import concurrent.futures as cf
 import contextlib
 import logging
@@ -53,10 +54,15 @@ def parse_replay(raw: bytes, max_samples: int) -> dict:
     return load_replay(raw, max_samples=max_samples)
 
 
+class WorkersBusy(RuntimeError):
+    """Every worker process stayed busy for the job's whole deadline: the server is busy,
+    the job itself was never tried (503, not the caller's fault)."""
+
+
 class Workers:
     """A small pool of worker processes for jobs with deadlines. The processes exist while
-    there is work: once no job has run for ``idle_s`` the pool is shut down, and the next
-    job starts a new one."""
+    there is work: a pool that has run ``jobs_per_process`` jobs a process ends once none
+    runs, one that has had no job for ``idle_s`` too, and the next job starts a new one."""
 
     def __init__(
         self,
@@ -67,53 +73,70 @@ class Workers:
     ):
         self.processes = processes
         self.memory_limit_bytes = memory_limit_bytes
-        #: a worker process ends after this many jobs (None: never), so that what a job
-        #: made goes back to the system: a class soak's upload and report workers held
-        #: 459 MB between jobs after 29 uploads of 5-30 MB and 9 zips (the server: 563 MB)
+        #: the pool ends after this many jobs a process, once none runs (None: never), so
+        #: that what a job made goes back to the system: a class soak's upload and report
+        #: workers held 459 MB between jobs after 29 uploads of 5-30 MB and 9 zips. (Not
+        #: the executor's max_tasks_per_child: it starts a fresh process at once, which
+        #: imports what the server's main module does, two idle ones 340 MB in a class
+        #: soak; and on Python 3.11 its manager thread raises when that pool is shut down)
         self.jobs_per_process = jobs_per_process
-        #: s without a job after which the pool's processes end (None: never). A pool
-        #: replaces a process that ended after its job at once, and a fresh one imports
-        #: what the server's main module does: two idle ones held 340 MB in a class soak
+        #: s without a job after which the pool's processes end (None: never)
         self.idle_s = idle_s
         self._lock = threading.Lock()
         self._pool: cf.ProcessPoolExecutor | None = None
+        self._pool_jobs = 0  # jobs given to the current pool
         self._in_flight = 0
+        self._line: collections.deque = collections.deque()  # jobs waiting for a process
         self._last_done = 0.0
         self.jobs = 0
         self.timeouts = 0
+        self.busy = 0  # jobs that waited their whole deadline for a process (WorkersBusy)
         self.idle_shutdowns = 0
 
-    def _executor(self) -> cf.ProcessPoolExecutor | None:
-        """The pool, with a process taken for one job; None while every process has one."""
+    def _executor(self, ticket: object) -> cf.ProcessPoolExecutor | None:
+        """The pool, with a process taken for the job holding ``ticket`` when it is first in
+        line and a process is free; None meanwhile."""
         with self._lock:
-            if self._in_flight >= self.processes:
+            if self._in_flight >= self.processes or self._line[0] is not ticket:
                 return None
+            self._line.popleft()
             if self._pool is None:
                 self._pool = cf.ProcessPoolExecutor(
                     max_workers=self.processes,
                     mp_context=mp.get_context("spawn"),
                     initializer=_limit_memory,
                     initargs=(self.memory_limit_bytes,),
-                    max_tasks_per_child=self.jobs_per_process,
                 )
+                self._pool_jobs = 0
             self._in_flight += 1
+            self._pool_jobs += 1
             return self._pool
 
     async def run(self, deadline_s: float, fn, *args):
-        """``fn(*args)`` in a worker process; TimeoutError past the deadline. A job waits
-        for a free process first (no more jobs than processes are in the pool): the wait
-        counts in its deadline, but only a job that overran its own run replaces the pool
-        (its processes terminated), so one slow job never ends another, or a queued one."""
+        """``fn(*args)`` in a worker process; TimeoutError past ``deadline_s`` of its run
+        (the pool is then replaced, its processes terminated). Jobs wait in line for a free
+        process, in their order, for at most ``deadline_s`` too (WorkersBusy past it): the
+        pool never holds more jobs than processes, so a job that overruns ends no other."""
+        ticket = object()
+        with self._lock:
+            self._line.append(ticket)
         end = time.monotonic() + deadline_s
-        while (pool := self._executor()) is None:
-            if time.monotonic() >= end:
-                self.timeouts += 1
-                raise TimeoutError("every worker process was busy")
-            await asyncio.sleep(QUEUE_POLL_S)
+        try:
+            while (pool := self._executor(ticket)) is None:
+                if time.monotonic() >= end:
+                    self.busy += 1
+                    raise WorkersBusy(
+                        f"every worker process was busy for {deadline_s:g} s; try again"
+                    )
+                await asyncio.sleep(QUEUE_POLL_S)
+        finally:
+            with self._lock:
+                if ticket in self._line:  # gave up (or cancelled) while waiting
+                    self._line.remove(ticket)
         self.jobs += 1
         try:
             future = asyncio.wrap_future(pool.submit(fn, *args))
-            return await asyncio.wait_for(future, max(0.0, end - time.monotonic()))
+            return await asyncio.wait_for(future, deadline_s)
         except TimeoutError:
             self.timeouts += 1
             self._replace(pool)
@@ -125,7 +148,17 @@ class Workers:
             with self._lock:
                 self._in_flight -= 1
                 self._last_done = time.monotonic()
-            if self.idle_s is not None:
+                spent = (
+                    self._pool is pool
+                    and self._in_flight == 0
+                    and self.jobs_per_process is not None
+                    and self._pool_jobs >= self.jobs_per_process * self.processes
+                )
+                if spent:
+                    self._pool = None
+            if spent:  # its processes are idle: they end by themselves
+                pool.shutdown(wait=False)
+            elif self.idle_s is not None:
                 asyncio.get_running_loop().call_later(self.idle_s, self.stop_if_idle)
 
     @property
@@ -159,7 +192,8 @@ class Workers:
         with self._lock:
             if self._pool is pool:
                 self._pool = None
-        _terminate(pool)
+        # in a thread: its joins (up to 2 s) would hold the event loop that called it
+        threading.Thread(target=_terminate, args=(pool,), name="mpclab-pool-end").start()
 
     def stop(self) -> None:
         with self._lock:

@@ -224,9 +224,10 @@ def _sleep(s: float) -> float:
 
 
 def test_a_pool_without_work_lets_its_processes_end_and_a_new_job_starts_one():
-    """After its last job a pool holds a process (the one that replaced the worker that
-    ended) only for ``idle_s``: then no process of it is left, and the next job is served
-    by a new pool. A job still running when an earlier job's idle check comes is not cut."""
+    """A pool of one job a process (the server's) keeps no process after its job: none
+    waits idle (a fresh one imports what the server's main module does). A pool that keeps
+    its process keeps it only for ``idle_s``; a job still running when an earlier job's
+    idle check comes is not cut. Either way the next job is served by a new pool."""
     import asyncio
 
     import psutil
@@ -251,28 +252,37 @@ def test_a_pool_without_work_lets_its_processes_end_and_a_new_job_starts_one():
             await asyncio.sleep(0.05)
         return predicate()
 
-    w = workers.Workers(processes=1, idle_s=1.0)
+    once = workers.Workers(processes=1)  # jobs_per_process=1, as the server's
+    kept = workers.Workers(processes=1, jobs_per_process=None, idle_s=1.0)
 
     async def go():
-        assert await w.run(120, _sleep, 0.0) == 0.0
-        assert await until(lambda: pool_processes() >= 1, 5), "no process kept for the next job"
+        assert await once.run(120, _sleep, 0.0) == 0.0
+        assert await until(lambda: pool_processes() == 0, 15), "a process outlived its job"
+        await asyncio.sleep(1.0)
+        assert pool_processes() == 0  # and none was started to wait for the next job
+        assert await once.run(120, _sleep, 0.0) == 0.0  # a new pool for the next job
+
+        assert await kept.run(120, _sleep, 0.0) == 0.0
+        assert pool_processes() == 1 and kept.processes_alive == 1  # kept for the next job
         # the first job's idle check comes 1 s after it, while this one runs: not cut
-        assert await w.run(120, _sleep, 2.0) == 2.0
-        assert w.idle_shutdowns == 0
+        assert await kept.run(120, _sleep, 2.0) == 2.0
+        assert kept.idle_shutdowns == 0
+        assert await until(lambda: kept.idle_shutdowns == 1, 15), "an idle pool was kept"
         assert await until(lambda: pool_processes() == 0, 15), "an idle pool kept its process"
-        assert w.idle_shutdowns == 1 and w.processes_alive == 0
-        assert await w.run(120, _sleep, 0.0) == 0.0  # a new pool for the next job
+        assert await kept.run(120, _sleep, 0.0) == 0.0
 
     try:
         asyncio.run(go())
     finally:
-        w.stop()
+        once.stop()
+        kept.stop()
 
 
 def test_a_job_that_waits_for_a_busy_worker_times_out_alone_and_ends_no_other_job():
     """One worker process, a 3 s job running and a second job with a 1.5 s deadline behind
-    it: the second times out while it waits, and the first ends with its answer (a queued
-    job's timeout used to replace the pool: the running job then ended as 'out of memory')."""
+    it: the second is told the workers were busy (WorkersBusy, the route's 503), and the
+    first ends with its answer (a queued job's timeout used to replace the pool: the running
+    job then ended as 'out of memory'). Jobs waiting are served in their order."""
     import asyncio
 
     w = workers.Workers(processes=1, idle_s=None)
@@ -280,14 +290,21 @@ def test_a_job_that_waits_for_a_busy_worker_times_out_alone_and_ends_no_other_jo
     async def go():
         first = asyncio.ensure_future(w.run(60, _sleep, 3.0))
         await asyncio.sleep(0.2)
-        with pytest.raises(TimeoutError, match="busy"):
+        with pytest.raises(workers.WorkersBusy, match="busy"):  # never tried: not a timeout
             await w.run(1.5, _sleep, 0.0)
+        # in line, in order: the second waits for the first, the third for both
+        second = asyncio.ensure_future(w.run(60, _sleep, 0.5))
+        await asyncio.sleep(0.1)
+        third = asyncio.ensure_future(w.run(60, _sleep, 0.1))
         assert await first == 3.0
+        done, _ = await asyncio.wait({second, third}, return_when=asyncio.FIRST_COMPLETED)
+        assert done == {second}, "the later job went first"
+        assert await third == 0.1
         assert await w.run(60, _sleep, 0.0) == 0.0  # and the pool goes on
 
     try:
         asyncio.run(go())
-        assert w.timeouts == 1
+        assert w.timeouts == 0 and w.busy == 1
     finally:
         w.stop()
 
