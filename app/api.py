@@ -1164,10 +1164,14 @@ def make_router(ctx) -> APIRouter:
         dependencies=[Depends(teacher)],
     )
     def resume_all() -> dict:
-        sessions = manager.sessions()
-        for s in sessions:
-            s.set_paused(False)
-        return {"resumed": len(sessions)}
+        resumed = 0
+        for s in manager.sessions():
+            try:
+                s.set_paused(False)
+                resumed += 1
+            except ConfigError:  # stopped by a fault: Reset starts it again
+                pass
+        return {"resumed": resumed}
 
     @router.post(
         "/teacher/reset-all",

@@ -721,6 +721,8 @@ class Session:
 
     def set_paused(self, paused: bool) -> None:
         with self.lock:
+            if not paused and self.fault is not None:  # stepped again, it would raise again
+                raise ConfigError("session", f"it cannot resume: {self.fault}")
             self.paused = bool(paused)
             self.resync = True
             self._restart_pace()

@@ -111,6 +111,9 @@ def test_a_session_whose_step_raises_is_stopped_in_words_and_the_others_keep_the
         steps = broken.loop.steps
         sched.turn()
         assert broken.loop.steps == steps  # paused: not stepped again
+        with pytest.raises(ConfigError, match="cannot resume"):  # Resume: it would raise again
+            broken.set_paused(False)
+        assert broken.paused and broken.fault is not None
         del broken.primary.step
         broken.reset()
         assert broken.fault is None and not broken.paused
