@@ -639,6 +639,7 @@ class Session:
             self.prebuild(config)
         held = self.cost_s
         self._admit(self.mode if self.mode == "race" else config.controller, config)
+        admitted = self.cost_s
         with self.lock:
             lanes = dict(self.lanes)
             if self.mode != "race":  # the single lane may switch controller
@@ -656,7 +657,7 @@ class Session:
             except Exception:  # every lane as it was, and the loop's time it held
                 for lane, old in reversed(applied):
                     lane.sim.configure(old)
-                self.cost_s = held
+                self._unreserve(held, admitted)
                 raise
             if self.mode != "race":
                 (lane,) = lanes.values()
@@ -664,6 +665,14 @@ class Session:
                 self.mode = config.controller
             self.lanes = lanes
             self.config_version += 1
+
+    def _unreserve(self, held: float, admitted: float) -> None:
+        """A change that failed gives back the loop's time it was admitted for, unless
+        another change of this session has been admitted since (its reservation stays)."""
+        lock = self.budget.admitting if self.budget is not None else contextlib.nullcontext()
+        with lock:
+            if self.cost_s == admitted:
+                self.cost_s = held
 
     def _admit(self, mode: str, config: SimulationConfig, field: str | None = None) -> None:
         """Reserve the loop's time for ``config`` in ``mode`` (LoopBudget.admit), or raise
@@ -710,10 +719,11 @@ class Session:
             self.live_check(replace(cfg, controller="nmpc"))
         held = self.cost_s
         self._admit(mode, cfg, field="mode")
+        admitted = self.cost_s
         try:
             lanes = self._new_lanes(mode, cfg, q, target)  # built unlocked: the loop goes on
         except Exception:
-            self.cost_s = held  # nothing changed: nor does the loop's time it holds
+            self._unreserve(held, admitted)  # nothing changed: nor does the time it holds
             raise
         with self.lock:
             self.lanes, self.mode = lanes, mode
