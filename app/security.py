@@ -468,8 +468,9 @@ class Guard:
             )
         client = (scope.get("client") or ("?", 0))[0]
         mine = self._streams.get(client, 0)
-        exempt = self.settings.stream_exempt
-        if mine >= self.settings.max_streams_per_client and not (exempt and exempt(headers)):
+        check = self.settings.stream_exempt
+        exempt = bool(check and check(headers))  # the teacher's: not counted for the address
+        if mine >= self.settings.max_streams_per_client and not exempt:
             stats.refused_per_client += 1
             return await _refuse_handshake(
                 scope,
@@ -483,7 +484,8 @@ class Guard:
         stats.stream_clients += 1
         stats.stream_total += 1
         stats.stream_peak = max(stats.stream_peak, stats.stream_clients)
-        self._streams[client] = mine + 1
+        if not exempt:
+            self._streams[client] = mine + 1
         timeout = self.settings.send_timeout_s
 
         async def guarded_send(message):
@@ -501,11 +503,12 @@ class Guard:
             await self._run_until_gone(scope, receive, guarded_send)
         finally:
             stats.stream_clients -= 1
-            left = self._streams.get(client, 1) - 1
-            if left > 0:
-                self._streams[client] = left
-            else:
-                self._streams.pop(client, None)
+            if not exempt:
+                left = self._streams.get(client, 1) - 1
+                if left > 0:
+                    self._streams[client] = left
+                else:
+                    self._streams.pop(client, None)
 
     async def _run_until_gone(self, scope, receive, send) -> None:
         """Run a WebSocket route, and end it as soon as its client is gone. A route that

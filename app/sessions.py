@@ -1732,11 +1732,11 @@ class SessionManager:
             self.reap()
 
     def reap(self) -> None:
-        now = time.monotonic()
         for s in self.sessions():
-            idle = now - s.last_seen
-            # a closed tab: its stream went and nothing has seen the session since
-            left = s.left_at is not None and s.streams == 0 and idle > self.left_reap_s
+            with s.lock:  # with its latest sight (touch() takes the lock too)
+                idle = time.monotonic() - s.last_seen
+                # a closed tab: its stream went and nothing has seen the session since
+                left = s.left_at is not None and s.streams == 0 and idle > self.left_reap_s
             if (idle > self.idle_reap_s or left) and not s.shared:  # the shared arm pauses
                 self.remove(s.id)
                 self.reaped += 1

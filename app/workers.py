@@ -337,6 +337,14 @@ class ControllerBuilds:
                 raise BuildFailed(f"no worker process could start: {exc}") from None
             finally:
                 child.close()
+            with self._lock:  # the server stopped (or a newer change came) while it started
+                gone = self._stopping or self._jobs.get(owner) is not proc
+            if gone:
+                raise BuildCancelled(
+                    "the server is stopping"
+                    if self._stopping
+                    else "a newer change to this session replaced it"
+                )
             if not parent.poll(self.deadline_s):
                 self.timeouts += 1
                 raise BuildFailed(f"the build took more than {self.deadline_s:g} s")

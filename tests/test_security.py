@@ -991,11 +991,13 @@ def test_one_address_cannot_take_every_stream_the_teacher_exempt(srv, own):
 
     async def go():
         async with contextlib.AsyncExitStack() as stack:
+            opened = []
             for _ in range(cap):
                 ws = await stack.enter_async_context(
                     connect(url, proxy=None, open_timeout=30, local_addr=("127.0.0.61", 0))
                 )
                 await asyncio.wait_for(ws.recv(), 30)
+                opened.append(ws)
             with pytest.raises(InvalidStatus) as refused:
                 async with connect(url, proxy=None, local_addr=("127.0.0.61", 0)):
                     pass
@@ -1012,6 +1014,14 @@ def test_one_address_cannot_take_every_stream_the_teacher_exempt(srv, own):
                 )
             )
             await asyncio.wait_for(teacher.recv(), 30)
+            # the teacher's stream is not counted for the address: one of the 16 closed, a
+            # student's browser on the same address gets its place back
+            await opened[0].close()
+            await asyncio.sleep(0.3)
+            again = await stack.enter_async_context(
+                connect(url, proxy=None, local_addr=("127.0.0.61", 0))
+            )
+            await asyncio.wait_for(again.recv(), 30)
             return refused.value.response
 
     response = asyncio.run(go())
