@@ -337,28 +337,14 @@ class ControllerBuilds:
                 raise BuildFailed(f"no worker process could start: {exc}") from None
             finally:
                 child.close()
-            with self._lock:  # the server stopped (or a newer change came) while it started
-                gone = self._stopping or self._jobs.get(owner) is not proc
-            if gone:
-                raise BuildCancelled(
-                    "the server is stopping"
-                    if self._stopping
-                    else "a newer change to this session replaced it"
-                )
+            self._cancel_if_replaced(owner, proc)  # the server stopped while it started
             if not parent.poll(self.deadline_s):
                 self.timeouts += 1
                 raise BuildFailed(f"the build took more than {self.deadline_s:g} s")
             try:
                 kind, message = parent.recv()
             except EOFError:  # the process ended without a word: cancelled, or killed
-                with self._lock:
-                    replaced = self._stopping or self._jobs.get(owner) is not proc
-                if replaced:
-                    raise BuildCancelled(
-                        "the server is stopping"
-                        if self._stopping
-                        else "a newer change to this session replaced it"
-                    ) from None
+                self._cancel_if_replaced(owner, proc)
                 proc.join(WORKER_EXIT_S)
                 raise BuildFailed(  # killed (out of memory) or crashed in native code
                     f"the build worker ended without an answer (exit code {proc.exitcode})"
@@ -373,6 +359,18 @@ class ControllerBuilds:
             with self._lock:
                 if self._jobs.get(owner) is proc:
                     del self._jobs[owner]
+
+    def _cancel_if_replaced(self, owner: str, proc) -> None:
+        """BuildCancelled if the server is stopping or a newer build of ``owner`` replaced
+        ``proc`` (its end is then no failure of this build)."""
+        with self._lock:
+            stopping, replaced = self._stopping, self._jobs.get(owner) is not proc
+        if stopping or replaced:
+            raise BuildCancelled(
+                "the server is stopping"
+                if stopping
+                else "a newer change to this session replaced it"
+            )
 
     def stop(self) -> None:
         with self._lock:

@@ -533,30 +533,44 @@ def test_one_client_address_cannot_take_every_seat_the_teacher_exempt(srv):
 
 
 # =========================================================================== slow heads
-async def _slow_head(host: str, port: int, out: list) -> None:
-    """One slow client: a request head a byte every SLOW_BYTE_PERIOD_S for SLOW_SEND_S (it
-    never ends), then waits at most SLOW_CLOSE_WAIT_S for the server to close."""
+async def _slow_client(
+    host: str,
+    port: int,
+    out: list,
+    *,
+    at_once: bytes = b"",
+    dribble: bytes = b" ",
+    seconds: float = SLOW_SEND_S,
+    close_wait_s: float = 0.0,
+    source: str | None = None,
+) -> None:
+    """One slow client: sends ``at_once``, then ``dribble`` a byte every
+    SLOW_BYTE_PERIOD_S (over again when it runs out) for ``seconds`` or until the server
+    answers or closes, then waits at most ``close_wait_s`` for that; records what came."""
     loop = asyncio.get_running_loop()
-    head = b"GET /api/health HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Slow: " + b"a" * 4096
-    result = {"closed_by_server": False, "bytes_sent": 0, "answer": b""}
+    result = {"closed_by_server": False, "bytes_sent": 0, "answer": b"", "source": source}
     opened = loop.time()  # before the connection: the server's deadline starts later
     try:
-        reader, writer = await asyncio.open_connection(host, port)
+        reader, writer = await asyncio.open_connection(
+            host, port, local_addr=(source, 0) if source else None
+        )
     except OSError as exc:
         result["connect_error"] = repr(exc)
         out.append(result)
         return
+    writer.write(at_once)
     reading = asyncio.ensure_future(reader.read(4096))
     try:
-        while loop.time() - opened < SLOW_SEND_S and not reading.done():
-            writer.write(head[result["bytes_sent"] : result["bytes_sent"] + 1])
+        while loop.time() - opened < seconds and not reading.done():
+            i = result["bytes_sent"] % len(dribble)
+            writer.write(dribble[i : i + 1])
             result["bytes_sent"] += 1
             try:
                 await writer.drain()
             except ConnectionError:
                 break
             await asyncio.wait({reading}, timeout=SLOW_BYTE_PERIOD_S)
-        await asyncio.wait({reading}, timeout=SLOW_CLOSE_WAIT_S)
+        await asyncio.wait({reading}, timeout=close_wait_s)
         if reading.done():
             with contextlib.suppress(ConnectionError):
                 result["answer"] = reading.result()
@@ -568,6 +582,13 @@ async def _slow_head(host: str, port: int, out: list) -> None:
         with contextlib.suppress(Exception):
             await writer.wait_closed()
         out.append(result)
+
+
+async def _slow_head(host: str, port: int, out: list) -> None:
+    """A request head a byte every SLOW_BYTE_PERIOD_S for SLOW_SEND_S (it never ends), then
+    at most SLOW_CLOSE_WAIT_S for the server to close."""
+    head = b"GET /api/health HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Slow: " + b"a" * 4096
+    await _slow_client(host, port, out, dribble=head, close_wait_s=SLOW_CLOSE_WAIT_S)
 
 
 @pytest.mark.timeout(180)
@@ -612,38 +633,13 @@ def test_slow_request_heads_do_not_lock_out_legitimate_requests(srv):
 
 
 async def _slow_body(host, port, source, path, length, seconds, out) -> None:
-    """One client sending a whole request head, then its body a byte every
-    SLOW_BYTE_PERIOD_S for ``seconds``; records what the server answered meanwhile."""
-    loop = asyncio.get_running_loop()
+    """A whole request head, then its body a byte every SLOW_BYTE_PERIOD_S for ``seconds``;
+    what the server answered meanwhile."""
     head = (
         f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
         f"Content-Length: {length}\r\n\r\n"
     ).encode()
-    result = {"answer": b"", "source": source}
-    try:
-        reader, writer = await asyncio.open_connection(host, port, local_addr=(source, 0))
-    except OSError as exc:
-        result["connect_error"] = repr(exc)
-        out.append(result)
-        return
-    writer.write(head)
-    reading = asyncio.ensure_future(reader.read(4096))
-    t0 = loop.time()
-    try:
-        while loop.time() - t0 < seconds and not reading.done():
-            writer.write(b" ")
-            with contextlib.suppress(ConnectionError):
-                await writer.drain()
-            await asyncio.wait({reading}, timeout=SLOW_BYTE_PERIOD_S)
-        if reading.done():
-            with contextlib.suppress(ConnectionError):
-                result["answer"] = reading.result()
-    finally:
-        reading.cancel()
-        writer.close()
-        with contextlib.suppress(Exception):
-            await writer.wait_closed()
-    out.append(result)
+    await _slow_client(host, port, out, at_once=head, seconds=seconds, source=source)
 
 
 @pytest.mark.timeout(180)
