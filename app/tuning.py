@@ -37,6 +37,7 @@ import numpy as np
 from fastapi import APIRouter, Depends, FastAPI
 from mpclab.core import tune
 from mpclab.core.errors import ConfigError
+from mpclab.core.robot import Robot
 from mpclab.core.simulation import STANDARD_DURATION_S
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -345,7 +346,9 @@ def _current_move(session: Session) -> tune.Move:
     """The session's current move (its start joints and target) as a study's move; 422
     when it is too short to score."""
     start_q, target, _ = session.current_move()
-    robot = session.primary.sim.robot
+    # a workspace of its own: the session's is the one its loop steps with (pinocchio's
+    # data: a pose computed here between two of the loop's calls would read the loop's)
+    robot = Robot(session.model)
     length = float(np.linalg.norm(np.asarray(target[:3]) - robot.pose(start_q)[:3]))
     if length < MIN_CURRENT_MOVE_M:
         raise FieldError(
