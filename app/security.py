@@ -123,6 +123,20 @@ class Settings:
 
 
 # --------------------------------------------------------------------------- pieces
+def count_down(counts: dict, key) -> None:
+    """One less of ``key`` in a count of things in progress (the key goes at zero)."""
+    left = counts.get(key, 1) - 1
+    if left > 0:
+        counts[key] = left
+    else:
+        counts.pop(key, None)
+
+
+def scope_client(scope) -> str:
+    """The client address of an ASGI connection ("?" when the server gives none)."""
+    return (scope.get("client") or ("?", 0))[0]
+
+
 def is_loopback_name(host: str) -> bool:
     if host.lower() == "localhost":
         return True
@@ -220,11 +234,7 @@ class RateLimits:
                 raise
             finally:
                 with self._pending_lock:
-                    left = self._pending.get(key, 1) - 1
-                    if left > 0:
-                        self._pending[key] = left
-                    else:
-                        self._pending.pop(key, None)
+                    count_down(self._pending, key)
 
         return Depends(check)
 
@@ -262,11 +272,7 @@ class Builds:
             yield
         finally:
             with self._lock:
-                n = self._per_client.get(client, 1) - 1
-                if n > 0:
-                    self._per_client[client] = n
-                else:
-                    self._per_client.pop(client, None)
+                count_down(self._per_client, client)
                 self._total -= 1
 
 
@@ -388,7 +394,7 @@ class Guard:
             if body is None:
                 await self._too_large(send, limit)
             return body
-        client = (scope.get("client") or ("?", 0))[0]
+        client = scope_client(scope)
         large = (declared or limit) > LARGE_BODY_BYTES
         mine = self._bodies.get(client, 0)
         if mine >= MAX_BODIES_PER_CLIENT or (large and self._large_bodies >= MAX_LARGE_BODIES):
@@ -415,11 +421,7 @@ class Guard:
             return None
         finally:
             self._large_bodies -= large
-            left = self._bodies[client] - 1
-            if left:
-                self._bodies[client] = left
-            else:
-                del self._bodies[client]
+            count_down(self._bodies, client)
         if body is None:
             await self._too_large(send, limit)
         return body
@@ -466,7 +468,7 @@ class Guard:
                     "a tab and reload"
                 ),
             )
-        client = (scope.get("client") or ("?", 0))[0]
+        client = scope_client(scope)
         mine = self._streams.get(client, 0)
         check = self.settings.stream_exempt
         exempt = bool(check and check(headers))  # the teacher's: not counted for the address
@@ -504,11 +506,7 @@ class Guard:
         finally:
             stats.stream_clients -= 1
             if not exempt:
-                left = self._streams.get(client, 1) - 1
-                if left > 0:
-                    self._streams[client] = left
-                else:
-                    self._streams.pop(client, None)
+                count_down(self._streams, client)
 
     async def _run_until_gone(self, scope, receive, send) -> None:
         """Run a WebSocket route, and end it as soon as its client is gone. A route that
