@@ -7,9 +7,9 @@ worker processes (``spawn``: no inherited threads or locks), each job with a dea
 the server process receives only the compact result (numpy arrays).
 
 A job that overruns its deadline is abandoned and its process pool replaced (the old
-workers are terminated), so a hostile file cannot hold a worker either. A pool without
-work for a while (``WORKER_IDLE_S``) lets its processes end; it is shut down, its
-processes terminated, when the server stops.
+workers are terminated), so a hostile file cannot hold a worker either. A pool that has
+done its jobs lets its processes end; it is shut down, its processes terminated, when the
+server stops.
 """
 
 from __future__ import annotations
@@ -29,7 +29,6 @@ log = logging.getLogger("mpclab.workers")
 
 UPLOAD_DEADLINE_S = 60.0  # s a run record may take to parse
 WORKER_NICE = 10  # the workers' priority below the server's
-WORKER_IDLE_S = 30.0  # s without a job after which a pool's worker processes end
 QUEUE_POLL_S = 0.05  # s between looks for a free worker process by a job waiting for one
 
 
@@ -62,14 +61,13 @@ class WorkersBusy(RuntimeError):
 class Workers:
     """A small pool of worker processes for jobs with deadlines. The processes exist while
     there is work: a pool that has run ``jobs_per_process`` jobs a process ends once none
-    runs, one that has had no job for ``idle_s`` too, and the next job starts a new one."""
+    runs, and the next job starts a new one."""
 
     def __init__(
         self,
         processes: int = 1,
         memory_limit_bytes: int | None = 2 << 30,
         jobs_per_process: int | None = 1,
-        idle_s: float | None = WORKER_IDLE_S,
     ):
         self.processes = processes
         self.memory_limit_bytes = memory_limit_bytes
@@ -80,18 +78,14 @@ class Workers:
         #: imports what the server's main module does, two idle ones 340 MB in a class
         #: soak; and on Python 3.11 its manager thread raises when that pool is shut down)
         self.jobs_per_process = jobs_per_process
-        #: s without a job after which the pool's processes end (None: never)
-        self.idle_s = idle_s
         self._lock = threading.Lock()
         self._pool: cf.ProcessPoolExecutor | None = None
         self._pool_jobs = 0  # jobs given to the current pool
         self._in_flight = 0
         self._line: collections.deque = collections.deque()  # jobs waiting for a process
-        self._last_done = 0.0
         self.jobs = 0
         self.timeouts = 0
         self.busy = 0  # jobs that waited their whole deadline for a process (WorkersBusy)
-        self.idle_shutdowns = 0
 
     def _executor(self, ticket: object) -> cf.ProcessPoolExecutor | None:
         """The pool, with a process taken for the job holding ``ticket`` when it is first in
@@ -147,7 +141,6 @@ class Workers:
         finally:
             with self._lock:
                 self._in_flight -= 1
-                self._last_done = time.monotonic()
                 spent = (
                     self._pool is pool
                     and self._in_flight == 0
@@ -158,35 +151,6 @@ class Workers:
                     self._pool = None
             if spent:  # its processes are idle: they end by themselves
                 pool.shutdown(wait=False)
-            elif self.idle_s is not None:
-                asyncio.get_running_loop().call_later(self.idle_s, self.stop_if_idle)
-
-    @property
-    def processes_alive(self) -> int:
-        """The pool's worker processes now (0 when it is shut down)."""
-        with self._lock:
-            pool = self._pool
-        procs = getattr(pool, "_processes", None) or {}  # no public handle
-        return sum(1 for p in list(procs.values()) if p.is_alive())
-
-    def stop_if_idle(self) -> bool:
-        """Shut the pool down if no job is running and none has ended for ``idle_s``; its
-        idle processes exit by themselves. True if it was shut down."""
-        with self._lock:
-            pool = self._pool
-            idle = (
-                pool is not None
-                and self.idle_s is not None
-                and self._in_flight == 0
-                and time.monotonic() - self._last_done >= self.idle_s * 0.999
-            )
-            if not idle:
-                return False
-            self._pool = None
-            self.idle_shutdowns += 1
-        assert pool is not None
-        pool.shutdown(wait=False, cancel_futures=True)
-        return True
 
     def _replace(self, pool: cf.ProcessPoolExecutor) -> None:
         with self._lock:

@@ -225,9 +225,8 @@ def _sleep(s: float) -> float:
 
 def test_a_pool_without_work_lets_its_processes_end_and_a_new_job_starts_one():
     """A pool of one job a process (the server's) keeps no process after its job: none
-    waits idle (a fresh one imports what the server's main module does). A pool that keeps
-    its process keeps it only for ``idle_s``; a job still running when an earlier job's
-    idle check comes is not cut. Either way the next job is served by a new pool."""
+    waits idle (a fresh one imports what the server's main module does). The next job is
+    served by a new pool."""
     import asyncio
 
     import psutil
@@ -253,7 +252,6 @@ def test_a_pool_without_work_lets_its_processes_end_and_a_new_job_starts_one():
         return predicate()
 
     once = workers.Workers(processes=1)  # jobs_per_process=1, as the server's
-    kept = workers.Workers(processes=1, jobs_per_process=None, idle_s=1.0)
 
     async def go():
         assert await once.run(120, _sleep, 0.0) == 0.0
@@ -262,20 +260,10 @@ def test_a_pool_without_work_lets_its_processes_end_and_a_new_job_starts_one():
         assert pool_processes() == 0  # and none was started to wait for the next job
         assert await once.run(120, _sleep, 0.0) == 0.0  # a new pool for the next job
 
-        assert await kept.run(120, _sleep, 0.0) == 0.0
-        assert pool_processes() == 1 and kept.processes_alive == 1  # kept for the next job
-        # the first job's idle check comes 1 s after it, while this one runs: not cut
-        assert await kept.run(120, _sleep, 2.0) == 2.0
-        assert kept.idle_shutdowns == 0
-        assert await until(lambda: kept.idle_shutdowns == 1, 15), "an idle pool was kept"
-        assert await until(lambda: pool_processes() == 0, 15), "an idle pool kept its process"
-        assert await kept.run(120, _sleep, 0.0) == 0.0
-
     try:
         asyncio.run(go())
     finally:
         once.stop()
-        kept.stop()
 
 
 def test_a_job_that_waits_for_a_busy_worker_times_out_alone_and_ends_no_other_job():
@@ -285,7 +273,7 @@ def test_a_job_that_waits_for_a_busy_worker_times_out_alone_and_ends_no_other_jo
     job then ended as 'out of memory'). Jobs waiting are served in their order."""
     import asyncio
 
-    w = workers.Workers(processes=1, idle_s=None)
+    w = workers.Workers(processes=1)
 
     async def go():
         first = asyncio.ensure_future(w.run(60, _sleep, 3.0))
