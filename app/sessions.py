@@ -641,12 +641,12 @@ class Session:
         self._admit(self.mode if self.mode == "race" else config.controller, config)
         admitted = self.cost_s
         with self.lock:
-            lanes = dict(self.lanes)
             if self.mode != "race":  # the single lane may switch controller
-                (lane,) = lanes.values()
-                configs = {config.controller: config}
+                (lane,) = self.lanes.values()
                 lanes = {config.controller: lane}
+                configs = {config.controller: config}
             else:
+                lanes = dict(self.lanes)
                 configs = {name: replace(config, controller=name) for name in lanes}
             applied: list[tuple[Lane, SimulationConfig]] = []
             try:
@@ -659,9 +659,9 @@ class Session:
                     lane.sim.configure(old)
                 self._unreserve(held, admitted)
                 raise
+            for name, lane in lanes.items():  # a single lane takes its controller's name
+                lane.name = name
             if self.mode != "race":
-                (lane,) = lanes.values()
-                lane.name = config.controller
                 self.mode = config.controller
             self.lanes = lanes
             self.config_version += 1
