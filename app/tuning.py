@@ -211,6 +211,10 @@ class PageStudy:
         """Stop it and remove its storage (and the finished one it was to replace)."""
         self.stop()
         shutil.rmtree(self.folder, ignore_errors=True)
+        self.discard_previous()
+
+    def discard_previous(self) -> None:
+        """Remove the finished study this one was to replace (its trials, its folder)."""
         previous, self.previous = self.previous, None
         if previous is not None:
             previous.discard()
@@ -318,10 +322,8 @@ class Studies:
         return study
 
     def started(self, study: PageStudy) -> None:
-        """The new study runs: the finished one it replaces goes (its trials, its folder)."""
-        previous, study.previous = study.previous, None
-        if previous is not None:
-            previous.discard()
+        """The new study runs: the finished one it replaces goes."""
+        study.discard_previous()
 
     def forget(self, study: PageStudy) -> None:
         """A study that could not start goes; the finished one it was to replace stays."""
