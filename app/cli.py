@@ -466,9 +466,17 @@ def _add_tune_parsers(sub) -> None:
     tune.add_argument("--sampler", choices=("tpe", "nsga2", "random"), default="tpe")
     tune.add_argument(
         "--pick",
-        default="knee",
+        default=None,
         help="which front point the preset takes: knee (nearest the ideal, objectives scaled "
         "over the front) or an objective's name (default knee)",
+    )
+    tune.add_argument(
+        "--validate",
+        metavar="MOVES",
+        help="pick by moves the study never tunes on, e.g. random:20@99,random:20@8 "
+        "(random:N@SEED draws from SEED): every feasible front point and the base run on "
+        "them, and the preset takes the lowest mean overshoot among the points that hold "
+        "the hard bounds and the base's mean final error (+0.05 mm)",
     )
 
     sweep = sub.add_parser(
@@ -546,8 +554,15 @@ def cmd_tune(args) -> int:
         ray=args.ray,
         base=_base_dict(args),
     )
-    if args.pick != "knee" and args.pick not in tune.OBJECTIVES:
-        raise UsageError(f"--pick: knee or one of {', '.join(tune.OBJECTIVES)}")
+    if args.validate is not None and args.pick is not None:
+        raise UsageError("--validate picks by the validation moves: give it or --pick")
+    pick = "validation" if args.validate is not None else args.pick or "knee"
+    if pick not in ("knee", *tune.OBJECTIVES) and args.validate is None:
+        raise UsageError(
+            f"--pick: knee or one of {', '.join(tune.OBJECTIVES)} (or --validate MOVES)"
+        )
+    if args.validate is not None:
+        tune.parse_moves(args.validate, args.seed)  # a bad suite is refused before the study
     out = args.out or Path("runs") / f"tuned-{args.controller}.json"
     html_path = args.html or out.with_suffix(".html")
     csv_path = args.csv or out.with_suffix(".csv")
@@ -573,19 +588,40 @@ def cmd_tune(args) -> int:
     )
     _write(csv_path, tune.trials_csv(study))
     _write(html_path, tune.study_html(study, title=f"MPC Lab tuning: {args.controller.upper()}"))
-    picked = tune.pick_trial(study, args.pick)
+    validation = None
+    if pick == "validation":
+        rows = tune.validate_front(spec, study, args.validate)
+        chosen = tune.pick_validated(rows)
+        picked = None if chosen is None else study.trials[chosen["trial"]]
+        validation = {
+            "moves": args.validate,
+            "seed": spec.seed,
+            "front": len(rows) - 1,
+            "picked": None if chosen is None else {k: chosen[k] for k in tune.MEAN_FIGURES},
+            "base": {k: rows[-1][k] for k in tune.MEAN_FIGURES},
+        }
+        print(
+            f"validation on {args.validate}: {len(rows) - 1} front points; the base: "
+            f"mean overshoot {rows[-1]['mean_overshoot_pct']:.2f} %, final error "
+            f"{rows[-1]['mean_final_error_mm']:.3f} mm"
+        )
+    else:
+        picked = tune.pick_trial(study, pick)
     if picked is None:
-        print("no feasible trial yet: no preset written", file=sys.stderr)
+        why = "no front point passed the validation" if validation else "no feasible trial yet"
+        print(f"{why}: no preset written", file=sys.stderr)
         print(f"trials: {csv_path}; front: {html_path}")
         return 1
     import json
 
     command = "mpclab " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    preset = tune.trial_preset(picked, spec, command=command, pick=args.pick)
+    preset = tune.trial_preset(picked, spec, command=command, pick=pick)
+    if validation is not None:
+        preset["provenance"]["validation"] = validation
     _write(out, json.dumps(preset, indent=1) + "\n")
     obj = preset["provenance"]["objectives"]
     print(
-        f"picked trial {picked.number} ({args.pick}): overshoot {obj['overshoot_pct']:.3f} %, "
+        f"picked trial {picked.number} ({pick}): overshoot {obj['overshoot_pct']:.3f} %, "
         f"rise {obj['rise_time_s']:.3f} s, rmse/move {obj['rmse_rel']:.4f}, "
         f"p99 {obj['solve_time_p99_s'] * 1e6:.0f} us"
     )

@@ -258,22 +258,27 @@ def random_moves(n: int, seed: int, robot: Robot | None = None, mpc: MPCConfig |
 
 
 def parse_moves(text: str, seed: int, robot: Robot | None = None) -> list[Move]:
-    """A suite from ``"standard,random:12"``: ``standard`` and ``random:N`` (N moves drawn
-    from ``seed``), comma separated."""
+    """A suite from ``"standard,random:12"``: ``standard``, ``random:N`` (N moves drawn
+    from ``seed``) and ``random:N@S`` (from seed S), comma separated."""
     moves: list[Move] = []
     for part in (p.strip() for p in str(text).split(",")):
         if part == "standard":
             moves.append(standard_move())
         elif part.startswith("random:"):
+            count, _, from_seed = part.split(":", 1)[1].partition("@")
             try:
-                n = int(part.split(":", 1)[1])
+                n, s = int(count), int(from_seed) if from_seed else seed
             except ValueError:
-                raise ConfigError("moves", f"random:N needs an integer N, got {part!r}") from None
+                raise ConfigError(
+                    "moves", f"random:N or random:N@SEED needs integers, got {part!r}"
+                ) from None
             if not 1 <= n <= 1000:
                 raise ConfigError("moves", "random:N needs 1 <= N <= 1000")
-            moves += random_moves(n, seed, robot)
+            moves += random_moves(n, s, robot)
         else:
-            raise ConfigError("moves", f"unknown move set {part!r}: standard or random:N")
+            raise ConfigError(
+                "moves", f"unknown move set {part!r}: standard, random:N or random:N@SEED"
+            )
     if not moves:
         raise ConfigError("moves", "no moves")
     return moves
@@ -522,13 +527,16 @@ class Evaluator:
             u, q, p = a["u"], a["q"], a["y"][:, :3]
             du = np.abs(np.diff(np.vstack([np.zeros((1, 6)), u]), axis=0))
             ctl = sim.controller
-            move_excess = max(
+            hard_excess = max(
                 float(np.max(np.abs(u) - ctl.mv_max)),
                 float(np.max(du - ctl.du_max)) - 1e-9,
                 float(np.max(np.maximum(lim.lower - q, q - lim.upper))),
-                float(np.max(np.maximum(lo - p, p - hi))),
             )
+            output_excess = float(np.max(np.maximum(lo - p, p - hi)))
+            move_excess = max(hard_excess, output_excess)
             figs["bounds_excess"] = move_excess
+            figs["hard_bounds_excess"] = hard_excess
+            figs["output_bounds_excess"] = output_excess
             figs["completed"] = bool(metrics["completed"])
             figs["orientation_error_deg"] = metrics["orientation"]["final_error_deg"]
             figs["failed_solves"] = metrics.get("failed_solves", 0)
@@ -974,6 +982,49 @@ def pick_trial(study_or_trials: Any, rule: str = "knee") -> Any | None:
     return front[order[0]]
 
 
+#: A validated pick keeps the base's final errors: its mean over the validation moves is at
+#: most this much above the base configuration's [mm] (the held-out claim's tolerance)
+VALIDATION_FINAL_ERROR_TOL_MM = 0.05
+
+
+def validate_front(
+    spec: TuneSpec,
+    study_or_trials: Any,
+    moves: str,
+    report: Callable[[int, int, dict], None] | None = None,
+) -> list[dict[str, Any]]:
+    """The feasible front's trials, and the base configuration, each run over ``moves`` (a
+    suite the study never tuned on, :func:`parse_moves`; drawn from ``spec.seed`` where it
+    names no seed) on ``spec``'s workers or Ray: :func:`run_points`' rows, each with its
+    ``trial`` number (None: the base), the base's row last."""
+    trials = study_or_trials if isinstance(study_or_trials, list) else _complete(study_or_trials)
+    front = sorted(pareto_front([t for t in trials if is_feasible(t)]), key=lambda t: t.number)
+    space = spec.params()
+    points = [{p.name: t.params[p.name] for p in space if p.name in t.params} for t in front]
+    vspec = replace(spec, moves=moves, beat_paper=False)
+    parse_moves(moves, spec.seed)  # a bad suite is refused before anything runs
+    rows = run_points(vspec, [*points, {}], report)
+    for row, trial in zip(rows, [*front, None], strict=True):
+        row["trial"] = None if trial is None else trial.number
+    return rows
+
+
+def pick_validated(rows: Sequence[dict[str, Any]]) -> dict[str, Any] | None:
+    """The row of :func:`validate_front` a "validation" pick takes: among the front's rows
+    that held the hard bounds (MV, MV rate, joint ranges) on every validation move and kept
+    the mean final error within VALIDATION_FINAL_ERROR_TOL_MM of the base's, the lowest
+    mean overshoot along the move (ties: the lower trial number). None when none did."""
+    base = rows[-1]
+    ok = [
+        r
+        for r in rows[:-1]
+        if "error" not in r
+        and r["hard_bounds_excess"] <= 0
+        and r["mean_final_error_mm"] <= base["mean_final_error_mm"] + VALIDATION_FINAL_ERROR_TOL_MM
+    ]
+    return min(ok, key=lambda r: (r["mean_overshoot_pct"], r["trial"])) if ok else None
+
+
 def study_snapshot(storage: str, study: str) -> dict[str, Any]:
     """What the page draws: every finished trial's summary, the feasible front, the picked
     trial's number and the study's settings (read from the storage; safe while it runs)."""
@@ -1024,9 +1075,17 @@ def importances(study: Any) -> dict[str, dict[str, float]]:
 
 # ----------------------------------------------------------------------------- outputs
 def pick_description(rule: str = "knee") -> str:
-    """How :func:`pick_trial` chose, in words (a preset's provenance)."""
+    """How :func:`pick_trial` (or :func:`pick_validated`) chose, in words (a preset's
+    provenance)."""
     if rule == "knee":
         return "knee: the feasible front's point nearest the ideal, objectives scaled to [0, 1]"
+    if rule == "validation":
+        return (
+            "validation: of the feasible front, run on moves the study never tuned on "
+            "(provenance.validation), the point lowest in mean overshoot along the move among "
+            "those holding the hard bounds on every move with a mean final error within "
+            f"{VALIDATION_FINAL_ERROR_TOL_MM} mm of the base configuration's"
+        )
     return f"{rule}: the feasible front's point lowest in {rule} (ties: the knee)"
 
 
@@ -1342,6 +1401,9 @@ def _sweep_row(point: dict[str, Any], r: TrialResult) -> dict[str, Any]:
     row.update(dict(zip(OBJECTIVES, r.objectives, strict=True)))
     row["bounds"], row["completed"] = r.constraints[0], r.constraints[1]
     row["feasible"] = r.feasible
+    summary = held_out_summary(r)
+    for key in MEAN_FIGURES:
+        row[key] = summary[key]
     if r.table3:
         for c in "xyz":
             for k in T3_KEYS:
@@ -1353,12 +1415,22 @@ def _sweep_row(point: dict[str, Any], r: TrialResult) -> dict[str, Any]:
 def run_sweep(
     spec: SweepSpec, report: Callable[[int, int, dict], None] | None = None
 ) -> list[dict[str, Any]]:
-    """Every grid point's figures (rows in grid order), on this process, ``workers``
-    processes (each builds its evaluator once) or Ray actors."""
+    """Every grid point's figures (rows in grid order), :func:`run_points`."""
     points = spec.points()
     for p in points:  # every point's settings are valid before anything runs
         setting_target(next(iter(p)))
-    tspec = spec.tune_spec()
+    return run_points(spec.tune_spec(), points, report)
+
+
+def run_points(
+    tspec: TuneSpec,
+    points: Sequence[dict[str, Any]],
+    report: Callable[[int, int, dict], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Each point's figures (:func:`apply_settings` on ``tspec``'s base, run over its
+    moves; rows in the points' order), on this process, ``workers`` processes (each builds
+    its evaluator once) or Ray actors."""
+    points = list(points)
     rows: list[dict[str, Any] | None] = [None] * len(points)
     report = report or (lambda _i, _n, _r: None)
     n_done = 0
@@ -1369,7 +1441,7 @@ def run_sweep(
         n_done += 1
         report(n_done, len(points), row)
 
-    if spec.ray:
+    if tspec.ray:
         ray, actors = _ray_actors(tspec)
         base = tspec.base_mpc()
         try:
@@ -1396,13 +1468,13 @@ def run_sweep(
         finally:
             for actor in actors:
                 ray.kill(actor)
-    elif spec.workers <= 1:
+    elif tspec.workers <= 1:
         evaluator = tspec.evaluator()
         for i, point in enumerate(points):
             take(i, _evaluate_point(evaluator, point))
     else:
         ctx = multiprocessing.get_context("spawn")
-        with ctx.Pool(min(spec.workers, len(points)), _sweep_init, (tspec,)) as pool:
+        with ctx.Pool(min(tspec.workers, len(points)), _sweep_init, (tspec,)) as pool:
             for i, row in pool.imap_unordered(_sweep_point, list(enumerate(points))):
                 take(i, row)
     return [r for r in rows if r is not None]
@@ -1420,10 +1492,20 @@ def sweep_csv(rows: Sequence[dict[str, Any]]) -> str:
     return buf.getvalue()
 
 
+#: The suite's means and worst bounds a sweep row (and a validation) carries beside the
+#: objectives (:func:`held_out_summary`'s)
+MEAN_FIGURES = (
+    "mean_overshoot_pct",
+    "mean_final_error_mm",
+    "hard_bounds_excess",
+    "output_bounds_excess",
+)
 SWEEP_FIGURES = (
     *OBJECTIVES,
     "bounds",
     "completed",
+    "mean_overshoot_pct",
+    "mean_final_error_mm",
     *(f"table3_{c}_{k}" for c in "xyz" for k in ("overshoot_pct", "rise_time_s", "accuracy_pct")),
 )
 
@@ -1569,7 +1651,8 @@ def compare_configs(
 
 def held_out_summary(result: TrialResult) -> dict[str, float]:
     """Means over a suite: overshoot along the move [%], final position error [mm], final
-    orientation error [deg]; the worst bound excess; the moves completed."""
+    orientation error [deg]; the worst bound excess: of every bound, of the hard ones (MV,
+    MV rate, joint ranges) and of the soft output box [m]; the moves completed."""
     m = result.moves
     return {
         "mean_overshoot_pct": float(np.mean([x["overshoot_pct"] for x in m])),
@@ -1578,6 +1661,8 @@ def held_out_summary(result: TrialResult) -> dict[str, float]:
         "max_final_error_mm": float(np.max([x["final_error_mm"] for x in m])),
         "max_orientation_error_deg": float(np.max([x["orientation_error_deg"] for x in m])),
         "bounds_excess": float(np.max([x["bounds_excess"] for x in m])),
+        "hard_bounds_excess": float(np.max([x["hard_bounds_excess"] for x in m])),
+        "output_bounds_excess": float(np.max([x["output_bounds_excess"] for x in m])),
         "completed": float(sum(1 for x in m if x["completed"])),
         "moves": float(len(m)),
     }
