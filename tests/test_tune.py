@@ -84,6 +84,44 @@ def test_random_moves_are_reachable_and_inside_the_bounds():
         assert ok and robot.within_limits(q_ik)
 
 
+def test_a_suite_names_its_moves_and_their_seeds():
+    robot = Robot()
+    suite = tune.parse_moves("standard,random:3,random:2@8", seed=7, robot=robot)
+    assert suite[0] == tune.standard_move()
+    assert suite[1:4] == tune.random_moves(3, seed=7, robot=robot)
+    assert suite[4:] == tune.random_moves(2, seed=8, robot=robot)
+    for bad in ("random:2@x", "random:@3", "random:0@3", "random:2@", "randoms:2"):
+        if bad == "random:2@":  # no seed after @: the suite's own
+            assert tune.parse_moves(bad, seed=7, robot=robot) == suite[1:3]
+            continue
+        with pytest.raises(ConfigError) as e:
+            tune.parse_moves(bad, seed=7, robot=robot)
+        assert e.value.field == "moves", bad
+
+
+def test_a_validated_pick_skips_broken_hard_bounds_and_lost_accuracy():
+    def row(trial, overshoot, final_mm, hard=0.0):
+        return {
+            "trial": trial,
+            "mean_overshoot_pct": overshoot,
+            "mean_final_error_mm": final_mm,
+            "hard_bounds_excess": hard,
+            "output_bounds_excess": 0.0,
+        }
+
+    base = row(None, 9.0, 1.00)
+    rows = [
+        row(4, 1.0, 0.5, hard=1e-3),  # lowest overshoot, but an MV or joint bound broke
+        row(5, 2.0, 1.06),  # the final error 0.06 mm worse than the base's
+        row(7, 3.0, 1.05),
+        row(6, 3.0, 0.2),  # a tie in overshoot: the lower trial number
+        row(8, 4.0, 0.1),
+    ]
+    assert tune.pick_validated([*rows, base])["trial"] == 6
+    assert tune.pick_validated([*rows[:2], base]) is None
+    assert tune.pick_validated([{"trial": 9, "error": "bad"}, base]) is None
+
+
 def test_settings_and_space_parse_and_refuse_by_name():
     base = MPCConfig()
     mpc = tune.apply_settings(
@@ -200,6 +238,44 @@ def test_a_small_study_finishes_resumes_and_writes_a_preset_a_run_reproduces(tmp
         or study.trials[prov["trial"]].values[1] == (fastest.values[1])
     )
     assert prov["pick"].startswith("rise_time_s: ") and "--pick rise_time_s" in prov["command"]
+
+    # by moves it never tuned on: every front point and the base run there (two workers),
+    # the pick the one the rule names when each is run here, in this process, alone
+    out = _tune(tmp_path, "--validate", "random:2@5", trials=30, workers=2)
+    assert out.returncode == 0 and "(0 run now" in out.stdout, out.stdout + out.stderr
+    prov = json.loads((tmp_path / "preset.json").read_text())["provenance"]
+    assert prov["pick"].startswith("validation: ") and prov["validation"]["moves"] == "random:2@5"
+    assert prov["validation"]["front"] == len(front)
+    moves = tune.random_moves(2, seed=5)
+    ev = tune.Evaluator("ampc", moves, duration_s=4.0)
+    base = tune.held_out_summary(ev.evaluate(MPCConfig()))
+    alone = {
+        t.number: tune.held_out_summary(ev.evaluate(tune.apply_settings(MPCConfig(), t.params)))
+        for t in front
+    }
+    ok = [
+        n
+        for n, s in alone.items()
+        if s["hard_bounds_excess"] <= 0
+        and s["mean_final_error_mm"] <= base["mean_final_error_mm"] + 0.05
+    ]
+    assert ok, alone
+    best = min(ok, key=lambda n: (alone[n]["mean_overshoot_pct"], n))
+    assert prov["trial"] == best
+    assert prov["validation"]["picked"]["mean_overshoot_pct"] == pytest.approx(
+        alone[best]["mean_overshoot_pct"], rel=1e-6, abs=1e-9
+    )
+    assert prov["validation"]["base"]["mean_final_error_mm"] == pytest.approx(
+        base["mean_final_error_mm"], rel=1e-6, abs=1e-9
+    )
+    for args in (
+        ("--validate", "random:2@5", "--pick", "knee"),  # one rule: the validation's or --pick's
+        ("--pick", "validation"),  # no moves to validate on
+        ("--validate", "random:two"),
+    ):
+        out = _tune(tmp_path, *args, trials=30, workers=1)
+        assert out.returncode == 2 and "(0 run now" not in out.stdout, (args, out.stdout)
+        assert out.stderr.startswith("mpclab: error:"), out.stderr
 
 
 def test_a_resume_with_other_settings_is_refused(tmp_path):
@@ -358,33 +434,14 @@ def test_tuned_presets_beat_the_papers_table3_on_the_standard_scenario(controlle
     assert result.table3["z"]["overshoot_pct"] < paper["z"]["overshoot_pct"]
 
 
-_NOT_YET = "on these 20 moves (seed 2024) {} (measured)"
-
-
-@pytest.mark.parametrize(
-    "controller",
-    [
-        pytest.param(
-            "lmpc",
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason=_NOT_YET.format(
-                    "mean overshoot 7.85 % against the paper's 7.68 %, one move (random-2024-14) "
-                    "at 89 % against 37 %; final errors and bounds held. On 40 other held-out "
-                    "moves (seeds 99 and 8) 5.84 % against 11.27 %. Tuned on standard,random:12 "
-                    "(seed 1, 300 trials in the space of core/tuned_presets/space-lmpc.json)"
-                ),
-            ),
-        ),
-        "ampc",
-        "nmpc",
-    ],
-)
+@pytest.mark.parametrize("controller", ["lmpc", "ampc", "nmpc"])
 def test_tuned_presets_overshoot_less_on_held_out_moves(controller):
-    """20 random moves from a seed no study tuned on (the studies used seed 1): the tuned
-    preset's mean overshoot along the move is lower than the paper's, its final errors as
-    small (within 0.05 mm of the paper's mean, and no move left > 1 mm further off), the
-    bounds held."""
+    """20 random moves from a seed no study tuned on nor picked by (the studies used seed 1,
+    the LMPC pick seeds 99, 8, 3 and 4): the tuned preset's mean overshoot along the move is
+    lower than the paper's, its final errors as small (within 0.05 mm of the paper's mean),
+    the hard bounds (MV, MV rate, joint ranges) held on every move, and the soft output box
+    left on no move by more than the paper's preset leaves it there (soft: the ECR slack's;
+    on random-2024-19, which neither preset completes, the paper's leaves it by 54 mm)."""
     moves = tune.random_moves(20, seed=2024)
     res = tune.compare_configs(
         controller, {"paper": MPCConfig(), "tuned": load_preset("tuned", controller)}, moves
@@ -392,4 +449,6 @@ def test_tuned_presets_overshoot_less_on_held_out_moves(controller):
     paper, tuned = (tune.held_out_summary(res[k]) for k in ("paper", "tuned"))
     assert tuned["mean_overshoot_pct"] < paper["mean_overshoot_pct"]
     assert tuned["mean_final_error_mm"] <= paper["mean_final_error_mm"] + 0.05
-    assert tuned["bounds_excess"] <= 0
+    assert tuned["hard_bounds_excess"] <= 0
+    for p, t in zip(res["paper"].moves, res["tuned"].moves, strict=True):
+        assert t["output_bounds_excess"] <= max(p["output_bounds_excess"], 0.0), t["move"]
