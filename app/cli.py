@@ -561,8 +561,8 @@ def cmd_tune(args) -> int:
         raise UsageError(
             f"--pick: knee or one of {', '.join(tune.OBJECTIVES)} (or --validate MOVES)"
         )
-    if args.validate is not None:
-        tune.parse_moves(args.validate, args.seed)  # a bad suite is refused before the study
+    if args.validate is not None:  # a bad or overlapping suite is refused before the study
+        tune.validation_moves(spec, args.validate)
     out = args.out or Path("runs") / f"tuned-{args.controller}.json"
     html_path = args.html or out.with_suffix(".html")
     csv_path = args.csv or out.with_suffix(".csv")
@@ -588,8 +588,10 @@ def cmd_tune(args) -> int:
     )
     _write(csv_path, tune.trials_csv(study))
     _write(html_path, tune.study_html(study, title=f"MPC Lab tuning: {args.controller.upper()}"))
-    validation = None
-    if pick == "validation":
+    validation, picked = None, None
+    if pick != "validation":
+        picked = tune.pick_trial(study, pick)
+    elif tune.feasible_front(study):
         rows = tune.validate_front(spec, study, args.validate)
         chosen = tune.pick_validated(rows)
         picked = None if chosen is None else study.trials[chosen["trial"]]
@@ -597,16 +599,14 @@ def cmd_tune(args) -> int:
             "moves": args.validate,
             "seed": spec.seed,
             "front": len(rows) - 1,
-            "picked": None if chosen is None else {k: chosen[k] for k in tune.MEAN_FIGURES},
-            "base": {k: rows[-1][k] for k in tune.MEAN_FIGURES},
+            "picked": None if chosen is None else tune.validation_figures(chosen),
+            "base": tune.validation_figures(rows[-1]),
         }
         print(
             f"validation on {args.validate}: {len(rows) - 1} front points; the base: "
             f"mean overshoot {rows[-1]['mean_overshoot_pct']:.2f} %, final error "
             f"{rows[-1]['mean_final_error_mm']:.3f} mm"
         )
-    else:
-        picked = tune.pick_trial(study, pick)
     if picked is None:
         why = "no front point passed the validation" if validation else "no feasible trial yet"
         print(f"{why}: no preset written", file=sys.stderr)

@@ -265,15 +265,17 @@ def parse_moves(text: str, seed: int, robot: Robot | None = None) -> list[Move]:
         if part == "standard":
             moves.append(standard_move())
         elif part.startswith("random:"):
-            count, _, from_seed = part.split(":", 1)[1].partition("@")
+            count, at, from_seed = part.split(":", 1)[1].partition("@")
             try:
-                n, s = int(count), int(from_seed) if from_seed else seed
+                n, s = int(count), int(from_seed) if at else seed
             except ValueError:
                 raise ConfigError(
                     "moves", f"random:N or random:N@SEED needs integers, got {part!r}"
                 ) from None
             if not 1 <= n <= 1000:
                 raise ConfigError("moves", "random:N needs 1 <= N <= 1000")
+            if s < 0:
+                raise ConfigError("moves", f"a seed is >= 0, got {part!r}")
             moves += random_moves(n, s, robot)
         else:
             raise ConfigError(
@@ -770,8 +772,13 @@ def _run_local_worker(
         _objective(evaluator, spec.params()),
         n_trials=quota,
         callbacks=[callback],
-        catch=(ConfigError, ArithmeticError, np.linalg.LinAlgError),
+        catch=TRIAL_ERRORS,
     )
+
+
+#: What a configuration's run may raise that fails that configuration only (a trial, a
+#: sweep's point, a validated front point), not the study
+TRIAL_ERRORS = (ConfigError, ArithmeticError, np.linalg.LinAlgError)
 
 
 def _worker_process(spec: TuneSpec, stream: int, quota: int, out: Any) -> None:
@@ -958,13 +965,18 @@ def pareto_front(trials: Sequence[Any]) -> list[Any]:
     return front
 
 
+def feasible_front(study_or_trials: Any) -> list[Any]:
+    """The Pareto front of a study's (or a list's) feasible complete trials."""
+    trials = study_or_trials if isinstance(study_or_trials, list) else _complete(study_or_trials)
+    return pareto_front([t for t in trials if is_feasible(t)])
+
+
 def pick_trial(study_or_trials: Any, rule: str = "knee") -> Any | None:
     """The trial a preset is written from: among the feasible trials' Pareto front, scale
     each objective to [0, 1] over the front and take the point nearest the ideal (0, ...)
     ("knee", the compromise rule), or the one lowest in a named objective (ties: knee).
     None when no trial is feasible."""
-    trials = study_or_trials if isinstance(study_or_trials, list) else _complete(study_or_trials)
-    front = pareto_front([t for t in trials if is_feasible(t)])
+    front = feasible_front(study_or_trials)
     if not front:
         return None
     v = np.array([t.values for t in front], float)
@@ -987,38 +999,70 @@ def pick_trial(study_or_trials: Any, rule: str = "knee") -> Any | None:
 VALIDATION_FINAL_ERROR_TOL_MM = 0.05
 
 
+def validation_moves(spec: TuneSpec, moves: str) -> list[Move]:
+    """The suite ``moves`` (:func:`parse_moves`, drawn from ``spec.seed`` where it names no
+    seed), refused (ConfigError "validate") when it shares a move with the study's suite:
+    validation moves are moves the study never tuned on."""
+    try:
+        suite = parse_moves(moves, spec.seed)
+    except ConfigError as exc:
+        raise ConfigError("validate", exc.message) from None
+    tuned_on = {m.name for m in parse_moves(spec.moves, spec.seed)}
+    shared = sorted({m.name for m in suite} & tuned_on)
+    if shared:
+        raise ConfigError(
+            "validate",
+            f"{moves} shares {len(shared)} moves with the study's suite {spec.moves} (e.g. "
+            f"{shared[0]}): validate on moves it never tuned on (random:N@SEED, another seed)",
+        )
+    return suite
+
+
 def validate_front(
     spec: TuneSpec,
     study_or_trials: Any,
     moves: str,
     report: Callable[[int, int, dict], None] | None = None,
 ) -> list[dict[str, Any]]:
-    """The feasible front's trials, and the base configuration, each run over ``moves`` (a
-    suite the study never tuned on, :func:`parse_moves`; drawn from ``spec.seed`` where it
-    names no seed) on ``spec``'s workers or Ray: :func:`run_points`' rows, each with its
-    ``trial`` number (None: the base), the base's row last."""
-    trials = study_or_trials if isinstance(study_or_trials, list) else _complete(study_or_trials)
-    front = sorted(pareto_front([t for t in trials if is_feasible(t)]), key=lambda t: t.number)
-    space = spec.params()
-    points = [{p.name: t.params[p.name] for p in space if p.name in t.params} for t in front]
-    vspec = replace(spec, moves=moves, beat_paper=False)
-    parse_moves(moves, spec.seed)  # a bad suite is refused before anything runs
-    rows = run_points(vspec, [*points, {}], report)
+    """The feasible front's trials, and the base configuration, each run over ``moves``
+    (:func:`validation_moves`) on ``spec``'s workers or Ray, each trial's settings applied
+    to the base as its study did: :func:`run_points`' rows, each with its ``trial`` number
+    (None: the base), the base's row last."""
+    validation_moves(spec, moves)
+    front = sorted(feasible_front(study_or_trials), key=lambda t: t.number)
+    names = [p.name for p in spec.params()]
+    for t in front:
+        if set(t.params) != set(names):
+            raise ConfigError(
+                "space", f"trial {t.number} has the settings {sorted(t.params)}, not {names}"
+            )
+    points = [{name: t.params[name] for name in names} for t in front]  # suggest's order
+    rows = run_points(replace(spec, moves=moves, beat_paper=False), [*points, {}], report)
     for row, trial in zip(rows, [*front, None], strict=True):
         row["trial"] = None if trial is None else trial.number
+    if "error" in rows[-1]:
+        raise ConfigError("validate", f"the base configuration failed: {rows[-1]['error']}")
     return rows
+
+
+def validation_figures(row: dict[str, Any]) -> dict[str, float]:
+    """What a preset's provenance keeps of a validation row: the means, the worst bounds
+    and the share of the moves not completed."""
+    return {**{k: row[k] for k in MEAN_FIGURES}, "not_completed": row["completed"]}
 
 
 def pick_validated(rows: Sequence[dict[str, Any]]) -> dict[str, Any] | None:
     """The row of :func:`validate_front` a "validation" pick takes: among the front's rows
-    that held the hard bounds (MV, MV rate, joint ranges) on every validation move and kept
-    the mean final error within VALIDATION_FINAL_ERROR_TOL_MM of the base's, the lowest
-    mean overshoot along the move (ties: the lower trial number). None when none did."""
+    that completed as many validation moves as the base, held the hard bounds (MV, MV rate,
+    joint ranges) on every one and kept the mean final error within
+    VALIDATION_FINAL_ERROR_TOL_MM of the base's, the lowest mean overshoot along the move
+    (ties: the lower trial number). None when none did."""
     base = rows[-1]
     ok = [
         r
         for r in rows[:-1]
         if "error" not in r
+        and r["completed"] <= base["completed"]  # the share of the moves not completed
         and r["hard_bounds_excess"] <= 0
         and r["mean_final_error_mm"] <= base["mean_final_error_mm"] + VALIDATION_FINAL_ERROR_TOL_MM
     ]
@@ -1034,7 +1078,7 @@ def study_snapshot(storage: str, study: str) -> dict[str, Any]:
     st = optuna.load_study(study_name=study, storage=open_storage(storage))
     trials = finished_trials(st)
     complete = [t for t in trials if t.values is not None]
-    front = pareto_front([t for t in complete if is_feasible(t)])
+    front = feasible_front(complete)
     picked = pick_trial(complete)
     return {
         "study": study,
@@ -1083,8 +1127,9 @@ def pick_description(rule: str = "knee") -> str:
         return (
             "validation: of the feasible front, run on moves the study never tuned on "
             "(provenance.validation), the point lowest in mean overshoot along the move among "
-            "those holding the hard bounds on every move with a mean final error within "
-            f"{VALIDATION_FINAL_ERROR_TOL_MM} mm of the base configuration's"
+            "those completing as many moves as the base configuration, holding the hard "
+            "bounds on every move, with a mean final error within "
+            f"{VALIDATION_FINAL_ERROR_TOL_MM} mm of the base's"
         )
     return f"{rule}: the feasible front's point lowest in {rule} (ties: the knee)"
 
@@ -1389,11 +1434,9 @@ def _sweep_point(args: tuple[int, dict[str, Any]]) -> tuple[int, dict[str, Any]]
 
 def _evaluate_point(evaluator: Evaluator, point: dict[str, Any]) -> dict[str, Any]:
     try:
-        mpc = apply_settings(evaluator.base, point)
-    except ConfigError as exc:
-        return {**point, "error": str(exc)}
-    r = evaluator.evaluate(mpc)
-    return _sweep_row(point, r)
+        return _sweep_row(point, evaluator.evaluate(apply_settings(evaluator.base, point)))
+    except TRIAL_ERRORS as exc:
+        return {**point, "error": f"{type(exc).__name__}: {exc}"}
 
 
 def _sweep_row(point: dict[str, Any], r: TrialResult) -> dict[str, Any]:
@@ -1464,7 +1507,10 @@ def run_points(
                 for ref in done:
                     i, actor = pending.pop(ref)
                     idle.append(actor)
-                    take(i, _sweep_row(points[i], ray.get(ref)))
+                    try:  # Ray's task error is also an instance of its cause's class
+                        take(i, _sweep_row(points[i], ray.get(ref)))
+                    except TRIAL_ERRORS as exc:
+                        take(i, {**points[i], "error": f"{type(exc).__name__}: {exc}"})
         finally:
             for actor in actors:
                 ray.kill(actor)
@@ -1651,8 +1697,9 @@ def compare_configs(
 
 def held_out_summary(result: TrialResult) -> dict[str, float]:
     """Means over a suite: overshoot along the move [%], final position error [mm], final
-    orientation error [deg]; the worst bound excess: of every bound, of the hard ones (MV,
-    MV rate, joint ranges) and of the soft output box [m]; the moves completed."""
+    orientation error [deg]; the worst bound excess (> 0: broken) of every bound, of the
+    hard ones (MV [rad/s], MV rate [rad/s an interval], joint ranges [rad]) and of the soft
+    output box [m]; the moves completed."""
     m = result.moves
     return {
         "mean_overshoot_pct": float(np.mean([x["overshoot_pct"] for x in m])),
