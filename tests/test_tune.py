@@ -90,36 +90,56 @@ def test_a_suite_names_its_moves_and_their_seeds():
     assert suite[0] == tune.standard_move()
     assert suite[1:4] == tune.random_moves(3, seed=7, robot=robot)
     assert suite[4:] == tune.random_moves(2, seed=8, robot=robot)
-    for bad in ("random:2@x", "random:@3", "random:0@3", "random:2@", "randoms:2"):
-        if bad == "random:2@":  # no seed after @: the suite's own
-            assert tune.parse_moves(bad, seed=7, robot=robot) == suite[1:3]
-            continue
+    for bad in ("random:2@x", "random:@3", "random:0@3", "random:2@", "random:2@-5", "randoms:2"):
         with pytest.raises(ConfigError) as e:
             tune.parse_moves(bad, seed=7, robot=robot)
         assert e.value.field == "moves", bad
 
 
-def test_a_validated_pick_skips_broken_hard_bounds_and_lost_accuracy():
-    def row(trial, overshoot, final_mm, hard=0.0):
+def test_a_validated_pick_skips_broken_hard_bounds_lost_moves_and_lost_accuracy():
+    def row(trial, overshoot, final_mm, hard=0.0, not_completed=0.1):
         return {
             "trial": trial,
             "mean_overshoot_pct": overshoot,
             "mean_final_error_mm": final_mm,
             "hard_bounds_excess": hard,
             "output_bounds_excess": 0.0,
+            "completed": not_completed,  # the share of the moves not completed
         }
 
     base = row(None, 9.0, 1.00)
     rows = [
         row(4, 1.0, 0.5, hard=1e-3),  # lowest overshoot, but an MV or joint bound broke
+        row(3, 1.5, 0.5, not_completed=0.2),  # a move fewer completed than the base
         row(5, 2.0, 1.06),  # the final error 0.06 mm worse than the base's
         row(7, 3.0, 1.05),
-        row(6, 3.0, 0.2),  # a tie in overshoot: the lower trial number
+        row(6, 3.0, 0.2, not_completed=0.0),  # a tie in overshoot: the lower trial number
         row(8, 4.0, 0.1),
     ]
     assert tune.pick_validated([*rows, base])["trial"] == 6
-    assert tune.pick_validated([*rows[:2], base]) is None
+    assert tune.pick_validated([*rows[:3], base]) is None
     assert tune.pick_validated([{"trial": 9, "error": "bad"}, base]) is None
+    assert tune.validation_figures(rows[1])["not_completed"] == 0.2
+
+
+def test_a_point_whose_run_raises_is_an_error_row_and_the_others_run(monkeypatch):
+    """A fault injected in one configuration's run: its row says the error, the other
+    points of the same run_points call still run (a sweep's grid, a validated front)."""
+    calls = []
+    real = tune.Evaluator.evaluate
+
+    def evaluate(self, mpc):
+        calls.append(mpc.ecr)
+        if mpc.ecr == 77.0:
+            raise np.linalg.LinAlgError("singular")
+        return real(self, mpc)
+
+    monkeypatch.setattr(tune.Evaluator, "evaluate", evaluate)
+    spec = tune.TuneSpec(controller="lmpc", moves="standard", duration_s=1.0)
+    rows = tune.run_points(spec, [{"ecr": 77.0}, {"ecr": 500.0}])
+    assert calls == [77.0, 500.0]
+    assert rows[0] == {"ecr": 77.0, "error": "LinAlgError: singular"}
+    assert "error" not in rows[1] and rows[1]["mean_final_error_mm"] >= 0
 
 
 def test_settings_and_space_parse_and_refuse_by_name():
@@ -256,7 +276,8 @@ def test_a_small_study_finishes_resumes_and_writes_a_preset_a_run_reproduces(tmp
     ok = [
         n
         for n, s in alone.items()
-        if s["hard_bounds_excess"] <= 0
+        if s["completed"] >= base["completed"]
+        and s["hard_bounds_excess"] <= 0
         and s["mean_final_error_mm"] <= base["mean_final_error_mm"] + 0.05
     ]
     assert ok, alone
@@ -272,6 +293,7 @@ def test_a_small_study_finishes_resumes_and_writes_a_preset_a_run_reproduces(tmp
         ("--validate", "random:2@5", "--pick", "knee"),  # one rule: the validation's or --pick's
         ("--pick", "validation"),  # no moves to validate on
         ("--validate", "random:two"),
+        ("--validate", "standard,random:2@5"),  # the standard move is the study's own
     ):
         out = _tune(tmp_path, *args, trials=30, workers=1)
         assert out.returncode == 2 and "(0 run now" not in out.stdout, (args, out.stdout)
@@ -434,14 +456,17 @@ def test_tuned_presets_beat_the_papers_table3_on_the_standard_scenario(controlle
     assert result.table3["z"]["overshoot_pct"] < paper["z"]["overshoot_pct"]
 
 
-@pytest.mark.parametrize("controller", ["lmpc", "ampc", "nmpc"])
-def test_tuned_presets_overshoot_less_on_held_out_moves(controller):
+@pytest.mark.parametrize(
+    ("controller", "soft_box_held"), [("lmpc", False), ("ampc", True), ("nmpc", True)]
+)
+def test_tuned_presets_overshoot_less_on_held_out_moves(controller, soft_box_held):
     """20 random moves from a seed no study tuned on nor picked by (the studies used seed 1,
     the LMPC pick seeds 99, 8, 3 and 4): the tuned preset's mean overshoot along the move is
     lower than the paper's, its final errors as small (within 0.05 mm of the paper's mean),
     the hard bounds (MV, MV rate, joint ranges) held on every move, and the soft output box
     left on no move by more than the paper's preset leaves it there (soft: the ECR slack's;
-    on random-2024-19, which neither preset completes, the paper's leaves it by 54 mm)."""
+    on random-2024-19, which neither LMPC preset completes, the paper's leaves it by 54 mm
+    and the tuned one by 27). The AMPC and NMPC presets hold the soft box too."""
     moves = tune.random_moves(20, seed=2024)
     res = tune.compare_configs(
         controller, {"paper": MPCConfig(), "tuned": load_preset("tuned", controller)}, moves
@@ -452,3 +477,5 @@ def test_tuned_presets_overshoot_less_on_held_out_moves(controller):
     assert tuned["hard_bounds_excess"] <= 0
     for p, t in zip(res["paper"].moves, res["tuned"].moves, strict=True):
         assert t["output_bounds_excess"] <= max(p["output_bounds_excess"], 0.0), t["move"]
+    if soft_box_held:
+        assert tuned["bounds_excess"] <= 0
