@@ -13,8 +13,9 @@
   (413), chunked bodies included. A route that takes more declares it where it is defined,
   ``openapi_extra={"x-max-body-bytes": N}``; :func:`install` reads the declarations off the
   app's routes, so renaming a route keeps its limit. A body is received within
-  :data:`BODY_TIMEOUT_S` (408), at most :data:`MAX_BODIES_PER_CLIENT` at once from one
-  address and :data:`MAX_LARGE_BODIES` large ones server-wide (503), before the request
+  :data:`BODY_TIMEOUT_S`, longer while it keeps coming at :data:`MIN_BODY_RATE` (408); at
+  most :data:`MAX_BODIES_PER_CLIENT` at once from one address and :data:`MAX_LARGE_BODIES`
+  large ones server-wide (503), before the request
   counts among the :data:`MAX_IN_FLIGHT` being answered: slow bodies hold no answer's slot.
 * **Rate limits**: the ``limits`` package (moving window per client address), attached to
   the routes they guard as a FastAPI dependency (:meth:`RateLimits.limit`): 429 with
@@ -61,7 +62,12 @@ from .errors import ApiError
 MAX_BODY_BYTES = 64 * 1024  # B: the largest request body (a full ConfigIn is ~2 KB)
 MAX_WS_MESSAGE_BYTES = 64 * 1024  # B: the largest WebSocket message a client may send
 MAX_IN_FLIGHT = 128  # HTTP requests being answered at once (503 beyond); idle sockets free
-BODY_TIMEOUT_S = 30.0  # s a client has to send a request body (408 beyond)
+BODY_TIMEOUT_S = 30.0  # s any request body may take (408 beyond, unless it keeps coming)
+#: B/s: a body that keeps coming at this average rate has longer than BODY_TIMEOUT_S, its
+#: deadline being BODY_TIMEOUT_S + the bytes received / MIN_BODY_RATE after it started. A
+#: 32 MiB upload at 1 MB/s arrives (a flat 30 s refused one on loopback in the class soak,
+#: a 20 MB run, while the loop took the server's core); a byte every 0.5 s still ends at 30 s
+MIN_BODY_RATE = 64 * 1024
 #: Bodies being received at once from one client address (503 beyond). A body on its way is
 #: not a request being answered: 128 slow bodies counted in flight locked everyone out
 MAX_BODIES_PER_CLIENT = 8
@@ -93,6 +99,7 @@ class GuardStats:
     refused_full: int = 0  # stream handshakes refused at MAX_STREAM_CLIENTS
     refused_per_client: int = 0  # ... and at MAX_STREAMS_PER_CLIENT from one address
     too_large: int = 0  # 413
+    bodies_timed_out: int = 0  # 408: a body that did not arrive in time
     rate_limited: int = 0  # 429 by a rate limit
     busy: int = 0  # 429: too many configuration changes in flight
     bodies_refused: int = 0  # 503: a client's bodies, or the large ones, at their cap
@@ -111,6 +118,8 @@ class Settings:
     #: in X-Teacher-Token: a script that follows a whole class); None: none is
     stream_exempt: Callable[[dict], bool] | None = None
     send_timeout_s: float = SEND_TIMEOUT_S
+    body_timeout_s: float = BODY_TIMEOUT_S
+    min_body_rate: float = MIN_BODY_RATE
     build_per_client: int = BUILD_PER_CLIENT
     build_max: int = BUILD_MAX
     body_limits: list[tuple[frozenset, re.Pattern, int]] = field(default_factory=list)
@@ -387,7 +396,8 @@ class Guard:
             self._in_flight -= 1
 
     async def _receive_body(self, scope, receive, send, headers, declared, limit):
-        """The request's body, within BODY_TIMEOUT_S and the caps on bodies being received
+        """The request's body, within its deadline (``body_timeout_s``, plus the time its
+        bytes take at ``min_body_rate``) and the caps on bodies being received
         (MAX_BODIES_PER_CLIENT, MAX_LARGE_BODIES); None once it has been answered."""
         if declared == 0 or (declared is None and "transfer-encoding" not in headers):
             body = await self._read_body(receive, limit)  # none on its way: at once
@@ -408,14 +418,22 @@ class Guard:
             return None
         self._bodies[client] = mine + 1
         self._large_bodies += large
+        timeout_s, rate = self.settings.body_timeout_s, self.settings.min_body_rate
+        start = asyncio.get_running_loop().time()
         try:
-            async with asyncio.timeout(BODY_TIMEOUT_S):
-                body = await self._read_body(receive, limit)
+            async with asyncio.timeout_at(start + timeout_s) as deadline:
+                body = await self._read_body(
+                    receive,
+                    limit,
+                    lambda size: deadline.reschedule(start + timeout_s + size / rate),
+                )
         except TimeoutError:
+            self.stats.bodies_timed_out += 1
             await _respond(
                 send,
                 408,
-                f"the request body did not arrive within {BODY_TIMEOUT_S:g} s",
+                f"the request body did not arrive in time: {timeout_s:g} s, and longer only "
+                f"while it keeps coming at {rate / 1024:g} KiB/s on average",
                 {"Connection": "close"},
             )
             return None
@@ -433,8 +451,9 @@ class Guard:
         )
 
     @staticmethod
-    async def _read_body(receive, limit: int) -> bytes | None:
-        """The whole body (None when over the limit); a disconnect ends it early."""
+    async def _read_body(receive, limit: int, received=None) -> bytes | None:
+        """The whole body (None when over the limit); a disconnect ends it early.
+        ``received(size)`` is told the bytes so far after each chunk."""
         chunks, size = [], 0
         while True:
             message = await receive()
@@ -445,6 +464,8 @@ class Guard:
             if size > limit:
                 return None
             chunks.append(chunk)
+            if received is not None:
+                received(size)
             if not message.get("more_body", False):
                 break
         return b"".join(chunks)

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from fastapi import Depends, FastAPI, WebSocket, WebSocketDisconnect
+from fastapi import Depends, FastAPI, Request, WebSocket, WebSocketDisconnect
 from helpers import (
     client_from,
     details,
@@ -1040,9 +1040,6 @@ def test_a_stalled_client_is_dropped_under_real_flow_control():
     (at most tcp_wmem's max), then uvicorn's flow control holds the route's send, and after
     send_timeout_s without progress the guard drops the client: the route ends, nothing
     grows. (Here fast: 32 KB messages at 100 Hz, a 1 s timeout.)"""
-    import threading
-
-    import uvicorn
 
     inner = FastAPI()
     progress = {"sent": 0, "ended": None}
@@ -1061,18 +1058,7 @@ def test_a_stalled_client_is_dropped_under_real_flow_control():
 
     stats = GuardStats()
     app = Guard(inner, Settings(send_timeout_s=1.0), stats)
-    port = free_port()
-    server = uvicorn.Server(
-        uvicorn.Config(app, host="127.0.0.1", port=port, log_level="error", ws="websockets-sansio")
-    )
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    try:
-        deadline = time.monotonic() + 20
-        while not server.started:
-            assert time.monotonic() < deadline
-            time.sleep(0.05)
+    with _serving(app) as port, socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
         s.settimeout(10)
         s.connect(("127.0.0.1", port))
@@ -1092,10 +1078,81 @@ def test_a_stalled_client_is_dropped_under_real_flow_control():
         assert progress["ended"] == "disconnect" and stats.stream_dropped == 1
         assert stats.stream_clients == 0
         assert progress["sent"] < 16 * 1024 * 1024  # OS buffer + flow control, then dropped
+
+
+@contextlib.contextmanager
+def _serving(app):
+    """``app`` on a real uvicorn server on a free loopback port, in a thread: the port."""
+    import threading
+
+    import uvicorn
+
+    port = free_port()
+    server = uvicorn.Server(
+        uvicorn.Config(app, host="127.0.0.1", port=port, log_level="error", ws="websockets-sansio")
+    )
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    try:
+        deadline = time.monotonic() + 20
+        while not server.started:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        yield port
     finally:
-        s.close()
         server.should_exit = True
         thread.join(10)
+
+
+def test_a_body_that_keeps_coming_arrives_past_the_timeout_and_a_trickle_gets_408():
+    """A body's deadline is body_timeout_s (here 0.5 s) plus the time its bytes take at
+    min_body_rate (here 4 KiB/s), on a real server: 16 KiB sent in 1 KiB pieces every 0.1 s
+    (10 KiB/s) takes 1.6 s, past the timeout, and arrives whole; a byte every 0.1 s gets 408
+    after about 0.5 s, its route never run, the timeout counted."""
+    inner = FastAPI()
+    bodies = []
+
+    @inner.post("/api/echo")
+    async def echo(request: Request):
+        bodies.append(len(await request.body()))
+        return {"bytes": bodies[-1]}
+
+    stats = GuardStats()
+    app = Guard(inner, Settings(body_timeout_s=0.5, min_body_rate=4096), stats)
+
+    def send(port: int, pieces: int, piece: bytes, every_s: float) -> tuple[bytes, float]:
+        with socket.create_connection(("127.0.0.1", port), timeout=10) as s:
+            s.sendall(
+                (
+                    f"POST /api/echo HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n"
+                    f"Content-Type: application/octet-stream\r\n"
+                    f"Content-Length: {pieces * len(piece)}\r\n\r\n"
+                ).encode()
+            )
+            t0 = time.monotonic()
+            with contextlib.suppress(OSError):  # the server may close on a trickle
+                for _ in range(pieces):
+                    s.sendall(piece)
+                    time.sleep(every_s)
+                    s.setblocking(False)
+                    try:
+                        if s.recv(1, socket.MSG_PEEK):
+                            break  # answered before the body was sent: stop sending
+                    except BlockingIOError:
+                        pass
+                    finally:
+                        s.setblocking(True)
+            answer = s.recv(4096)
+            return answer, time.monotonic() - t0
+
+    with _serving(app) as port:
+        answer, took = send(port, 16, b"x" * 1024, 0.1)
+        assert answer.startswith(b"HTTP/1.1 200"), answer
+        assert took > 0.5 * 2 and bodies == [16 * 1024]  # past the flat timeout, all of it
+        answer, took = send(port, 1000, b"x", 0.1)
+        assert answer.startswith(b"HTTP/1.1 408"), answer
+        assert b"in time" in answer and took < 60  # long before the 100 s the trickle needs
+        assert bodies == [16 * 1024] and stats.bodies_timed_out == 1
 
 
 def _asgi_client(app, ip: str) -> httpx.AsyncClient:
