@@ -186,6 +186,19 @@ class ServerProcess:
         self.stop()
 
 
+def exit_on_sigterm() -> None:
+    """A SIGTERM to this script (``kill``, a CI's timeout) raises SystemExit(143) in its
+    main thread, so its ``finally`` blocks stop the server it started and write what they
+    write: Python's default handler ends the process at once and leaves the server
+    running. Call it from a script's main thread."""
+    import signal
+
+    def handler(signum, frame):
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, handler)
+
+
 def loopback_url(url: str) -> str:
     """``http://HOST:PORT`` of a running server the scripts attach to (``--url``), which
     must be on loopback: their load goes to this machine only. SystemExit otherwise."""

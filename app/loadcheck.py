@@ -34,7 +34,7 @@ import json
 import time
 import urllib.request
 
-from .launcher import ServerProcess
+from .launcher import ServerProcess, exit_on_sigterm
 
 CHROMIUM_ARGS = [
     "--no-sandbox",
@@ -218,4 +218,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    exit_on_sigterm()
     raise SystemExit(main())

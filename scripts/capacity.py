@@ -38,7 +38,7 @@ import time
 
 import httpx
 import websockets
-from mpclab.app.launcher import ServerProcess
+from mpclab.app.launcher import ServerProcess, exit_on_sigterm
 from mpclab.app.security import cpu_shares
 
 TARGETS = (  # m and deg, as POST .../target takes them
@@ -237,4 +237,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    exit_on_sigterm()
     raise SystemExit(main())

@@ -41,7 +41,7 @@ from urllib.parse import urlsplit
 
 import httpx
 import psutil
-from mpclab.app.launcher import ServerProcess, loopback_url
+from mpclab.app.launcher import ServerProcess, exit_on_sigterm, loopback_url
 from websockets.asyncio.client import connect
 
 MAX_MINUTES = 24 * 60  # a bound on --minutes
@@ -489,4 +489,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    exit_on_sigterm()
     raise SystemExit(main())

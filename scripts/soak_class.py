@@ -719,4 +719,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    from mpclab.app.launcher import exit_on_sigterm
+
+    exit_on_sigterm()
     sys.exit(main())

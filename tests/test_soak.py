@@ -185,3 +185,47 @@ def test_a_small_class_is_held_by_the_one_scheduler_without_a_resync(tmp_path):
         assert counts.get("samples", 0) > 5 * CAPACITY_S and counts.get("state", 0) >= 10, seen
     assert (rss1 - rss0) / 2**20 < CAPACITY_RSS_GROWTH_MB, (rss0, rss1)
     assert not server_errors(log), server_errors(log)[:3]
+
+
+@pytest.mark.timeout(300)
+def test_a_soak_killed_with_sigterm_stops_the_server_it_started(tmp_path):
+    """``kill`` on a running class soak (a script left in the background): its server goes
+    too, and the samples written so far stay. Python's default SIGTERM ended the script at
+    once and left its server running (found when a 2-hour soak was stopped early)."""
+    import signal
+    import subprocess
+
+    out = tmp_path / "soak.jsonl"
+    proc = subprocess.Popen(
+        [
+            *(sys.executable, str(ROOT / "scripts" / "soak_class.py"), "--sessions", "2"),
+            *("--minutes", "10", "--sample-every", "1", "--upload-mb", "1", "--out", str(out)),
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        server_pid, lines = None, []
+        deadline = time.monotonic() + 240
+        while server_pid is None and time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            assert line, "".join(lines)  # the script ended before its server started
+            lines.append(line)
+            if line.startswith("server ") and "(pid " in line:
+                server_pid = int(line.split("(pid ", 1)[1].split(")", 1)[0])
+        assert server_pid is not None, "".join(lines)
+        server = psutil.Process(server_pid)
+        while '"sample"' not in (out.read_text() if out.exists() else ""):
+            assert time.monotonic() < deadline and proc.poll() is None, "".join(lines)
+            time.sleep(0.5)
+        proc.send_signal(signal.SIGTERM)
+        code = proc.wait(60)
+        assert code == 128 + signal.SIGTERM, "".join(lines) + proc.stdout.read()
+        server.wait(30)  # raises psutil.TimeoutExpired if the server outlives its script
+        assert not server.is_running()
+        assert '"sample"' in out.read_text()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
