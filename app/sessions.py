@@ -78,10 +78,6 @@ MAX_STORED_SAMPLES = 1_500_000  # samples of kept runs on the whole server (~160
 RT_EVERY = 25  # steps between two pace samples (0.25 s simulated)
 RT_WINDOW = 16  # pace samples kept: the real-time factor is over the last ~4 s of wall time
 LOOP_NICE = -10  # scheduling priority asked for the loop thread (Linux; needs privilege)
-#: s at most that a turn which follows another at once (the loop behind real time) waits
-#: for the threads waiting on the scheduler's gate to take it (:class:`Gate`)
-GATE_YIELD_MAX_S = 0.002
-GATE_YIELD_S = 0.0001  # s of each of its sleeps
 FALLBACK_CODES = {None: 0, "shifted": 1, "decelerate": 2}
 FALLBACK_NAMES = np.array([None, "shifted", "decelerate"], dtype=object)  # by code
 
@@ -447,7 +443,7 @@ class Session:
         self._stream_names: tuple[str, ...] = ()
         self._metrics_time = 0.0
         #: the scheduler's gate (SessionManager gives it): metrics are computed between turns
-        self.gate = Gate()
+        self.gate = threading.Lock()
         self._diagnostics: dict | None = None
         self._diag_robot = Robot(self.model)
         self._reach_key = None
@@ -1224,43 +1220,6 @@ def measure_step_cost(model, mode: str, config: SimulationConfig) -> tuple[float
     return float(np.percentile(times, 25)), exact
 
 
-class Gate:
-    """The scheduler's gate: a turn holds it, and the work beside the loop (each stream's
-    tick on the event loop, the metrics) takes it between two turns. A plain lock is not
-    fair: released at the end of a turn and taken again at once by the next one (the loop
-    behind real time), its waiters slept through whole runs of turns. In a class soak at
-    40 seats, 30 % of the steps late, the event loop waited there so long that the streams
-    fell from 370 to 40-80 messages a second and 10-30 MB uploads timed out. So the loop
-    lets the waiters in first (:meth:`let_waiters_in`)."""
-
-    def __init__(self):
-        self._lock = threading.Lock()
-        self._count = threading.Lock()
-        self.waiting = 0  # threads blocked in __enter__ now
-
-    def __enter__(self) -> Gate:
-        if not self._lock.acquire(blocking=False):
-            with self._count:
-                self.waiting += 1
-            try:
-                self._lock.acquire()
-            finally:
-                with self._count:
-                    self.waiting -= 1
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self._lock.release()
-
-    def let_waiters_in(self, max_wait_s: float) -> None:
-        """Sleep (without the gate) until no thread waits for it, or ``max_wait_s``: each
-        waiter then has the gate, and the caller's next ``with gate`` waits for its job."""
-        deadline = time.perf_counter() + max_wait_s
-        time.sleep(GATE_YIELD_S)  # threads that wait for the GIL, to get to the gate
-        while self.waiting and time.perf_counter() < deadline:
-            time.sleep(GATE_YIELD_S)
-
-
 class LoadWindow:
     """The loop's recent record: a reading of the scheduler's counters and of the host's CPU
     times (:func:`host_cpu`), taken once a second by the manager's reaper, kept for
@@ -1426,7 +1385,7 @@ class Scheduler:
         #: the two never run at once: a job waits for the end of a turn, and a turn for the
         #: end of one job, instead of the GIL changing hands every few steps (measured at 40
         #: sessions: 4.5 % of the steps late with the metrics thread free, and without it)
-        self.gate = Gate()
+        self.gate = threading.Lock()
         #: Every session's schedule is on one grid of periods from here, so that one turn
         #: steps every session due and the thread wakes once a period, not once a session:
         #: each wake-up waits for the GIL (up to the switch interval, 5 ms, beside a busy
@@ -1482,8 +1441,6 @@ class Scheduler:
             if delay > 0:
                 self._wake.wait(delay)
                 self._wake.clear()
-            else:  # behind real time: the next turn at once, but not before the waiters
-                self.gate.let_waiters_in(GATE_YIELD_MAX_S)
 
     def _stop_on_fault(self, s: Session, exc: Exception) -> None:
         """A session whose step raised is paused with the reason (its lock is held): stepped

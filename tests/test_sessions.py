@@ -84,42 +84,6 @@ def test_the_scheduler_steps_every_session_and_counts_per_session_and_for_the_se
     assert sched._thread is None  # stopped
 
 
-def test_the_gate_lets_a_waiter_in_between_two_turns_that_follow_at_once():
-    """A thread blocked on the scheduler's gate (a stream's tick on the event loop) gets it
-    between two turns, even when the next turn starts at once (the loop behind real time):
-    ``let_waiters_in`` returns once the waiter holds the gate, and the next turn waits for
-    the waiter's job. With a plain lock the turn took it back first: in a class soak the
-    streams fell to a tenth of their rate. Without a waiter it returns at once."""
-    gate = sessions_module.Gate()
-    events: list[str] = []
-    release = threading.Event()
-
-    def tick():
-        with gate:
-            events.append("tick in")
-            release.wait(10)
-            events.append("tick out")
-
-    with gate:  # a turn
-        t = threading.Thread(target=tick)
-        t.start()
-        deadline = time.monotonic() + 10
-        while gate.waiting == 0:
-            assert time.monotonic() < deadline
-            time.sleep(0.001)
-        events.append("turn out")
-    gate.let_waiters_in(10.0)  # the loop behind: the next turn at once, but not before it
-    assert events == ["turn out", "tick in"] and gate.waiting == 0
-    release.set()
-    with gate:  # the next turn: after the tick's job
-        events.append("turn in")
-    t.join(10)
-    assert events == ["turn out", "tick in", "tick out", "turn in"]
-    t0 = time.monotonic()
-    gate.let_waiters_in(10.0)  # nobody waiting: no wait (one short sleep)
-    assert time.monotonic() - t0 < 5.0
-
-
 def test_a_session_whose_step_raises_is_stopped_in_words_and_the_others_keep_their_schedule():
     """A fault injected in one session's step: that session is paused with the reason (the
     page and the teacher's list say it), the server counts it, the other session's turns go
