@@ -166,11 +166,17 @@ export async function api(method, path, body, opts = {}) {
     init.body = JSON.stringify(body);
     init.headers["Content-Type"] = "application/json";
   }
+  // opts.timeoutMs: a request that has no answer by then is given up (a poll that hung
+  // would otherwise stop the poller's loop for good)
+  if (opts.timeoutMs && typeof AbortSignal !== "undefined" && AbortSignal.timeout) {
+    init.signal = AbortSignal.timeout(opts.timeoutMs);
+  }
   let res;
   try {
     res = await fetch(path, init);
   } catch (e) {
-    throw new ApiError(0, [], `the server does not answer (${e.message})`);
+    const why = e && e.name === "TimeoutError" ? `no answer in ${opts.timeoutMs / 1000} s` : e.message;
+    throw new ApiError(0, [], `the server does not answer (${why})`);
   }
   let data = null;
   const text = await res.text();

@@ -9,6 +9,7 @@ const el = (id) => document.getElementById(id);
 const token = new URLSearchParams(location.search).get("token") || "";
 const headers = { "X-Teacher-Token": token };
 const POLL_MS = 2000;
+const POLL_TIMEOUT_MS = 10000; // a poll with no answer by then is given up, and the next one sent
 let info = null;
 let followed = null; // follow token of the followed session
 let rows = [];
@@ -79,7 +80,7 @@ function follow(followToken) {
 
 async function refresh() {
   try {
-    const data = await api("GET", "/api/sessions", undefined, { headers });
+    const data = await api("GET", "/api/sessions", undefined, { headers, timeoutMs: POLL_TIMEOUT_MS });
     const srv = data.server;
     el("t-seats").textContent = `seats ${srv.seats_used} of ${srv.seats_allowed}`;
     if (srv.loop_budget_s) {

@@ -546,7 +546,14 @@ def test_the_race_legend_fits_in_the_3d_view(cls):
         assert sb.wait_for(lambda s: s["mode"] == "ampc", timeout=30)["mode"] == "ampc"
         assert wait_until(b, lambda: b.wire.arms() == {"ampc"}, timeout_s=60), b.wire.arms()
         assert wait_until(b, lambda: not page.locator("#race-legend").is_visible(), timeout_s=5)
-        legend.wait_for(state="hidden", timeout=10000)  # the teacher's list says: no race
+        # the teacher's list (polled every 2 s) says: no race; if not, what the page showed
+        gone = wait_until(teacher, lambda: not legend.is_visible(), timeout_s=30)
+        assert gone, teacher.evaluate(
+            """(sid) => [document.getElementById("t-conn").textContent,
+                document.querySelector(`#sessions tr[data-session-id="${sid}"]`)?.textContent,
+                document.getElementById("messages").textContent]""",
+            sid,
+        )
     finally:
         t.close()
 
