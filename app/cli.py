@@ -587,7 +587,6 @@ def cmd_tune(args) -> int:
         f"({result.ran} run now in {result.wall_s:.1f} s)"
     )
     _write(csv_path, tune.trials_csv(study))
-    _write(html_path, tune.study_html(study, title=f"MPC Lab tuning: {args.controller.upper()}"))
     validation, picked = None, None
     if pick != "validation":
         picked = tune.pick_trial(study, pick)
@@ -607,6 +606,8 @@ def cmd_tune(args) -> int:
             f"mean overshoot {rows[-1]['mean_overshoot_pct']:.2f} %, final error "
             f"{rows[-1]['mean_final_error_mm']:.3f} mm"
         )
+    title = f"MPC Lab tuning: {args.controller.upper()}"
+    _write(html_path, tune.study_html(study, title=title, picked=picked, pick=pick))
     if picked is None:
         why = "no front point passed the validation" if validation else "no feasible trial yet"
         print(f"{why}: no preset written", file=sys.stderr)

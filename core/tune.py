@@ -1202,10 +1202,16 @@ def trials_csv(study: Any) -> str:
     return buf.getvalue()
 
 
-def study_html(study: Any, title: str = "MPC Lab tuning study") -> str:
+def study_html(
+    study: Any,
+    title: str = "MPC Lab tuning study",
+    picked: Any | None = None,
+    pick: str = "knee",
+) -> str:
     """A self-contained page (Plotly.js inlined): the Pareto front (overshoot against rise
     time, the colour the RMSE; infeasible trials grey), every pair of objectives, and the
-    parameter importances per objective."""
+    parameter importances per objective. ``picked``: the trial the preset was made of, by
+    the rule ``pick`` (default: the knee of the front, what :func:`pick_trial` gives)."""
     import html
 
     import plotly.graph_objects as go
@@ -1214,7 +1220,8 @@ def study_html(study: Any, title: str = "MPC Lab tuning study") -> str:
     feas = [t for t in trials if is_feasible(t)]
     infeas = [t for t in trials if not is_feasible(t)]
     front = pareto_front(feas) if feas else []
-    picked = pick_trial(trials)
+    if picked is None and pick == "knee":
+        picked = pick_trial(trials)
 
     def hover(t: Any) -> str:
         vals = ", ".join(f"{k}={v:.4g}" for k, v in zip(OBJECTIVES, t.values, strict=True))
@@ -1260,7 +1267,7 @@ def study_html(study: Any, title: str = "MPC Lab tuning study") -> str:
                 x=[picked.values[1]],
                 y=[picked.values[0]],
                 mode="markers",
-                name=f"picked (trial {picked.number})",
+                name=f"picked (trial {picked.number}, by {pick})",
                 marker={"symbol": "star", "size": 18, "color": "#d62728"},
             )
         )

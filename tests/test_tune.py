@@ -6,8 +6,10 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -194,6 +196,18 @@ def _tune(tmp_path, *extra, trials=20, workers=2, study="small"):
     )
 
 
+def picked_on_page(page: Path) -> tuple[int, str]:
+    """The trial the study's page marks as picked, and by which rule: its star's name and
+    the front table's row (the two must agree)."""
+    text = page.read_text()
+    stars = re.findall(r"picked \(trial (\d+), by (\w+)\)", text)
+    rows = re.findall(r"<tr><td>(\d+)</td>(?:<td>[^<]*</td>)*?<td>picked</td></tr>", text)
+    assert len(set(stars)) == 1 and len(rows) == 1, (stars, rows)
+    (trial, rule), row = stars[0], rows[0]
+    assert int(row) == int(trial), (row, trial)
+    return int(trial), rule
+
+
 def test_a_small_study_finishes_resumes_and_writes_a_preset_a_run_reproduces(tmp_path):
     import optuna
 
@@ -247,6 +261,7 @@ def test_a_small_study_finishes_resumes_and_writes_a_preset_a_run_reproduces(tmp
     assert figs["rise_time_s"] == pytest.approx(picked.values[1], rel=1e-6, abs=1e-9)
     assert figs["rmse_rel"] == pytest.approx(picked.values[2], rel=1e-6, abs=1e-12)
     assert prov["pick"].startswith("knee:")
+    assert picked_on_page(tmp_path / "preset.html") == (prov["trial"], "knee")
 
     # another rule on the same study: no new trial, the front's fastest rise, said so
     out = _tune(tmp_path, "--pick", "rise_time_s", trials=30, workers=2)
@@ -258,6 +273,7 @@ def test_a_small_study_finishes_resumes_and_writes_a_preset_a_run_reproduces(tmp
         or study.trials[prov["trial"]].values[1] == (fastest.values[1])
     )
     assert prov["pick"].startswith("rise_time_s: ") and "--pick rise_time_s" in prov["command"]
+    assert picked_on_page(tmp_path / "preset.html") == (prov["trial"], "rise_time_s")
 
     # by moves it never tuned on: every front point and the base run there (two workers),
     # the pick the one the rule names when each is run here, in this process, alone
@@ -265,6 +281,7 @@ def test_a_small_study_finishes_resumes_and_writes_a_preset_a_run_reproduces(tmp
     assert out.returncode == 0 and "(0 run now" in out.stdout, out.stdout + out.stderr
     prov = json.loads((tmp_path / "preset.json").read_text())["provenance"]
     assert prov["pick"].startswith("validation: ") and prov["validation"]["moves"] == "random:2@5"
+    assert picked_on_page(tmp_path / "preset.html") == (prov["trial"], "validation")
     assert prov["validation"]["front"] == len(front)
     moves = tune.random_moves(2, seed=5)
     ev = tune.Evaluator("ampc", moves, duration_s=4.0)
