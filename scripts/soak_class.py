@@ -53,6 +53,7 @@ import contextlib
 import json
 import random
 import secrets
+import signal
 import sys
 import time
 from collections import Counter, deque
@@ -204,6 +205,7 @@ class ClassSoak:
         self.end = self.t0 + args.minutes * 60.0
         self.samples: list[dict] = []
         self.seated_by_budget: int | None = None  # students seated when the budget was full
+        self.stopped = asyncio.Event()  # set by a SIGTERM: the soak ends early, summarised
 
     # ------------------------------------------------------------------ requests
     async def request(self, client: httpx.AsyncClient, route: str, method: str, url: str, **kw):
@@ -487,22 +489,34 @@ class ClassSoak:
             await self.sample(client)  # the end
 
     # ------------------------------------------------------------------ the run
+    def stop_early(self) -> None:
+        """SIGTERM: the soak ends now, and its summary covers the samples taken so far."""
+        self.end = min(self.end, self.loop.time())
+        self.stopped.set()
+
     async def run(self) -> dict:
+        self.loop.add_signal_handler(signal.SIGTERM, self.stop_early)
         await self.enrol()
         self.t0 = self.loop.time()
         self.end = self.t0 + self.a.minutes * 60.0
+        if self.stopped.is_set():  # a SIGTERM while the class enrolled
+            self.end = self.t0
         tasks = [asyncio.create_task(self.sampler())]
         tasks += [asyncio.create_task(self.follow(s)) for s in self.students]
         tasks += [asyncio.create_task(self.move(s)) for s in self.students]
         tasks += [asyncio.create_task(c()) for c in (self.teacher, self.uploads, self.changes)]
+        every = asyncio.gather(*tasks, return_exceptions=True)
+        stopped = asyncio.create_task(self.stopped.wait())
         try:  # every task ends by itself at self.end; this is the bound if one does not
-            await asyncio.wait_for(
-                asyncio.gather(*tasks, return_exceptions=True),
-                self.a.minutes * 60.0 + UPLOAD_TIMEOUT_S + 60.0,
+            done, _ = await asyncio.wait(
+                (every, stopped),
+                timeout=self.a.minutes * 60.0 + UPLOAD_TIMEOUT_S + 60.0,
+                return_when=asyncio.FIRST_COMPLETED,
             )
-        except TimeoutError:
-            self.counts.error("soak overran", "a task did not end by itself")
+            if not done:
+                self.counts.error("soak overran", "a task did not end by itself")
         finally:
+            stopped.cancel()
             for t in tasks:
                 t.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
@@ -512,6 +526,8 @@ class ClassSoak:
                 await s.client.aclose()
         summary = summarise(self.samples, self.a, self.counts)
         summary["sessions_seated"] = len(self.students)
+        if self.stopped.is_set():
+            summary["stopped_early_at_s"] = round(self.end - self.t0, 1)
         return summary
 
 
@@ -589,6 +605,8 @@ def print_summary(s: dict) -> None:
         return "?" if v is None else f"{v:.0f} MB"
 
     seated = s.get("sessions_seated", s["sessions"])
+    if "stopped_early_at_s" in s:
+        print(f"class soak stopped by SIGTERM at {s['stopped_early_at_s']:g} s: what it measured")
     print(
         f"class soak: {seated} sessions ({s['sessions']} asked; the loop's budget seats what "
         f"it holds) for {s['minutes']:g} min, {s['samples']} samples"
@@ -686,7 +704,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"making run records of {a.upload_mb} MB with core ...", flush=True)
     records = run_records(a.upload_mb)
     server = None
-    from mpclab.app.launcher import ServerProcess, loopback_url
+    from mpclab.app.launcher import ServerProcess, exit_on_sigterm, loopback_url
 
     if a.url:
         base, token = loopback_url(a.url), a.token
@@ -709,12 +727,15 @@ def main(argv: list[str] | None = None) -> int:
             async def go():
                 return await ClassSoak(base, token, a, records, out).run()
 
-            summary = asyncio.run(go())
+            summary = asyncio.run(go())  # a SIGTERM meanwhile ends it early, summarised
             out.write(json.dumps(summary) + "\n")
     finally:
+        exit_on_sigterm()  # asyncio's loop put the default back when it closed
         if server is not None:
             server.stop()
     print_summary(summary)
+    if "stopped_early_at_s" in summary:
+        return 128 + signal.SIGTERM
     return 0 if summary["verdict"] == "PASS" else 1
 
 

@@ -222,10 +222,17 @@ def test_a_soak_killed_with_sigterm_stops_the_server_it_started(tmp_path):
             time.sleep(0.5)
         proc.send_signal(signal.SIGTERM)
         code = proc.wait(60)
-        assert code == 128 + signal.SIGTERM, "".join(lines) + proc.stdout.read()
+        said = "".join(lines) + proc.stdout.read()
+        assert code == 128 + signal.SIGTERM, said
         server.wait(30)  # raises psutil.TimeoutExpired if the server outlives its script
         assert not server.is_running()
-        assert '"sample"' in out.read_text()
+        # what it measured until then: its samples, and a summary of them (written, printed)
+        records = [json.loads(ln) for ln in out.read_text().splitlines()]
+        samples = [r for r in records if r["type"] == "sample"]
+        summary = records[-1]
+        assert samples and summary["type"] == "summary", records[-1]
+        assert 0 < summary["stopped_early_at_s"] < 600 and summary["sessions_seated"] == 2
+        assert "Traceback" not in said and "stopped by SIGTERM" in said, said
     finally:
         if proc.poll() is None:
             proc.kill()
