@@ -166,20 +166,26 @@ export async function api(method, path, body, opts = {}) {
     init.body = JSON.stringify(body);
     init.headers["Content-Type"] = "application/json";
   }
-  // opts.timeoutMs: a request that has no answer by then is given up (a poll that hung
-  // would otherwise stop the poller's loop for good)
-  if (opts.timeoutMs && typeof AbortSignal !== "undefined" && AbortSignal.timeout) {
-    init.signal = AbortSignal.timeout(opts.timeoutMs);
+  // opts.timeoutMs: a request (its answer's body included) that is not over by then is given
+  // up (a poll that hung would otherwise stop the poller's loop for good)
+  let timer = null;
+  if (opts.timeoutMs && typeof AbortController !== "undefined") {
+    const abort = new AbortController();
+    timer = setTimeout(() => abort.abort(), opts.timeoutMs);
+    init.signal = abort.signal;
   }
-  let res;
+  const noAnswer = (e) => new ApiError(0, [], `the server does not answer (${
+    init.signal && init.signal.aborted ? `no answer in ${opts.timeoutMs / 1000} s` : e.message})`);
+  let res, text;
   try {
     res = await fetch(path, init);
+    text = await res.text();
   } catch (e) {
-    const why = e && e.name === "TimeoutError" ? `no answer in ${opts.timeoutMs / 1000} s` : e.message;
-    throw new ApiError(0, [], `the server does not answer (${why})`);
+    throw noAnswer(e);
+  } finally {
+    clearTimeout(timer);
   }
   let data = null;
-  const text = await res.text();
   if (text) {
     try { data = JSON.parse(text); } catch (e) { data = null; }
   }

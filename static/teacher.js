@@ -9,7 +9,10 @@ const el = (id) => document.getElementById(id);
 const token = new URLSearchParams(location.search).get("token") || "";
 const headers = { "X-Teacher-Token": token };
 const POLL_MS = 2000;
-const POLL_TIMEOUT_MS = 10000; // a poll with no answer by then is given up, and the next one sent
+// a poll with no answer by then is given up and the next one sent, with twice the time
+// (up to a minute: a server that is slow, not gone, still gets its list through)
+const POLL_TIMEOUT_MS = 10000;
+let pollTimeoutMs = POLL_TIMEOUT_MS;
 let info = null;
 let followed = null; // follow token of the followed session
 let rows = [];
@@ -80,7 +83,8 @@ function follow(followToken) {
 
 async function refresh() {
   try {
-    const data = await api("GET", "/api/sessions", undefined, { headers, timeoutMs: POLL_TIMEOUT_MS });
+    const data = await api("GET", "/api/sessions", undefined, { headers, timeoutMs: pollTimeoutMs });
+    pollTimeoutMs = POLL_TIMEOUT_MS;
     const srv = data.server;
     el("t-seats").textContent = `seats ${srv.seats_used} of ${srv.seats_allowed}`;
     if (srv.loop_budget_s) {
@@ -106,6 +110,7 @@ async function refresh() {
     el("t-conn").className = "chip bad";
     say(e.status === 403 ? "This page needs the teacher's link that `mpclab serve` printed (with its token)." : e.message);
     if (e.status === 403) return;
+    if (e.status === 0) pollTimeoutMs = Math.min(2 * pollTimeoutMs, 60000);
   }
   setTimeout(refresh, POLL_MS);
 }

@@ -10,6 +10,7 @@ a failing test leaves screenshots in test-output/.
 from __future__ import annotations
 
 import math
+import re
 import socket
 import zipfile
 
@@ -332,6 +333,36 @@ def test_a_follower_sees_a_and_cannot_change_it(cls):
     assert "/lab/target" not in f.wire.nodes
     assert f.watch.errors == [] and f.watch.external == [], (f.watch.errors, f.watch.external)
     cls.labs.pop("follower").close()
+
+
+def test_the_teachers_list_goes_on_after_a_poll_that_gets_no_answer(cls):
+    """A poll of the session list that never gets an answer is given up after 10 s (said on
+    the page) and the next one goes out: before, the page waited for it for good, and its
+    list stopped changing (a CI run saw the list stale for 10 s)."""
+    srv = cls.server
+    held: list = []
+
+    def hold_the_first(route):
+        if not held:
+            held.append(route)  # no answer, ever
+        else:
+            route.continue_()
+
+    t = cls.browser.new_context(viewport={"width": 1280, "height": 800})
+    try:
+        t.route(re.compile(r".*/api/sessions(\?.*)?$"), hold_the_first)
+        page = t.new_page()
+        page.goto(srv.base + f"/teacher?token={srv.teacher_token}", wait_until="load")
+        page.wait_for_function(
+            "() => document.getElementById('t-conn').textContent === 'not answering'",
+            timeout=20000,
+        )
+        assert held and "no answer in 10 s" in page.text_content("#messages")
+        sid = cls.labs["a"].stats()["sessionId"]
+        page.wait_for_selector(f'#sessions tr[data-session-id="{sid}"]', timeout=20000)
+        assert page.text_content("#t-conn") == "live"
+    finally:
+        t.close()
 
 
 def test_the_teacher_view_lists_both_sessions_and_needs_its_token(cls):
