@@ -38,7 +38,9 @@ less the stored runs), late fraction overall and per window, resyncs, errors see
 clients, and the share of the machine's CPU its hypervisor stole (``host_cpu`` of
 ``/api/health``; per window too: on a virtual machine the late steps follow it). PASS (exit
 0) when the slope of the RSS less the stored runs (which grow by design until their bounds
-fill) is below ``--max-rss-slope-mb-h`` and nothing resynced, else FAIL (exit 1). Loopback
+fill) is below ``--max-rss-slope-mb-h`` and nothing resynced, else FAIL (exit 1); a
+SIGTERM ends it early with the summary of what it measured, verdict STOPPED (exit 143; a
+second SIGTERM ends it at once, its server stopped). Loopback
 only; every loop is bounded in count and time and the script stops by itself
 (``--minutes``, at most a day).
 
@@ -76,6 +78,7 @@ HORIZONS = ((5, 3), (4, 2), (6, 2), (5, 2), (8, 3), (10, 3), (10, 2), (3, 3))
 OUTPUT_WEIGHTS = (90.0, 90.0, 90.0, 50.0, 50.0, 50.0)  # the paper's (Table 2)
 REQUEST_TIMEOUT_S = 60.0
 UPLOAD_TIMEOUT_S = 120.0
+LEAVE_TIMEOUT_S = 5.0  # s for each student's DELETE at the end (all at once)
 RUNS_KEEP = 6  # the server's kept runs per session (app.sessions.RUNS_KEEP)
 MAX_STORED_SAMPLES = 1_500_000  # and server-wide (app.sessions.MAX_STORED_SAMPLES)
 FLOATS_PER_SAMPLE = 13  # t (1), q (6), y (6), float64, as the server keeps a run
@@ -239,6 +242,8 @@ class ClassSoak:
     # ------------------------------------------------------------------ the students
     async def enrol(self) -> None:
         for i in range(self.a.sessions):
+            if self.stopped.is_set():  # a SIGTERM meanwhile: the class seated so far
+                break
             address = f"{CLIENT_BASE}{i + 1}"
             client = httpx.AsyncClient(
                 base_url=self.base,
@@ -490,7 +495,11 @@ class ClassSoak:
 
     # ------------------------------------------------------------------ the run
     def stop_early(self) -> None:
-        """SIGTERM: the soak ends now, and its summary covers the samples taken so far."""
+        """SIGTERM: the soak ends now, and its summary covers the samples taken so far; a
+        second SIGTERM (its clean-up hangs on the server) ends the script at once, its
+        ``finally`` blocks stopping the server."""
+        if self.stopped.is_set():
+            raise SystemExit(128 + signal.SIGTERM)
         self.end = min(self.end, self.loop.time())
         self.stopped.set()
 
@@ -520,14 +529,18 @@ class ClassSoak:
             for t in tasks:
                 t.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
-            for s in self.students:
+
+            async def leave(s: Student) -> None:  # the seats back, at once and briefly
                 with contextlib.suppress(httpx.HTTPError):
-                    await s.client.delete(f"/api/sessions/{s.sid}")
+                    await s.client.delete(f"/api/sessions/{s.sid}", timeout=LEAVE_TIMEOUT_S)
                 await s.client.aclose()
+
+            await asyncio.gather(*(leave(s) for s in self.students))
         summary = summarise(self.samples, self.a, self.counts)
         summary["sessions_seated"] = len(self.students)
-        if self.stopped.is_set():
+        if self.stopped.is_set():  # what it measured so far: no verdict on part of a soak
             summary["stopped_early_at_s"] = round(self.end - self.t0, 1)
+            summary["verdict"] = "STOPPED"
         return summary
 
 
@@ -606,7 +619,10 @@ def print_summary(s: dict) -> None:
 
     seated = s.get("sessions_seated", s["sessions"])
     if "stopped_early_at_s" in s:
-        print(f"class soak stopped by SIGTERM at {s['stopped_early_at_s']:g} s: what it measured")
+        print(
+            f"class soak stopped by SIGTERM at {s['stopped_early_at_s']:g} s of the "
+            f"{s['minutes']:g} min asked: what it measured until then (no verdict)"
+        )
     print(
         f"class soak: {seated} sessions ({s['sessions']} asked; the loop's budget seats what "
         f"it holds) for {s['minutes']:g} min, {s['samples']} samples"

@@ -232,6 +232,7 @@ def test_a_soak_killed_with_sigterm_stops_the_server_it_started(tmp_path):
         summary = records[-1]
         assert samples and summary["type"] == "summary", records[-1]
         assert 0 < summary["stopped_early_at_s"] < 600 and summary["sessions_seated"] == 2
+        assert summary["verdict"] == "STOPPED"  # no PASS or FAIL on part of a soak
         assert "Traceback" not in said and "stopped by SIGTERM" in said, said
     finally:
         if proc.poll() is None:
