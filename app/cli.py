@@ -587,6 +587,9 @@ def cmd_tune(args) -> int:
         f"({result.ran} run now in {result.wall_s:.1f} s)"
     )
     _write(csv_path, tune.trials_csv(study))
+    title = f"MPC Lab tuning: {args.controller.upper()}"
+    # the page before a validation (which may run for minutes) and again with its pick
+    _write(html_path, tune.study_html(study, title=title, pick=pick))
     validation, picked = None, None
     if pick != "validation":
         picked = tune.pick_trial(study, pick)
@@ -606,8 +609,8 @@ def cmd_tune(args) -> int:
             f"mean overshoot {rows[-1]['mean_overshoot_pct']:.2f} %, final error "
             f"{rows[-1]['mean_final_error_mm']:.3f} mm"
         )
-    title = f"MPC Lab tuning: {args.controller.upper()}"
-    _write(html_path, tune.study_html(study, title=title, picked=picked, pick=pick))
+    if picked is not None and pick == "validation":
+        _write(html_path, tune.study_html(study, title=title, picked=picked, pick=pick))
     if picked is None:
         why = "no front point passed the validation" if validation else "no feasible trial yet"
         print(f"{why}: no preset written", file=sys.stderr)

@@ -1220,8 +1220,8 @@ def study_html(
     feas = [t for t in trials if is_feasible(t)]
     infeas = [t for t in trials if not is_feasible(t)]
     front = pareto_front(feas) if feas else []
-    if picked is None and pick == "knee":
-        picked = pick_trial(trials)
+    if picked is None and pick in ("knee", *OBJECTIVES):
+        picked = pick_trial(trials, pick)
 
     def hover(t: Any) -> str:
         vals = ", ".join(f"{k}={v:.4g}" for k, v in zip(OBJECTIVES, t.values, strict=True))
