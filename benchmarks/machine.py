@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import platform
 import subprocess
+import time
 from importlib import metadata, resources
 from pathlib import Path
 
@@ -80,3 +81,35 @@ def loadavg() -> list[float] | None:
         return [round(v, 2) for v in psutil.getloadavg()]
     except (OSError, AttributeError):
         return None
+
+
+def _reference_work(n: int) -> float:
+    """What a controller step is made of, without the project's code: Python calls and
+    attribute reads, ufuncs on 6-vectors, small matrix products, a dataclass-like record."""
+    import numpy as np
+
+    a = np.linspace(0.1, 1.0, 6)
+    m = np.eye(6) + 0.01
+    lo, hi = -np.ones(6), np.ones(6)
+    out = np.empty(6)
+    acc = 0.0
+    for i in range(n):
+        b = m @ a
+        np.minimum(np.maximum(b, lo, out=out), hi, out=out)
+        acc += float(out @ out) + len({"k": i, "v": acc})
+        a[i % 6] = 0.1 + (i % 7) * 0.01
+    return acc
+
+
+def reference_s(repeats: int = 7, n: int = 2000) -> float:
+    """This machine's speed at the kind of work a step does [s]: the fastest of ``repeats``
+    runs of a fixed workload (the fastest: a run slowed by a neighbour says nothing of the
+    machine). A baseline records it, so that a check on another machine, or on this one
+    while its host is slow, scales the recorded step times by it."""
+    _reference_work(200)
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        _reference_work(n)
+        best = min(best, time.perf_counter() - t)
+    return best

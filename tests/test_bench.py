@@ -1,8 +1,10 @@
 """The bench: its CLI contract, its scenarios, and the step-time regression check.
 
 The regression check is relative, never absolute: it fails when a variant's median step
-time under the quick protocol exceeds 3x the median recorded in benchmarks/baseline.json
-(machine-specific; re-record with `.venv/bin/python -m mpclab.bench --record-baseline`).
+time under the quick protocol exceeds 3x the median recorded in benchmarks/baseline.json,
+scaled to this machine by a fixed workload timed here and where the baseline was recorded
+(bench.machine.reference_s: the baseline recorded on one machine held on another twice as
+slow only by chance). Re-record with `.venv/bin/python -m mpclab.bench --record-baseline`.
 """
 
 from __future__ import annotations
@@ -16,7 +18,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 from mpclab.app.cli import main as cli_main
-from mpclab.bench import baseline, dompc, measure, memory, protocol, scenarios, variants
+from mpclab.bench import (
+    baseline,
+    dompc,
+    machine,
+    measure,
+    memory,
+    protocol,
+    scenarios,
+    variants,
+)
 from mpclab.core.robot import Robot
 from mpclab.core.simulation import STANDARD_START_DEG, STANDARD_TARGET
 
@@ -104,18 +115,39 @@ def test_no_controller_step_regressed_3x_against_the_baseline(quick_run):
     medians = {k: r["step_time_s"]["median"] for k, r in data["results"].items()}
     missing = set(medians) - set(recorded["median_step_s"])
     assert not missing, f"variants not in the baseline, re-record it: {sorted(missing)}"
-    slow = baseline.regressions(medians, recorded)
+    # the recorded times scaled to this machine (and to its host's load now) by a fixed
+    # workload timed here and on the baseline's machine
+    reference = machine.reference_s()
+    slow = baseline.regressions(medians, recorded, reference=reference)
     if slow:  # measure the slow ones again: a busy machine passes, a real slowdown stays
         again = baseline.quick_medians(keys=set(slow))
         medians = {k: min(v, again.get(k, v)) for k, v in medians.items()}
-        slow = baseline.regressions(medians, recorded)
+        reference = min(reference, machine.reference_s())
+        slow = baseline.regressions(medians, recorded, reference=reference)
+    scale = baseline.machine_scale(recorded, reference)
     assert not slow, (
-        "step time regressed more than 3x its recorded median: "
+        f"step time regressed more than 3x its recorded median (scaled x{scale:.2f} to this "
+        "machine): "
         + ", ".join(
             f"{k}: {got * 1e6:.1f} us vs baseline {b * 1e6:.1f} us" for k, (got, b) in slow.items()
         )
         + " (re-record after a deliberate change: python -m mpclab.bench --record-baseline)"
     )
+
+
+def test_the_baseline_is_scaled_by_the_machine_reference():
+    """A machine twice as slow at the reference workload gets twice the baseline; a
+    baseline or a run without a reference is compared as recorded."""
+    recorded = {"reference_s": 0.01, "median_step_s": {"a": 10e-6, "b": 20e-6}}
+    medians = {"a": 50e-6, "b": 50e-6}  # a: 5x its recording, b: 2.5x
+    assert set(baseline.regressions(medians, recorded)) == {"a"}
+    assert baseline.machine_scale(recorded, 0.02) == pytest.approx(2.0)
+    assert baseline.regressions(medians, recorded, reference=0.02) == {}  # 2.5x, 1.25x
+    slow = baseline.regressions(medians, recorded, reference=0.005)  # a faster machine
+    assert set(slow) == {"a", "b"} and slow["b"][1] == pytest.approx(10e-6)
+    assert baseline.machine_scale({"median_step_s": {}}, 0.02) == 1.0
+    assert baseline.machine_scale(recorded, None) == 1.0
+    assert 0 < machine.reference_s(repeats=2, n=200) < 1.0
 
 
 @pytest.mark.filterwarnings("ignore::FutureWarning")  # casadi's numpy notice, via do-mpc
