@@ -786,16 +786,28 @@ def _check_429(r: httpx.Response, name: str) -> None:
     assert f"too many {name} requests" in d[0]["msg"] and "retry in" in d[0]["msg"], d
 
 
-def test_reports_are_rate_limited_per_client(srv, own):
-    own.wait_for(lambda s: s["t"] > 0.3)
-    with client_from(srv.base, "127.0.0.31") as http:
-        codes, r = _limited(http, lambda h: h.get(own.url("/report"), params={"format": "csv"}), 30)
-        assert codes == [200] * 30 + [429], codes
-        _check_429(r, "report")
-        # the unscoped route is the same route: the same limit
-        assert http.get("/api/report", params={"format": "csv"}).status_code == 429
-    with client_from(srv.base, "127.0.0.32") as other:  # per client address
-        assert other.get(own.url("/report"), params={"format": "csv"}).status_code == 200
+def test_reports_are_rate_limited_per_client(srv):
+    # a session of its own, paused with a short record: the 31 reports must come within the
+    # limit's minute (the module's session, minutes old, gave reports of 2 s each in CI and
+    # the first left the moving window before the 31st)
+    lab = srv.new_session(label="reports")
+    try:
+        lab.wait_for(lambda s: s["t"] > 0.3)
+        assert lab.post("/pause").status_code == 200
+        with client_from(srv.base, "127.0.0.31") as http:
+            t0 = time.monotonic()
+            codes, r = _limited(
+                http, lambda h: h.get(lab.url("/report"), params={"format": "csv"}), 30
+            )
+            took = time.monotonic() - t0
+            assert codes == [200] * 30 + [429], (codes, f"{took:.1f} s for the calls")
+            _check_429(r, "report")
+            # the unscoped route is the same route: the same limit
+            assert http.get("/api/report", params={"format": "csv"}).status_code == 429
+        with client_from(srv.base, "127.0.0.32") as other:  # per client address
+            assert other.get(lab.url("/report"), params={"format": "csv"}).status_code == 200
+    finally:
+        lab.close()
 
 
 def test_uploads_are_rate_limited_per_client(srv, own):
