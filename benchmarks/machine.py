@@ -85,7 +85,7 @@ def loadavg() -> list[float] | None:
 
 def _reference_work(n: int) -> float:
     """What a controller step is made of, without the project's code: Python calls and
-    attribute reads, ufuncs on 6-vectors, small matrix products, a dataclass-like record."""
+    attribute reads, ufuncs on 6-vectors, small matrix products, a small dict a step."""
     import numpy as np
 
     a = np.linspace(0.1, 1.0, 6)

@@ -98,6 +98,42 @@ def test_a_suite_names_its_moves_and_their_seeds():
         assert e.value.field == "moves", bad
 
 
+def test_each_pick_rule_takes_its_own_trial_of_the_feasible_front():
+    """Hand-made trials (overshoot, rise time, rmse, p99 step time): every rule picks a
+    different trial, worked out by hand; an infeasible trial that beats them all and a
+    dominated one are never picked."""
+    from types import SimpleNamespace
+
+    def trial(number, values, bounds=0.0):
+        return SimpleNamespace(
+            number=number, values=list(values), constraints={"bounds": bounds, "completed": 0.0}
+        )
+
+    trials = [
+        trial(0, (0, 10, 10, 10)),  # lowest overshoot (ties with 7: nearer the ideal)
+        trial(1, (10, 0, 10, 10)),  # fastest rise
+        trial(2, (10, 10, 0, 10)),  # lowest rmse
+        trial(3, (10, 10, 10, 0)),  # fastest step
+        trial(4, (4, 4, 4, 4)),  # the knee: scaled (0.4, 1/3, 0.4, 0.4), 0.77 from the ideal
+        trial(5, (5, 5, 5, 5)),  # dominated by 4
+        trial(6, (0, 0, 0, 0), bounds=1.0),  # beats all, breaks a bound
+        trial(7, (0, 12, 9, 10)),  # overshoot 0 too: scaled 1.68 from the ideal, 0 at 1.64
+    ]
+    assert tune.OBJECTIVES == ("overshoot_pct", "rise_time_s", "rmse_rel", "solve_time_p99_s")
+    assert sorted(t.number for t in tune.feasible_front(trials)) == [0, 1, 2, 3, 4, 7]
+    picks = {rule: tune.pick_trial(trials, rule).number for rule in ("knee", *tune.OBJECTIVES)}
+    assert picks == {
+        "knee": 4,
+        "overshoot_pct": 0,
+        "rise_time_s": 1,
+        "rmse_rel": 2,
+        "solve_time_p99_s": 3,
+    }
+    with pytest.raises(ConfigError) as e:
+        tune.pick_trial(trials, "fastest")
+    assert e.value.field == "pick"
+
+
 def test_a_validated_pick_skips_broken_hard_bounds_lost_moves_and_lost_accuracy():
     def row(trial, overshoot, final_mm, hard=0.0, not_completed=0.1):
         return {
