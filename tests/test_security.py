@@ -66,6 +66,11 @@ def srv(tmp_path_factory):
     env = {
         "MPCLAB_MAX_SESSIONS": str(MAX_SESSIONS),
         "MPCLAB_MAX_SESSIONS_PER_CLIENT": str(PER_CLIENT),
+        # the module's own session lives through the module: closed 30 s after its last
+        # stream (the default) while tests ran on other sessions, it was gone (404) for
+        # the tests after them in CI; reaping is tested in test_sessions_api.py
+        "MPCLAB_LEFT_REAP_S": "3600",
+        "MPCLAB_IDLE_REAP_S": "3600",
     }
     with running_server(tmp_path_factory.mktemp("mpclab-security"), env, viser=False) as server:
         yield server
