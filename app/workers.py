@@ -21,7 +21,9 @@ import contextlib
 import logging
 import multiprocessing as mp
 import os
+import shutil
 import signal
+import tempfile
 import threading
 import time
 
@@ -235,10 +237,22 @@ def stop_workers(procs, wait_s: float = 2.0) -> int:
     return len(running)
 
 
-def _build_job(conn, names, mpc, memory_limit_bytes) -> None:
+def kill_group(proc) -> None:
+    """SIGKILL what is left of an ended worker's process group (a compiler pass that
+    outlived it: cc1 writing its assembly after the driver and the worker had gone)."""
+    if proc.pid is not None:
+        with contextlib.suppress(OSError):
+            os.killpg(proc.pid, signal.SIGKILL)
+
+
+def _build_job(conn, names, mpc, memory_limit_bytes, tmp_dir: str) -> None:
     """In a build worker: build (and compile, on disk) the controllers of a configuration,
-    so that the server process then loads them without building anything."""
+    so that the server process then loads them without building anything. Its temporary
+    files, the compiler's included (TMPDIR), go to ``tmp_dir``, which the server removes
+    once the worker's process group is gone."""
     try:
+        os.environ["TMPDIR"] = tmp_dir
+        tempfile.tempdir = tmp_dir
         own_process_group()
         _limit_memory(memory_limit_bytes)
         from mpclab.core.controllers import make_controller
@@ -273,15 +287,25 @@ class ControllerBuilds:
         self.cancelled = 0
         self.timeouts = 0
         self.stopped = 0  # workers that had to be signalled (cancelled, late, or stuck)
+        #: the builds' temporary files, a directory each under this one (made at the first
+        #: build, removed by stop): a compiler killed with its worker leaves its temporary
+        #: assembly behind (a cc*.s in TMPDIR, seen when SIGTERM came during a build)
+        self._tmp_root: str | None = None
 
     def build(self, owner: str, names, mpc) -> None:
         """Build ``names`` for ``mpc`` in a worker; blocks the calling (request) thread only.
         Raises BuildCancelled, or BuildFailed with the worker's message or the deadline."""
         ctx = mp.get_context("spawn")
+        with self._lock:
+            if self._stopping:
+                raise BuildCancelled("the server is stopping")
+            if self._tmp_root is None:
+                self._tmp_root = tempfile.mkdtemp(prefix="mpclab-builds-")
+            tmp = tempfile.mkdtemp(dir=self._tmp_root)
         parent, child = ctx.Pipe(duplex=False)
         proc = ctx.Process(
             target=_build_job,
-            args=(child, tuple(names), mpc, self.memory_limit_bytes),
+            args=(child, tuple(names), mpc, self.memory_limit_bytes, tmp),
             name=f"mpclab-build-{owner[:6]}",
             daemon=True,
         )
@@ -319,6 +343,8 @@ class ControllerBuilds:
         finally:
             if stop_workers([proc]):  # one that answered has ended by itself by now
                 self.stopped += 1
+            kill_group(proc)
+            shutil.rmtree(tmp, ignore_errors=True)
             parent.close()
             with self._lock:
                 if self._jobs.get(owner) is proc:
@@ -341,4 +367,9 @@ class ControllerBuilds:
             self._stopping = True
             jobs = list(self._jobs.values())
             self._jobs.clear()
+            root, self._tmp_root = self._tmp_root, None
         stop_workers(jobs)
+        for proc in jobs:
+            kill_group(proc)
+        if root is not None:  # the builds' requests may not get to their own clean-up
+            shutil.rmtree(root, ignore_errors=True)

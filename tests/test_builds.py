@@ -209,6 +209,45 @@ def test_a_stopped_build_worker_takes_its_compiler_and_temporary_files_with_it(t
     assert took < 2.0
 
 
+def test_a_builds_temporary_files_stay_in_its_own_directory_and_go_at_stop(
+    fresh_cache, tmp_path, monkeypatch
+):
+    """A build's compiler writes its temporaries (cc*.s, cc*.o) under the builds' own
+    directory, never loose in TMPDIR, and the server's stop in the middle of the compile
+    leaves TMPDIR empty: a cc*.s was left in TMPDIR when SIGTERM came during a build in CI
+    (a compiler pass outliving its driver and worker)."""
+    import tempfile
+
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    monkeypatch.setenv("TMPDIR", str(tmp))
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp))
+    builds = ControllerBuilds(deadline_s=120)
+    outcome: dict = {}
+
+    def build() -> None:
+        try:
+            builds.build("s1", ["ampc"], MPCConfig(prediction_horizon=9, control_horizon=3))
+            outcome["end"] = "built"
+        except (BuildCancelled, BuildFailed) as exc:
+            outcome["end"] = exc
+
+    thread = threading.Thread(target=build)
+    thread.start()
+    seen: set[str] = set()
+    deadline = time.monotonic() + 60
+    while not seen and thread.is_alive() and time.monotonic() < deadline:
+        seen = {str(f.relative_to(tmp)) for f in tmp.rglob("cc*") if f.is_file()}
+        time.sleep(0.01)
+    assert seen, f"no compiler temporaries seen during the build: {outcome}"
+    assert all(name.startswith("mpclab-builds-") for name in seen), seen
+    builds.stop()
+    thread.join(30)
+    assert isinstance(outcome.get("end"), BuildCancelled), outcome
+    time.sleep(0.5)
+    assert not list(tmp.rglob("*")), sorted(str(f.relative_to(tmp)) for f in tmp.rglob("*"))
+
+
 def _keep_lists(n: int) -> int:
     """In a worker: what a JSON parse leaves, many small objects (freed, but kept by the
     allocator in the process), then a small answer."""
