@@ -52,6 +52,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import itertools
 import json
 import random
 import secrets
@@ -87,6 +88,24 @@ CLIENT_BASE = "127.0.2."  # students' source addresses: 127.0.2.1, 127.0.2.2, ..
 #: so that a request every 5 s never races the server closing its connection (a browser
 #: retries such a request; httpx does not)
 KEEPALIVE_S = 3.0
+HOST_TICK_S = 0.01  # the host clock's sleep
+HOST_STALL_S = 0.5  # a wake-up this late is a stall of the machine, not of a process
+#: The host clock: a process of its own that only sleeps HOST_TICK_S, over and over, and
+#: prints (monotonic time, s late) of each wake-up over HOST_STALL_S late. It shares no GIL
+#: and no work with the server or the clients, so when it stalls the machine did (the
+#: hypervisor paused it, or the kernel did not run it): a resync of the server then is the
+#: host's, told apart from one of the server's making. It ends by itself after argv[3] s.
+HOST_CLOCK = """
+import json, sys, time
+tick, stall, until = float(sys.argv[1]), float(sys.argv[2]), time.monotonic() + float(sys.argv[3])
+last = time.monotonic()
+while last < until:
+    time.sleep(tick)
+    now = time.monotonic()
+    if now - last - tick > stall:
+        print(json.dumps([now, round(now - last - tick, 3)]), flush=True)
+    last = now
+"""
 
 
 # --------------------------------------------------------------------------- records
@@ -209,6 +228,7 @@ class ClassSoak:
         self.samples: list[dict] = []
         self.seated_by_budget: int | None = None  # students seated when the budget was full
         self.stopped = asyncio.Event()  # set by a SIGTERM: the soak ends early, summarised
+        self.host_stalls: list[tuple[float, float]] = []  # (t_s, s late) of the host clock
 
     # ------------------------------------------------------------------ requests
     async def request(self, client: httpx.AsyncClient, route: str, method: str, url: str, **kw):
@@ -459,6 +479,7 @@ class ClassSoak:
             "sessions_live": v.get("sessions_live"),
             "nmpc_sessions": sum(s.controller == "nmpc" for s in self.students),
             "clients": self.counts.brief(),
+            "host_stalls": len(self.host_stalls),
         }
         if self.samples and row["steps"] is not None and self.samples[-1]["steps"] is not None:
             prev = self.samples[-1]
@@ -469,6 +490,8 @@ class ClassSoak:
             row["window_resyncs"] = row["resyncs"] - prev["resyncs"]
             steal = cpu_shares(prev["host_cpu"], row["host_cpu"]).get("steal")
             row["window_steal_fraction"] = None if steal is None else round(steal, 4)
+            stalls = [late for at, late in self.host_stalls if prev["t_s"] < at <= row["t_s"]]
+            row["window_host_stall_s"] = max(stalls, default=0.0)
         self.samples.append(row)
         self.out.write(json.dumps(row) + "\n")
         self.out.flush()
@@ -481,6 +504,27 @@ class ClassSoak:
                 flush=True,
             )
         return row
+
+    async def host_clock(self) -> None:
+        """Run the host clock (HOST_CLOCK) for the soak and keep its stalls, in soak time
+        (its monotonic clock is the loop's)."""
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable,
+            "-c",
+            HOST_CLOCK,
+            str(HOST_TICK_S),
+            str(HOST_STALL_S),
+            str(max(self.end - self.loop.time(), 0.0) + 5.0),
+            stdout=asyncio.subprocess.PIPE,
+        )
+        try:
+            async for line in proc.stdout:
+                at, late = json.loads(line)
+                self.host_stalls.append((round(at - self.t0, 1), late))
+        finally:
+            if proc.returncode is None:
+                proc.kill()
+            await proc.wait()
 
     async def sampler(self) -> None:
         async with httpx.AsyncClient(
@@ -510,7 +554,7 @@ class ClassSoak:
         self.end = self.t0 + self.a.minutes * 60.0
         if self.stopped.is_set():  # a SIGTERM while the class enrolled
             self.end = self.t0
-        tasks = [asyncio.create_task(self.sampler())]
+        tasks = [asyncio.create_task(self.sampler()), asyncio.create_task(self.host_clock())]
         tasks += [asyncio.create_task(self.follow(s)) for s in self.students]
         tasks += [asyncio.create_task(self.move(s)) for s in self.students]
         tasks += [asyncio.create_task(c()) for c in (self.teacher, self.uploads, self.changes)]
@@ -536,7 +580,7 @@ class ClassSoak:
                 await s.client.aclose()
 
             await asyncio.gather(*(leave(s) for s in self.students))
-        summary = summarise(self.samples, self.a, self.counts)
+        summary = summarise(self.samples, self.a, self.counts, self.host_stalls)
         summary["sessions_seated"] = len(self.students)
         if self.stopped.is_set():  # what it measured so far: no verdict on part of a soak
             summary["stopped_early_at_s"] = round(self.end - self.t0, 1)
@@ -554,7 +598,13 @@ def slope_mb_h(points: list[tuple[float, float]]) -> float | None:
     return float(np.polyfit(t, y, 1)[0])
 
 
-def summarise(samples: list[dict], a, counts: Counts) -> dict:
+def in_host_stall(start: float, end: float, stalls) -> bool:
+    """Whether the soak's window (start, end] [s] overlaps a stall of the host clock, from
+    the time it went to sleep to a second after it woke (the server wakes with it)."""
+    return any(at - late - HOST_TICK_S < end and at + 1.0 > start for at, late in stalls)
+
+
+def summarise(samples: list[dict], a, counts: Counts, host_stalls=()) -> dict:
     rows = [r for r in samples if r.get("rss_mb") is not None and r.get("steps") is not None]
     settle_s = min(a.settle_min * 60.0, a.minutes * 30.0)  # at most half the run
     late = [r for r in rows if r["t_s"] >= settle_s]
@@ -572,6 +622,12 @@ def summarise(samples: list[dict], a, counts: Counts) -> dict:
         r["window_steal_fraction"] for r in rows if r.get("window_steal_fraction") is not None
     ]
     steal = cpu_shares(first.get("host_cpu", {}), last.get("host_cpu", {})).get("steal")
+    # resyncs in windows where the host itself stalled: the machine's, not the server's
+    resyncs_stalled = sum(
+        row.get("window_resyncs") or 0
+        for prev, row in itertools.pairwise(rows)
+        if in_host_stall(prev["t_s"], row["t_s"], host_stalls)
+    )
     return {
         "type": "summary",
         "verdict": "PASS" if ok else "FAIL",
@@ -597,6 +653,11 @@ def summarise(samples: list[dict], a, counts: Counts) -> dict:
         "resyncs": resyncs,
         "host_steal_fraction": None if steal is None else round(steal, 4),
         "host_steal_fraction_windows": steals,
+        "host_stall_s": HOST_STALL_S,
+        "host_stalls": [list(x) for x in host_stalls[:50]],  # (t_s, s late), the first 50
+        "host_stalls_count": len(host_stalls),
+        "host_stall_max_s": max((late for _, late in host_stalls), default=0.0),
+        "resyncs_in_host_stalls": resyncs_stalled,
         # samples in which the server gave no new seat (its loop behind real time)
         "admission_closed_samples": sum(1 for r in rows if r.get("admission_closed")),
         "threads": [first.get("threads"), last.get("threads")],
@@ -649,6 +710,16 @@ def print_summary(s: dict) -> None:
     print(
         f"  host CPU stolen by the hypervisor: {'?' if st is None else f'{100 * st:.1f}'} %, "
         f"per window [%]: {stolen}"
+    )
+    stalls = s.get("host_stalls", [])
+    worst = ", ".join(
+        f"{late:g} s at {at:g} s" for at, late in sorted(stalls, key=lambda x: -x[1])[:5]
+    )
+    print(
+        f"  host stalls (a process of its own that only sleeps {1000 * HOST_TICK_S:g} ms woke "
+        f"over {s.get('host_stall_s', HOST_STALL_S):g} s late): {s.get('host_stalls_count', 0)}"
+        f"{'; the longest: ' + worst if worst else ''}; resyncs in their windows: "
+        f"{s.get('resyncs_in_host_stalls', 0)} of {s['resyncs']}"
     )
     c = s["clients"]
     print(

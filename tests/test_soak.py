@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import importlib.util
+import itertools
 import json
 import random
 import sys
@@ -220,12 +221,17 @@ def test_a_soak_killed_with_sigterm_stops_the_server_it_started(tmp_path):
         while '"sample"' not in (out.read_text() if out.exists() else ""):
             assert time.monotonic() < deadline and proc.poll() is None, "".join(lines)
             time.sleep(0.5)
+        # its host clock (a process of its own beside the server) goes with it too
+        helpers = [c for c in psutil.Process(proc.pid).children() if c.pid != server_pid]
+        assert helpers, "no host clock beside the server"
         proc.send_signal(signal.SIGTERM)
         code = proc.wait(60)
         said = "".join(lines) + proc.stdout.read()
         assert code == 128 + signal.SIGTERM, said
         server.wait(30)  # raises psutil.TimeoutExpired if the server outlives its script
         assert not server.is_running()
+        psutil.wait_procs(helpers, timeout=10)
+        assert not [c for c in helpers if c.is_running()], helpers
         # what it measured until then: its samples, and a summary of them (written, printed)
         records = [json.loads(ln) for ln in out.read_text().splitlines()]
         samples = [r for r in records if r["type"] == "sample"]
@@ -237,3 +243,47 @@ def test_a_soak_killed_with_sigterm_stops_the_server_it_started(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_the_host_clock_tells_a_pause_of_the_machine_and_the_summary_puts_resyncs_in_it():
+    """The class soak's host clock (a process that only sleeps 10 ms) reports a pause of
+    itself (SIGSTOP for 1.5 s, as a hypervisor pausing the machine would), and the summary
+    counts the resyncs of the windows that overlap a stall as the host's, not the others."""
+    import signal
+    import subprocess
+    from types import SimpleNamespace
+
+    soak = _script("soak_class")
+    proc = subprocess.Popen(
+        [sys.executable, "-c", soak.HOST_CLOCK, "0.01", "0.5", "8"],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGSTOP)
+        time.sleep(1.5)
+        proc.send_signal(signal.SIGCONT)
+        out, _ = proc.communicate(timeout=30)  # it ends by itself (8 s)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    stalls = [json.loads(line) for line in out.splitlines()]
+    assert proc.returncode == 0 and stalls, out
+    assert max(late for _, late in stalls) >= 1.4, stalls  # the 1.5 s paused, seen
+
+    def row(t, resyncs):
+        return {"t_s": t, "rss_mb": 100.0, "stored_runs_mb": 0.0, "steps": int(t * 100),
+                "late_steps": 0, "resyncs": resyncs}  # fmt: skip
+
+    rows = [row(0, 0), row(30, 0), row(60, 5), row(90, 5), row(120, 8)]
+    for prev, r in itertools.pairwise(rows):
+        r["window_resyncs"] = r["resyncs"] - prev["resyncs"]
+    args = SimpleNamespace(sessions=2, settle_min=0.0, minutes=2.0, max_rss_slope_mb_h=20.0)
+    # a 20 s stall ending at 50 s: the window (30, 60] is the host's; (90, 120] is not
+    summary = soak.summarise(rows, args, soak.Counts(), [(50.0, 20.0)])
+    assert summary["resyncs"] == 8 and summary["resyncs_in_host_stalls"] == 5, summary
+    assert summary["host_stalls_count"] == 1 and summary["host_stall_max_s"] == 20.0
+    assert summary["verdict"] == "FAIL"  # a resync is still a resync: the verdict says so
+    # a stall that ends just before a window's start, by more than the second after it
+    assert soak.summarise(rows, args, soak.Counts(), [(88.0, 5.0)])["resyncs_in_host_stalls"] == 0
