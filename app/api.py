@@ -79,6 +79,8 @@ def stream_periods(streams: int) -> tuple[float, float]:
 
 TABLE_EVERY = 4  # and a race's Table 3 with every 4th state (1 Hz)
 STREAM_CHUNK = 100  # samples per message at most (a catch-up goes in several)
+#: s a stream's tick waits for the loop's gate at most: it waits on the event loop's thread
+STREAM_GATE_WAIT_S = 0.02
 REPORT_DEADLINE_S = 120.0  # s a report (or a class's zip) may take in its worker process
 LABEL_MAX = 40
 LABEL_PATTERN = r"^[\w .,'()\-]*$"
@@ -839,14 +841,22 @@ def session_routes(ctx, resolve) -> APIRouter:
         try:
             while True:
                 # the tick's reading and encoding wait for the end of the loop's turn
-                # (its gate), so that a turn is not cut by the GIL passing to this thread
-                with session.gate:
+                # (its gate), so that a turn is not cut by the GIL passing to this thread;
+                # this blocks the event loop, so at most STREAM_GATE_WAIT_S: past it the
+                # tick is skipped (the next one reads from the same sample)
+                if not session.gate.acquire(timeout=STREAM_GATE_WAIT_S):
+                    next_tick = loop.time()
+                    await asyncio.sleep(stream_periods(ctx.guard_stats.stream_clients)[0])
+                    continue
+                try:
                     ep, seq, items = session.stream_since(seq, every=decimate)
                     reset = ep != epoch
                     # in chunks: a catch-up (or a slow client's backlog) encoded in one
                     # piece holds the GIL for >10 ms and makes the live loop late
                     first = samples_message(ep, items[:STREAM_CHUNK]) if items else None
                     first_text = json_bytes(first).decode() if first else None
+                finally:
+                    session.gate.release()
                 if reset:
                     epoch = ep
                     await send({"type": "reset", "epoch": ep})
@@ -858,10 +868,15 @@ def session_routes(ctx, resolve) -> APIRouter:
                 now = loop.time()
                 period, state_period = stream_periods(ctx.guard_stats.stream_clients)
                 if now - last_state >= state_period:
+                    session.touch()  # seen, whether its state goes now or with a later tick
+                if now - last_state >= state_period and session.gate.acquire(
+                    timeout=STREAM_GATE_WAIT_S
+                ):
                     last_state = now
-                    session.touch()
-                    with session.gate:
+                    try:
                         st = state_of(ctx, session, ref.role)
+                    finally:
+                        session.gate.release()
                     await send({"type": "state", **st})
                     if st["config_version"] != config_version:
                         config_version = st["config_version"]

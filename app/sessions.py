@@ -72,7 +72,9 @@ WATCHED_S = 2.0  # a session seen (stream, state, 3D view) this recently is watc
 #: sessions took 0.88 / 0.85 server cores at 2 Hz against 0.83 / 0.81 at 1 Hz, alternating
 #: runs of scripts/capacity.py, and 6.0 / 2.9 % of the steps late against 4.3 / 2.4 %)
 BUSY_WATCHED = (16, 32)
-GATE_YIELD_S = 0.001  # s the metrics thread sleeps between two jobs (one session each)
+#: s the metrics thread sleeps between two jobs (one session each), and the loop when it is
+#: behind real time and someone waits for its gate
+GATE_YIELD_S = 0.001
 RUNS_KEEP = 6  # saved runs kept per session
 MAX_STORED_SAMPLES = 1_500_000  # samples of kept runs on the whole server (~160 MB)
 RT_EVERY = 25  # steps between two pace samples (0.25 s simulated)
@@ -443,7 +445,7 @@ class Session:
         self._stream_names: tuple[str, ...] = ()
         self._metrics_time = 0.0
         #: the scheduler's gate (SessionManager gives it): metrics are computed between turns
-        self.gate = threading.Lock()
+        self.gate = Gate()
         self._diagnostics: dict | None = None
         self._diag_robot = Robot(self.model)
         self._reach_key = None
@@ -1364,6 +1366,45 @@ class LoopBudget:
             session.cost_s = cost_s
 
 
+class Gate:
+    """The scheduler's gate: a lock that knows whether anyone waits for it.
+
+    A turn holds it; the work beside the loop (metrics, a stream's tick) takes it between
+    turns. A lock is not fair: the thread that releases it takes it again before a waiter
+    wakes. So a loop behind real time, whose next turn is due at once, shut every waiter out
+    for as long as it stayed behind (measured: a thread asking for the gate of a loop two
+    milliseconds behind got it twice in 3 s, each after a 2 s timeout), and the event loop,
+    blocked in a stream's tick, with them: no stream, no request, no ping for a minute in a
+    40-seat soak, until the clients gave up and their sessions were reaped. ``waiting``
+    tells the scheduler to step aside for a moment (:meth:`Scheduler._run`)."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._count = threading.Lock()  # guards waiting (+= is not atomic across threads)
+        self.waiting = 0
+
+    def acquire(self, timeout: float = -1) -> bool:
+        if self._lock.acquire(blocking=False):
+            return True
+        with self._count:
+            self.waiting += 1
+        try:
+            return self._lock.acquire(timeout=timeout)
+        finally:
+            with self._count:
+                self.waiting -= 1
+
+    def release(self) -> None:
+        self._lock.release()
+
+    def __enter__(self) -> Gate:
+        self.acquire()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._lock.release()
+
+
 class Scheduler:
     """One thread that steps every live session on its own 100 Hz schedule.
 
@@ -1385,7 +1426,7 @@ class Scheduler:
         #: the two never run at once: a job waits for the end of a turn, and a turn for the
         #: end of one job, instead of the GIL changing hands every few steps (measured at 40
         #: sessions: 4.5 % of the steps late with the metrics thread free, and without it)
-        self.gate = threading.Lock()
+        self.gate = Gate()
         #: Every session's schedule is on one grid of periods from here, so that one turn
         #: steps every session due and the thread wakes once a period, not once a session:
         #: each wake-up waits for the GIL (up to the switch interval, 5 ms, beside a busy
@@ -1441,6 +1482,8 @@ class Scheduler:
             if delay > 0:
                 self._wake.wait(delay)
                 self._wake.clear()
+            elif self.gate.waiting:  # behind real time: let a waiter in before the next turn
+                time.sleep(GATE_YIELD_S)
 
     def _stop_on_fault(self, s: Session, exc: Exception) -> None:
         """A session whose step raised is paused with the reason (its lock is held): stepped

@@ -202,6 +202,41 @@ def test_a_session_held_by_a_lock_is_skipped_and_the_others_keep_stepping():
     assert held.loop.steps == 2  # once free it goes on
 
 
+def test_a_loop_behind_real_time_still_lets_the_gates_other_users_in(monkeypatch):
+    """Turns longer than the period (three sessions of 5 ms steps, held GIL, in a 10 ms
+    period: the next turn is always due at once) must not shut out the gate's other users:
+    a stream's tick on the event loop and the metrics. With a plain lock, the loop took it
+    back before a waiter woke, and a waiter asking every 10 ms got it twice in 3 s (a
+    40-seat soak's event loop froze in a stream's tick until the clients gave up)."""
+    sched = Scheduler()
+    for name in "abc":
+        sched.add(new_session(name=name))
+
+    def slow_step(self):  # the fault: a step that takes half the period, GIL held
+        end = time.perf_counter() + 0.005
+        while time.perf_counter() < end:
+            pass
+
+    monkeypatch.setattr(Session, "step", slow_step)
+    sched.start()
+    try:
+        deadline = time.monotonic() + 10
+        while sched.stats.steps < 30 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        got = 0
+        for _ in range(20):
+            if sched.gate.acquire(timeout=1.0):
+                got += 1
+                sched.gate.release()
+            time.sleep(0.01)
+        behind = sched.stats.late_steps
+    finally:
+        sched.stop()
+    assert behind > 0, sched.stats  # the loop was behind real time, as meant
+    assert got == 20, got  # every ask answered within a second (before: within none)
+    assert sched.gate.waiting == 0
+
+
 def test_paused_and_idle_paused_sessions_are_not_stepped_and_resume_without_a_resync():
     sched = Scheduler()
     paused, idle, live = (new_session(name=n) for n in ("paused", "idle", "live"))
