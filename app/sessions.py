@@ -73,8 +73,9 @@ WATCHED_S = 2.0  # a session seen (stream, state, 3D view) this recently is watc
 #: runs of scripts/capacity.py, and 6.0 / 2.9 % of the steps late against 4.3 / 2.4 %)
 BUSY_WATCHED = (16, 32)
 #: s the metrics thread sleeps between two jobs (one session each), and the loop when it is
-#: behind real time and someone waits for its gate
+#: behind real time and someone waits for its gate (at most once in GATE_YIELD_EVERY_S)
 GATE_YIELD_S = 0.001
+GATE_YIELD_EVERY_S = 0.05
 RUNS_KEEP = 6  # saved runs kept per session
 MAX_STORED_SAMPLES = 1_500_000  # samples of kept runs on the whole server (~160 MB)
 RT_EVERY = 25  # steps between two pace samples (0.25 s simulated)
@@ -1376,7 +1377,7 @@ class Gate:
     milliseconds behind got it twice in 3 s, each after a 2 s timeout), and the event loop,
     blocked in a stream's tick, with them: no stream, no request, no ping for a minute in a
     40-seat soak, until the clients gave up and their sessions were reaped. ``waiting``
-    tells the scheduler to step aside for a moment (:meth:`Scheduler._run`)."""
+    tells the scheduler to step aside for a moment, now and then (:meth:`Scheduler._run`)."""
 
     def __init__(self):
         self._lock = threading.Lock()
@@ -1472,6 +1473,7 @@ class Scheduler:
         with contextlib.suppress(OSError, AttributeError):
             os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), LOOP_NICE)
         single_threaded_blas()  # at these sizes BLAS threads only wait for each other
+        yielded = 0.0  # when the gate's waiters were last let in while behind real time
         while not self._stop.is_set():
             try:
                 with self.gate:
@@ -1482,8 +1484,13 @@ class Scheduler:
             if delay > 0:
                 self._wake.wait(delay)
                 self._wake.clear()
-            elif self.gate.waiting:  # behind real time: let a waiter in before the next turn
+            elif self.gate.waiting and time.perf_counter() - yielded >= GATE_YIELD_EVERY_S:
+                # behind real time, with someone waiting: a moment for them, at most once in
+                # GATE_YIELD_EVERY_S (the loop keeps the rest; a waiter let in at every turn
+                # took the GIL for its switch interval each time, and 40 streams made the
+                # class 60-87 % late where it was 3-18 % with none let in)
                 time.sleep(GATE_YIELD_S)
+                yielded = time.perf_counter()
 
     def _stop_on_fault(self, s: Session, exc: Exception) -> None:
         """A session whose step raised is paused with the reason (its lock is held): stepped
