@@ -1373,8 +1373,9 @@ class Gate:
     A turn holds it; the work beside the loop (metrics, a stream's tick) takes it between
     turns. A lock is not fair: the thread that releases it takes it again before a waiter
     wakes. So a loop behind real time, whose next turn is due at once, shut every waiter out
-    for as long as it stayed behind (measured: a thread asking for the gate of a loop two
-    milliseconds behind got it twice in 3 s, each after a 2 s timeout), and the event loop,
+    for as long as it stayed behind (measured: turns of 12 ms in a 10 ms period, and a
+    thread asking for the gate every 10 ms got it twice in 3 s, each after its 2 s timeout;
+    heeding ``waiting``, it gets it within 47 ms), and the event loop,
     blocked in a stream's tick, with them: no stream, no request, no ping for a minute in a
     40-seat soak, until the clients gave up and their sessions were reaped. ``waiting``
     tells the scheduler to step aside for a moment, now and then (:meth:`Scheduler._run`)."""
@@ -1403,7 +1404,7 @@ class Gate:
         return self
 
     def __exit__(self, *exc) -> None:
-        self._lock.release()
+        self.release()
 
 
 class Scheduler:

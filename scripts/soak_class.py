@@ -490,8 +490,6 @@ class ClassSoak:
             row["window_resyncs"] = row["resyncs"] - prev["resyncs"]
             steal = cpu_shares(prev["host_cpu"], row["host_cpu"]).get("steal")
             row["window_steal_fraction"] = None if steal is None else round(steal, 4)
-            stalls = [late for at, late in self.host_stalls if prev["t_s"] < at <= row["t_s"]]
-            row["window_host_stall_s"] = max(stalls, default=0.0)
         self.samples.append(row)
         self.out.write(json.dumps(row) + "\n")
         self.out.flush()
